@@ -1,0 +1,379 @@
+// Python bindings: the core is driven by a plain scene description (dicts,
+// lists, numpy arrays, file paths) so that it can be tested without Blender.
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
+#include <sstream>
+#include <stdexcept>
+#include "session.h"
+
+namespace py = pybind11;
+using namespace nimbus;
+
+namespace {
+
+[[noreturn]] void fail(const std::string& msg) { throw std::runtime_error(msg); }
+
+double as_number(py::handle h, const std::string& what) {
+    try {
+        double v = h.cast<double>();
+        if (!std::isfinite(v)) fail(what + " is not a finite number");
+        return v;
+    } catch (const py::cast_error&) {
+        fail(what + " must be a number");
+    }
+}
+
+template <class T>
+T get(const py::dict& d, const char* key, T fallback) {
+    if (!d.contains(key) || d[key].is_none()) return fallback;
+    if constexpr (std::is_same_v<T, std::string>) return d[key].cast<std::string>();
+    else if constexpr (std::is_same_v<T, bool>) return d[key].cast<bool>();
+    else return T(as_number(d[key], std::string("'") + key + "'"));
+}
+
+std::vector<double> numbers(py::handle h, size_t n, const std::string& what) {
+    std::vector<double> out;
+    try {
+        for (auto item : py::iter(h)) out.push_back(as_number(item, what));
+    } catch (const py::error_already_set&) {
+        fail(what + " must be a sequence of " + std::to_string(n) + " numbers");
+    }
+    if (out.size() != n) fail(what + " must have " + std::to_string(n) + " numbers");
+    return out;
+}
+
+RGB rgb(const py::dict& d, const char* key, RGB fallback) {
+    if (!d.contains(key)) return fallback;
+    auto v = numbers(d[key], 3, std::string("'") + key + "'");
+    return RGB(float(v[0]), float(v[1]), float(v[2]));
+}
+
+Vec3 vec3(py::handle h, const std::string& what) {
+    auto v = numbers(h, 3, what);
+    return Vec3(float(v[0]), float(v[1]), float(v[2]));
+}
+
+// A 4x4 matrix given as 4 rows (Blender's Matrix, numpy arrays or nested lists).
+Affine matrix(py::handle h, const std::string& what) {
+    std::vector<double> flat;
+    try {
+        for (auto row : py::iter(h)) {
+            auto r = numbers(row, 4, what + " row");
+            flat.insert(flat.end(), r.begin(), r.end());
+        }
+    } catch (const std::runtime_error&) {
+        fail(what + " must be a 4x4 matrix");
+    }
+    if (flat.size() != 16) fail(what + " must be a 4x4 matrix");
+    Affine a;
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 4; ++j) a.m[i][j] = float(flat[i * 4 + j]);
+    return a;
+}
+
+Settings parse_settings(const py::dict& d) {
+    Settings s;
+    s.spp = get<int>(d, "spp", s.spp);
+    s.time_limit = get<double>(d, "time_limit", s.time_limit);
+    s.max_bounces = get<int>(d, "max_bounces", s.max_bounces);
+    s.seed = uint64_t(get<int64_t>(d, "seed", 0));
+    s.threads = get<int>(d, "threads", s.threads);
+    s.tile_size = get<int>(d, "tile_size", s.tile_size);
+    s.majorant_cell = get<int>(d, "majorant_cell", s.majorant_cell);
+    s.method = parse_method(get<std::string>(d, "method", "auto"));
+    if (s.spp < 1 || s.spp > (1 << 24)) fail("samples per pixel must be between 1 and 16777216, got " + std::to_string(s.spp));
+    if (s.time_limit < 0 || s.time_limit > 7 * 24 * 3600.0) fail("time limit must be between 0 and one week");
+    if (s.max_bounces < 0 || s.max_bounces > 100000) fail("max bounces must be between 0 and 100000");
+    if (s.threads < 0 || s.threads > 4096) fail("threads must be between 0 (all cores) and 4096");
+    if (s.tile_size < 8 || s.tile_size > 4096) fail("tile size must be between 8 and 4096");
+    if (s.majorant_cell < 1 || s.majorant_cell > 4096) fail("majorant cell size must be between 1 and 4096 voxels");
+    return s;
+}
+
+// What must be read while holding the GIL; the grids are loaded without it.
+struct VolumeDesc {
+    Volume vol;
+    std::string filepath, grid_name;
+    Affine object_to_world, index_to_world;
+    bool from_file = false;
+};
+
+VolumeDesc parse_volume(const py::dict& d, size_t i) {
+    VolumeDesc v;
+    v.vol.name = get<std::string>(d, "name", "volume " + std::to_string(i));
+    const std::string what = "volume '" + v.vol.name + "'";
+    PrincipledVolume p;
+    if (d.contains("material")) {
+        py::dict m = d["material"].cast<py::dict>();
+        p.density = get<float>(m, "density", p.density);
+        p.color = rgb(m, "color", p.color);
+        p.absorption_color = rgb(m, "absorption_color", p.absorption_color);
+        p.anisotropy = get<float>(m, "anisotropy", p.anisotropy);
+    }
+    p.density *= get<float>(d, "density_scale", 1.0f);
+    v.vol.coeff = principled_coefficients(p);
+    if (d.contains("filepath")) {
+        v.from_file = true;
+        v.filepath = d["filepath"].cast<std::string>();
+        v.grid_name = get<std::string>(d, "grid", "density");
+        v.object_to_world = d.contains("matrix") ? matrix(d["matrix"], what + " matrix") : Affine();
+    } else if (d.contains("density_array")) {
+        auto arr = py::array_t<float, py::array::c_style | py::array::forcecast>::ensure(d["density_array"]);
+        if (!arr || arr.ndim() != 3) fail(what + ": 'density_array' must be a 3D array indexed [x][y][z]");
+        int lo[3] = {0, 0, 0};
+        int n[3] = {int(arr.shape(0)), int(arr.shape(1)), int(arr.shape(2))};
+        if (n[0] < 1 || n[1] < 1 || n[2] < 1) fail(what + ": 'density_array' is empty");
+        if (d.contains("index_min")) {
+            auto m = numbers(d["index_min"], 3, what + " index_min");
+            for (int a = 0; a < 3; ++a) lo[a] = int(m[a]);
+        }
+        v.vol.grid.assign(lo, n, arr.data(), size_t(n[1]) * n[2], size_t(n[2]), 1);
+        v.index_to_world = d.contains("index_to_world") ? matrix(d["index_to_world"], what + " index_to_world") : Affine();
+    } else {
+        fail(what + " needs a 'filepath' or a 'density_array'");
+    }
+    return v;
+}
+
+std::shared_ptr<Scene> build_scene(const py::dict& d) {
+    auto scene = std::make_shared<Scene>();
+    scene->settings = parse_settings(d.contains("settings") ? d["settings"].cast<py::dict>() : py::dict());
+
+    if (!d.contains("camera") || d["camera"].is_none()) fail("the scene has no camera");
+    py::dict cd = d["camera"].cast<py::dict>();
+    Camera& cam = scene->camera;
+    std::string type = get<std::string>(cd, "type", "PERSP");
+    if (type != "PERSP" && type != "ORTHO") fail("camera type '" + type + "' is not supported (use perspective or orthographic)");
+    cam.ortho = type == "ORTHO";
+    cam.to_world = cd.contains("matrix") ? matrix(cd["matrix"], "camera matrix") : Affine();
+    // Blender ignores camera scale: keep only rotation and translation.
+    for (int j = 0; j < 3; ++j) {
+        Vec3 col = cam.to_world.column(j);
+        float len = length(col);
+        if (!(len > 0.0f)) fail("the camera matrix is degenerate");
+        for (int i = 0; i < 3; ++i) cam.to_world.m[i][j] /= len;
+    }
+    if (!cd.contains("frame")) fail("the camera needs its 'frame' (Camera.view_frame)");
+    int k = 0;
+    for (auto corner : cd["frame"]) {
+        if (k >= 4) fail("the camera frame must have four corners");
+        cam.frame[k++] = vec3(corner, "camera frame corner");
+    }
+    if (k != 4) fail("the camera frame must have four corners");
+    cam.clip_start = get<float>(cd, "clip_start", cam.clip_start);
+    cam.clip_end = get<float>(cd, "clip_end", cam.clip_end);
+    if (!(cam.clip_start >= 0.0f) || !(cam.clip_end > cam.clip_start)) fail("camera clipping: need 0 <= clip start < clip end");
+    if (!cam.ortho && !(cam.frame[0].z < 0.0f)) fail("perspective camera frame must lie in front of the camera (z < 0)");
+
+    auto res = numbers(d.contains("resolution") ? d["resolution"] : py::object(py::make_tuple(64, 64)), 2, "'resolution'");
+    cam.width = int(res[0]);
+    cam.height = int(res[1]);
+    if (cam.width < 1 || cam.height < 1 || cam.width > 65536 || cam.height > 65536 ||
+        double(cam.width) * cam.height > 4.0e8)
+        fail("resolution " + std::to_string(cam.width) + "x" + std::to_string(cam.height) + " is out of range");
+
+    if (d.contains("world")) {
+        py::dict w = d["world"].cast<py::dict>();
+        scene->world = rgb(w, "color", RGB(0.0f));
+    }
+    if (d.contains("suns"))
+        for (auto item : d["suns"]) {
+            py::dict s = item.cast<py::dict>();
+            SunLight sun;
+            Vec3 dir = vec3(s["to_light"], "sun direction");
+            if (!(length(dir) > 0.0f)) fail("sun direction is zero");
+            sun.to_light = normalize(dir);
+            sun.irradiance = rgb(s, "irradiance", RGB(1.0f));
+            sun.angle = std::min(std::max(get<float>(s, "angle", 0.0f), 0.0f), kPi);
+            sun.finalize();
+            scene->suns.push_back(sun);
+        }
+
+    std::vector<VolumeDesc> descs;
+    if (d.contains("volumes")) {
+        size_t i = 0;
+        for (auto item : d["volumes"]) descs.push_back(parse_volume(item.cast<py::dict>(), i++));
+    }
+    const int cell = scene->settings.majorant_cell;
+    {
+        py::gil_scoped_release nogil;  // reading VDBs and building bounds can take a while
+        for (VolumeDesc& v : descs) {
+            Affine index_to_world = v.index_to_world;
+            if (v.from_file) {
+                Affine index_to_file;
+                v.vol.grid = load_vdb_grid(v.filepath, v.grid_name, index_to_file);
+                index_to_world = v.object_to_world * index_to_file;
+            }
+            if (v.vol.grid.nonfinite_replaced > 0)
+                scene->warnings.push_back("volume '" + v.vol.name + "': " + std::to_string(v.vol.grid.nonfinite_replaced) +
+                                          " NaN/Inf voxels in grid '" + v.grid_name + "' were set to 0");
+            finalize_volume(v.vol, index_to_world, cell);
+            scene->volumes.push_back(std::move(v.vol));
+        }
+    }
+    for (const Volume& v : scene->volumes)
+        if (!v.coeff.grey()) scene->chromatic = true;
+    return scene;
+}
+
+py::dict stats_dict(const Stats& s) {
+    py::dict d;
+    d["lookups"] = s.lookups;
+    d["node_visits"] = s.node_visits;
+    d["real_collisions"] = s.real_collisions;
+    d["null_collisions"] = s.null_collisions;
+    d["paths"] = s.paths;
+    d["shadow_rays"] = s.shadow_rays;
+    d["scatter_events"] = s.scatter_events;
+    d["nonfinite"] = s.nonfinite;
+    d["max_weight"] = s.max_weight;
+    return d;
+}
+
+py::array_t<float> tile_array(const Session& s, const Tile& t) {
+    py::array_t<float> out({t.h, t.w, 4});
+    s.read_pixels(t, out.mutable_data());
+    return out;
+}
+
+// Many independent transmittance / free-path estimates along one ray, for tests
+// against closed forms. Sample i uses the stream (seed, 0, i).
+py::array_t<float> estimate(const py::dict& scene_dict, py::handle origin, py::handle direction, float tmin,
+                            float tmax, const std::string& estimator, int channel, int n, uint64_t seed) {
+    auto scene = build_scene(scene_dict);
+    Ray ray{vec3(origin, "origin"), normalize(vec3(direction, "direction"))};
+    if (channel < 0 || channel > 2) fail("channel must be 0, 1 or 2");
+    if (estimator != "ratio" && estimator != "track-length" && estimator != "free-path")
+        fail("unknown estimator '" + estimator + "' (ratio, track-length, free-path)");
+    py::array_t<float> out(n);
+    float* o = out.mutable_data();
+    {
+        py::gil_scoped_release nogil;
+        Stats stats;
+        for (int i = 0; i < n; ++i) {
+            Rng rng(seed, 0, uint64_t(i));
+            if (estimator == "ratio") {
+                o[i] = ratio_transmittance(scene->volumes, ray, tmin, tmax, channel, rng, stats);
+            } else {
+                Collision c = delta_track(scene->volumes, ray, tmin, tmax, channel, rng, stats);
+                o[i] = estimator == "free-path" ? c.t : (c.volume < 0 ? 1.0f : 0.0f);
+            }
+        }
+    }
+    return out;
+}
+
+}  // namespace
+
+PYBIND11_MODULE(_nimbus_core, m) {
+    m.doc() = "Nimbus volume tracker core";
+    m.attr("methods") = py::make_tuple("auto", "delta");
+
+    py::class_<Session, std::shared_ptr<Session>>(m, "Session")
+        .def(py::init([](const py::dict& d) { return std::make_shared<Session>(build_scene(d)); }), py::arg("scene"))
+        .def("start", &Session::start)
+        .def("cancel", &Session::cancel)
+        .def("wait", &Session::wait, py::call_guard<py::gil_scoped_release>())
+        .def("poll",
+             [](Session& s, double timeout) {
+                 std::vector<Tile> tiles;
+                 {
+                     py::gil_scoped_release nogil;
+                     tiles = s.poll(timeout);
+                 }
+                 py::list out;
+                 for (const Tile& t : tiles) out.append(py::make_tuple(t.x, t.y, t.w, t.h));
+                 return out;
+             },
+             py::arg("timeout") = 0.1)
+        .def("read", [](const Session& s, int x, int y, int w, int h) { return tile_array(s, Tile{x, y, w, h}); })
+        .def("image",
+             [](const Session& s) {
+                 return tile_array(s, Tile{0, 0, s.scene().camera.width, s.scene().camera.height});
+             })
+        .def("lookups_image",
+             [](const Session& s) {
+                 auto v = s.lookups_per_pixel();
+                 py::array_t<float> out({s.scene().camera.height, s.scene().camera.width});
+                 std::copy(v.begin(), v.end(), out.mutable_data());
+                 return out;
+             })
+        .def("stats", [](const Session& s) { return stats_dict(s.stats()); })
+        .def_property_readonly("done", &Session::done)
+        .def_property_readonly("cancelled", &Session::cancelled)
+        .def_property_readonly("samples", &Session::samples_done)
+        .def_property_readonly("seconds", &Session::render_seconds)
+        .def_property_readonly("threads", &Session::threads)
+        .def_property_readonly("tiles", [](const Session& s) {
+            py::list out;
+            for (const Tile& t : s.tiles()) out.append(py::make_tuple(t.x, t.y, t.w, t.h));
+            return out;
+        })
+        .def_property_readonly("progress", [](const Session& s) {
+            const Settings& st = s.scene().settings;
+            if (st.time_limit > 0) return std::min(1.0, s.render_seconds() / st.time_limit);
+            return double(s.tiles_finished()) / std::max<size_t>(1, s.tiles().size());
+        })
+        .def_property_readonly("method", [](const Session& s) { return method_name(s.scene().settings.method); })
+        .def_property_readonly("chromatic", [](const Session& s) { return s.scene().chromatic; })
+        .def_property_readonly("warnings", [](const Session& s) { return s.scene().warnings; });
+
+    m.def("list_grids", [](const std::string& path) {
+        py::list out;
+        for (const GridInfo& g : list_vdb_grids(path)) {
+            py::dict d;
+            d["name"] = g.name;
+            d["type"] = g.type;
+            d["active_voxels"] = g.active_voxels;
+            d["bbox_min"] = py::make_tuple(g.bbox_min[0], g.bbox_min[1], g.bbox_min[2]);
+            d["bbox_max"] = py::make_tuple(g.bbox_max[0], g.bbox_max[1], g.bbox_max[2]);
+            out.append(d);
+        }
+        return out;
+    });
+
+    m.def(
+        "write_vdb",
+        [](const std::string& path, const py::dict& grids, py::handle index_to_world, float tolerance) {
+            std::vector<std::string> names;
+            std::vector<py::array_t<float, py::array::c_style | py::array::forcecast>> keep;
+            std::vector<const float*> ptrs;
+            int dims[3] = {0, 0, 0};
+            for (auto item : grids) {
+                auto arr = py::array_t<float, py::array::c_style | py::array::forcecast>::ensure(item.second);
+                if (!arr || arr.ndim() != 3) fail("write_vdb: every grid must be a 3D array indexed [x][y][z]");
+                int n[3] = {int(arr.shape(0)), int(arr.shape(1)), int(arr.shape(2))};
+                if (!names.empty() && (n[0] != dims[0] || n[1] != dims[1] || n[2] != dims[2]))
+                    fail("write_vdb: all grids must have the same shape");
+                std::copy(n, n + 3, dims);
+                names.push_back(item.first.cast<std::string>());
+                ptrs.push_back(arr.data());
+                keep.push_back(arr);
+            }
+            Affine xf = matrix(index_to_world, "index_to_world");
+            py::gil_scoped_release nogil;
+            write_vdb(path, names, ptrs, dims, xf, tolerance);
+        },
+        py::arg("path"), py::arg("grids"), py::arg("index_to_world"), py::arg("tolerance") = 0.0f);
+
+    m.def("estimate", &estimate, py::arg("scene"), py::arg("origin"), py::arg("direction"), py::arg("tmin"),
+          py::arg("tmax"), py::arg("estimator"), py::arg("channel") = 0, py::arg("n") = 10000, py::arg("seed") = 0);
+
+    m.def(
+        "principled_coefficients",
+        [](float density, std::array<float, 3> color, std::array<float, 3> absorption, float g) {
+            PrincipledVolume p;
+            p.density = density;
+            p.color = RGB(color[0], color[1], color[2]);
+            p.absorption_color = RGB(absorption[0], absorption[1], absorption[2]);
+            p.anisotropy = g;
+            Coefficients c = principled_coefficients(p);
+            py::dict d;
+            d["sigma_t"] = py::make_tuple(c.sigma_t[0], c.sigma_t[1], c.sigma_t[2]);
+            d["sigma_s"] = py::make_tuple(c.sigma_s[0], c.sigma_s[1], c.sigma_s[2]);
+            d["g"] = c.g;
+            return d;
+        },
+        py::arg("density"), py::arg("color"), py::arg("absorption_color"), py::arg("anisotropy") = 0.0f);
+}

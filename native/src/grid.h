@@ -1,0 +1,64 @@
+// Density grid in a form the hot loop can sample quickly: a dense float array
+// over the grid's active bounding box (leaf voxels and active tiles alike), with
+// a one-voxel border of zeros so that a trilinear lookup never needs more than
+// one bounds test. Voxel centres sit at integer index coordinates (OpenVDB).
+#pragma once
+#include <cstdint>
+#include <string>
+#include <vector>
+#include "vecmath.h"
+
+namespace nimbus {
+
+struct DenseGrid {
+    // Index coordinate of array element (0,0,0); the array spans
+    // [origin, origin + dims) and its outermost layer is zero.
+    int origin[3] = {0, 0, 0};
+    int dims[3] = {0, 0, 0};
+    std::vector<float> data;
+    uint64_t nonfinite_replaced = 0;  // NaN/Inf voxels found on load and set to 0
+    uint64_t negative_voxels = 0;     // negative voxels (density is clamped after interpolation)
+
+    size_t index(int i, int j, int k) const {
+        return (size_t(k) * dims[1] + size_t(j)) * dims[0] + size_t(i);
+    }
+    float at(int i, int j, int k) const { return data[index(i, j, k)]; }
+
+    // p in array coordinates (index space minus origin).
+    float trilinear(Vec3 p) const {
+        if (!(p.x >= 0.0f && p.y >= 0.0f && p.z >= 0.0f)) return 0.0f;
+        int i = int(p.x), j = int(p.y), k = int(p.z);
+        if (i >= dims[0] - 1 || j >= dims[1] - 1 || k >= dims[2] - 1) return 0.0f;
+        float fx = p.x - i, fy = p.y - j, fz = p.z - k;
+        const size_t sx = 1, sy = size_t(dims[0]), sz = size_t(dims[0]) * dims[1];
+        const float* v = &data[index(i, j, k)];
+        float c00 = v[0] + fx * (v[sx] - v[0]);
+        float c10 = v[sy] + fx * (v[sy + sx] - v[sy]);
+        float c01 = v[sz] + fx * (v[sz + sx] - v[sz]);
+        float c11 = v[sz + sy] + fx * (v[sz + sy + sx] - v[sz + sy]);
+        float c0 = c00 + fy * (c10 - c00);
+        float c1 = c01 + fy * (c11 - c01);
+        return c0 + fz * (c1 - c0);
+    }
+
+    // Fill from a dense block of index-space values starting at `lo` (x fastest),
+    // adding the zero border and replacing NaN/Inf voxels by 0.
+    void assign(const int lo[3], const int n[3], const float* values, size_t sx, size_t sy, size_t sz);
+    size_t bytes() const { return data.size() * sizeof(float); }
+};
+
+struct GridInfo {
+    std::string name, type;
+    int64_t active_voxels = 0;
+    int bbox_min[3] = {0, 0, 0}, bbox_max[3] = {0, 0, 0};
+};
+
+// VDB I/O (vdb_io.cpp). Errors are std::runtime_error with a message for the user.
+// `index_to_file` receives the grid's index->file-space transform.
+DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, Affine& index_to_file);
+std::vector<GridInfo> list_vdb_grids(const std::string& path);
+void write_vdb(const std::string& path, const std::vector<std::string>& names,
+               const std::vector<const float*>& arrays, const int dims[3],
+               const Affine& index_to_world, float tolerance);
+
+}  // namespace nimbus

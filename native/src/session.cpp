@@ -1,0 +1,197 @@
+#include "session.h"
+
+namespace nimbus {
+
+Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) {
+    const Camera& cam = scene_->camera;
+    int ts = std::max(8, scene_->settings.tile_size);
+    for (int y = 0; y < cam.height; y += ts)
+        for (int x = 0; x < cam.width; x += ts)
+            tiles_.push_back({x, y, std::min(ts, cam.width - x), std::min(ts, cam.height - y)});
+    accum_.assign(size_t(cam.width) * cam.height * 3, 0.0f);
+    lookups_.assign(size_t(cam.width) * cam.height, 0.0f);
+    tile_samples_.assign(tiles_.size(), 0);
+    tile_locks_.reset(new std::mutex[tiles_.size()]);
+    unsigned hw = std::max(1u, std::thread::hardware_concurrency());
+    nthreads_ = scene_->settings.threads > 0 ? scene_->settings.threads : int(hw);
+}
+
+Session::~Session() {
+    cancel();
+    wait();
+}
+
+void Session::start() {
+    if (started_) return;
+    started_ = true;
+    t_start_ = std::chrono::steady_clock::now();
+    running_ = nthreads_;
+    for (int i = 0; i < nthreads_; ++i) workers_.emplace_back(&Session::worker, this, i);
+}
+
+void Session::wait() {
+    for (auto& t : workers_)
+        if (t.joinable()) t.join();
+}
+
+void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
+    const Tile& t = tiles_[tile];
+    const Camera& cam = scene_->camera;
+    const uint64_t seed = scene_->settings.seed;
+    // Render into a local buffer and commit it whole, so a cancelled tile never
+    // leaves half a pass in the image.
+    std::vector<float> sums(size_t(t.w) * t.h * 3, 0.0f), looks(size_t(t.w) * t.h, 0.0f);
+    for (int y = t.y; y < t.y + t.h; ++y) {
+        for (int x = t.x; x < t.x + t.w; ++x) {
+            if (cancelled_) return;
+            const uint64_t pixel = uint64_t(y) * cam.width + x;
+            const size_t local = size_t(y - t.y) * t.w + (x - t.x);
+            uint64_t lookups_before = stats.lookups;
+            for (int s = s0; s < s1; ++s) {
+                Rng rng(seed, pixel, uint64_t(s));
+                // Box filter of one pixel: uniform jitter inside the pixel.
+                float u = (x + rng.uniform()) / cam.width;
+                float v = (y + rng.uniform()) / cam.height;
+                RGB L = trace_camera_sample(*scene_, u, v, rng, stats);
+                if (!(std::isfinite(L[0]) && std::isfinite(L[1]) && std::isfinite(L[2]))) {
+                    ++stats.nonfinite;  // never let one bad sample poison a pixel
+                    continue;
+                }
+                for (int c = 0; c < 3; ++c) sums[local * 3 + c] += L[c];
+            }
+            looks[local] = float(stats.lookups - lookups_before);
+        }
+    }
+    std::lock_guard<std::mutex> tile_lock(tile_locks_[tile]);
+    for (int y = 0; y < t.h; ++y)
+        for (int x = 0; x < t.w; ++x) {
+            const size_t pixel = size_t(t.y + y) * cam.width + (t.x + x);
+            const size_t local = size_t(y) * t.w + x;
+            for (int c = 0; c < 3; ++c) accum_[pixel * 3 + c] += sums[local * 3 + c];
+            lookups_[pixel] += looks[local];
+        }
+    std::lock_guard<std::mutex> lock(mutex_);
+    tile_samples_[tile] = s1;
+}
+
+void Session::worker(int) {
+    const Settings& st = scene_->settings;
+    const int64_t ntiles = int64_t(tiles_.size());
+    const bool progressive = st.time_limit > 0.0;
+    Stats stats;
+    for (;;) {
+        if (cancelled_ || out_of_time_) break;
+        int64_t item = next_item_++;
+        int tile, s0, s1;
+        if (progressive) {
+            // Pass p renders samples [p*k, (p+1)*k) of every tile; passes never
+            // start after the time limit, so each pixel gets whole passes
+            // (tiles of the pass in flight may get one more than others).
+            int64_t pass = item / ntiles;
+            double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t_start_).count();
+            if (pass > 0 && elapsed >= st.time_limit) {
+                out_of_time_ = true;
+                break;
+            }
+            tile = int(item % ntiles);
+            s0 = int(pass) * pass_spp_;
+            s1 = s0 + pass_spp_;
+        } else {
+            if (item >= ntiles) break;
+            tile = int(item);
+            s0 = 0;
+            s1 = st.spp;
+        }
+        render_tile(tile, s0, s1, stats);
+        if (cancelled_) break;
+        {
+            std::lock_guard<std::mutex> lock(mutex_);
+            stats_.add(stats);
+            stats = Stats();
+            finished_.push_back(tile);
+        }
+        ++tiles_finished_;
+        cv_.notify_all();
+    }
+    {
+        std::lock_guard<std::mutex> lock(mutex_);
+        stats_.add(stats);
+        if (--running_ == 0) {
+            done_ = true;
+            t_end_ = std::chrono::steady_clock::now();
+        }
+    }
+    cv_.notify_all();
+}
+
+std::vector<Tile> Session::poll(double timeout_s) {
+    std::unique_lock<std::mutex> lock(mutex_);
+    cv_.wait_for(lock, std::chrono::duration<double>(std::max(0.0, timeout_s)),
+                 [&] { return !finished_.empty() || done_.load() || !started_; });
+    std::vector<Tile> out;
+    // A progressive render may finish a tile several times; report it once per poll.
+    std::vector<char> seen(tiles_.size(), 0);
+    while (!finished_.empty()) {
+        int t = finished_.front();
+        finished_.pop_front();
+        if (!seen[t]) out.push_back(tiles_[t]);
+        seen[t] = 1;
+    }
+    return out;
+}
+
+void Session::read_pixels(const Tile& t, float* rgba) const {
+    const int width = scene_->camera.width;
+    size_t idx = 0;
+    while (idx < tiles_.size() && !(tiles_[idx].x == t.x && tiles_[idx].y == t.y)) ++idx;
+    if (idx == tiles_.size()) return;
+    std::lock_guard<std::mutex> tile_lock(tile_locks_[idx]);
+    int n;
+    {
+        std::lock_guard<std::mutex> lock(mutex_);
+        n = tile_samples_[idx];
+    }
+    float inv = n > 0 ? 1.0f / float(n) : 0.0f;
+    for (int y = 0; y < t.h; ++y)
+        for (int x = 0; x < t.w; ++x) {
+            const float* a = &accum_[(size_t(t.y + y) * width + (t.x + x)) * 3];
+            float* o = &rgba[(size_t(y) * t.w + x) * 4];
+            o[0] = a[0] * inv;
+            o[1] = a[1] * inv;
+            o[2] = a[2] * inv;
+            o[3] = 1.0f;
+        }
+}
+
+Stats Session::stats() const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    return stats_;
+}
+
+std::vector<float> Session::lookups_per_pixel() const {
+    std::vector<float> out(lookups_.size());
+    for (size_t i = 0; i < tiles_.size(); ++i) {
+        std::lock_guard<std::mutex> tile_lock(tile_locks_[i]);
+        const Tile& t = tiles_[i];
+        for (int y = t.y; y < t.y + t.h; ++y)
+            for (int x = t.x; x < t.x + t.w; ++x) {
+                size_t p = size_t(y) * scene_->camera.width + x;
+                out[p] = lookups_[p];
+            }
+    }
+    return out;
+}
+
+int Session::samples_done() const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    int n = tile_samples_.empty() ? 0 : tile_samples_[0];
+    for (int s : tile_samples_) n = std::min(n, s);
+    return n;
+}
+
+double Session::render_seconds() const {
+    auto end = done_ ? t_end_ : std::chrono::steady_clock::now();
+    return started_ ? std::chrono::duration<double>(end - t_start_).count() : 0.0;
+}
+
+}  // namespace nimbus

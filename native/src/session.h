@@ -1,0 +1,77 @@
+// A render in progress: worker threads take tiles from a shared counter and
+// publish each finished tile, so a caller (the Blender engine) can stream tiles
+// into the render result while the render runs, and cancel it at any time.
+#pragma once
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <deque>
+#include <memory>
+#include <mutex>
+#include <thread>
+#include <vector>
+#include "integrator.h"
+
+namespace nimbus {
+
+struct Tile {
+    int x, y, w, h;  // pixel rectangle; y counts from the top row
+};
+
+class Session {
+public:
+    explicit Session(std::shared_ptr<const Scene> scene);
+    ~Session();
+
+    void start();
+    void cancel() { cancelled_ = true; }
+    // Wait until at least one tile finished (or the render ended, or timeout),
+    // then return the finished tiles not returned before.
+    std::vector<Tile> poll(double timeout_s);
+    void wait();
+    bool done() const { return done_; }
+    bool cancelled() const { return cancelled_; }
+
+    const Scene& scene() const { return *scene_; }
+    const std::vector<Tile>& tiles() const { return tiles_; }
+    // Mean radiance of a pixel rectangle, RGBA rows top-down (alpha = 1).
+    void read_pixels(const Tile& t, float* rgba) const;
+    Stats stats() const;
+    std::vector<float> lookups_per_pixel() const;
+    // Samples every pixel has received (progressive renders finish whole passes).
+    int samples_done() const;
+    double render_seconds() const;
+    int tiles_finished() const { return tiles_finished_; }
+    int threads() const { return nthreads_; }
+
+private:
+    void worker(int id);
+    void render_tile(int tile, int s0, int s1, Stats& stats);
+
+    std::shared_ptr<const Scene> scene_;
+    std::vector<Tile> tiles_;
+    std::vector<float> accum_;    // RGB sums per pixel
+    std::vector<float> lookups_;  // density lookups per pixel
+    std::vector<int> tile_samples_;
+    // One lock per tile: in progressive mode two passes of a tile may be in flight.
+    std::unique_ptr<std::mutex[]> tile_locks_;
+    int nthreads_ = 1;
+    int pass_spp_ = 1;  // samples per tile per work item in progressive mode
+
+    std::vector<std::thread> workers_;
+    std::atomic<int64_t> next_item_{0};
+    std::atomic<bool> cancelled_{false};
+    std::atomic<bool> done_{false};
+    std::atomic<bool> out_of_time_{false};
+    std::atomic<int> running_{0};
+    std::atomic<int> tiles_finished_{0};
+
+    mutable std::mutex mutex_;
+    std::condition_variable cv_;
+    std::deque<int> finished_;
+    Stats stats_;
+    std::chrono::steady_clock::time_point t_start_, t_end_;
+    bool started_ = false;
+};
+
+}  // namespace nimbus

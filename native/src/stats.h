@@ -1,0 +1,34 @@
+// Exact event counters. Every claim about speed is checked against these, not
+// against wall-clock time alone. Each worker thread owns one and they are summed.
+#pragma once
+#include <cstdint>
+#include <cmath>
+#include <algorithm>
+
+namespace nimbus {
+
+struct Stats {
+    uint64_t lookups = 0;          // density evaluations (one trilinear sample each)
+    uint64_t node_visits = 0;      // majorant cells entered by the traversal
+    uint64_t real_collisions = 0;  // tentative collisions accepted as real
+    uint64_t null_collisions = 0;  // tentative collisions rejected (fictitious)
+    uint64_t paths = 0;            // camera samples traced
+    uint64_t shadow_rays = 0;      // transmittance estimates
+    uint64_t scatter_events = 0;
+    uint64_t nonfinite = 0;        // samples dropped because they were NaN/Inf
+    double max_weight = 0;         // largest |path weight| seen
+
+    void add(const Stats& o) {
+        lookups += o.lookups;
+        node_visits += o.node_visits;
+        real_collisions += o.real_collisions;
+        null_collisions += o.null_collisions;
+        paths += o.paths;
+        shadow_rays += o.shadow_rays;
+        scatter_events += o.scatter_events;
+        nonfinite += o.nonfinite;
+        max_weight = std::max(max_weight, o.max_weight);
+    }
+};
+
+}  // namespace nimbus
