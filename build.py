@@ -35,7 +35,7 @@ PY_REQUIREMENTS = [
     "pytest==9.2.0",
     "matplotlib==3.11.2",
 ]
-CXXFLAGS = ["-std=c++17", "-O3", "-fPIC", "-fvisibility=hidden", "-Wall", "-Wno-deprecated-declarations",
+CXXFLAGS = ["-std=c++17", "-O3", "-fPIC", "-Wall", "-Wno-deprecated-declarations",
             "-fno-math-errno", "-DNDEBUG", "-pthread"]
 LIBS = ["-lopenvdb", "-ltbb", "-pthread"]
 

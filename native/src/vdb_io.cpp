@@ -117,7 +117,7 @@ DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, A
     openvdb::tools::copyToDense(*grid, dense);
     int lo[3] = {bbox.min().x(), bbox.min().y(), bbox.min().z()};
     int n[3] = {dim.x(), dim.y(), dim.z()};
-    // LayoutXYZ: z fastest. Strides for (x, y, z):
+    // LayoutXYZ: x fastest, as DenseGrid stores it.
     out.assign(lo, n, dense.data(), dense.xStride(), dense.yStride(), dense.zStride());
     return out;
 }
@@ -135,8 +135,8 @@ void write_vdb(const std::string& path, const std::vector<std::string>& names,
     openvdb::GridPtrVec grids;
     openvdb::CoordBBox box(openvdb::Coord(0, 0, 0), openvdb::Coord(dims[0] - 1, dims[1] - 1, dims[2] - 1));
     for (size_t g = 0; g < names.size(); ++g) {
-        // Arrays arrive C-ordered as [x][y][z]: z fastest, as LayoutXYZ expects.
-        openvdb::tools::Dense<const float, openvdb::tools::LayoutXYZ> dense(box, arrays[g]);
+        // Arrays arrive C-ordered as [x][y][z]: z fastest, which OpenVDB calls LayoutZYX.
+        openvdb::tools::Dense<const float, openvdb::tools::LayoutZYX> dense(box, arrays[g]);
         auto grid = openvdb::FloatGrid::create(0.0f);
         openvdb::tools::copyFromDense(dense, *grid, tolerance);
         grid->setTransform(xf);

@@ -1,0 +1,36 @@
+"""Depsgraph -> plain scene description for the native core.
+
+Everything Blender-specific is resolved here (file paths, node graphs, Cycles'
+conventions), so the core receives dicts, lists and file paths only.
+"""
+from .camera import export_camera, render_resolution
+from .common import ExportError, Warnings
+from .lights import export_lights
+from .volumes import export_volumes
+from .world import export_world
+
+__all__ = ["ExportError", "export_scene", "render_resolution"]
+
+
+def export_scene(depsgraph, settings):
+    """Returns (scene description, [(severity, message)]). Raises ExportError."""
+    scene = depsgraph.scene
+    warnings = Warnings()
+    width, height = render_resolution(scene)
+    desc = {
+        "resolution": (width, height),
+        "camera": export_camera(scene, depsgraph),
+        "volumes": [],
+        "suns": [],
+        "world": export_world(scene, warnings),
+        "settings": settings,
+    }
+    for inst in depsgraph.object_instances:
+        ob = inst.object
+        if ob.type == "VOLUME":
+            desc["volumes"].extend(export_volumes(inst, depsgraph, warnings))
+        elif ob.type == "LIGHT":
+            desc["suns"].extend(export_lights(inst, warnings))
+    if not desc["volumes"]:
+        warnings.add("the scene has no visible volume objects; Nimbus renders volumes only")
+    return desc, list(warnings)  # [(severity, message)]

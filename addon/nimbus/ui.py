@@ -1,0 +1,62 @@
+"""Render properties panel, and Blender's own panels enabled for Nimbus."""
+import bpy
+
+ENGINE = "NIMBUS"
+
+
+class NIMBUS_PT_sampling(bpy.types.Panel):
+    bl_label = "Nimbus"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "render"
+    COMPAT_ENGINES = {ENGINE}
+
+    @classmethod
+    def poll(cls, context):
+        return context.engine in cls.COMPAT_ENGINES
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        settings = context.scene.nimbus
+        col = layout.column()
+        col.prop(settings, "samples")
+        col.prop(settings, "time_limit")
+        col.prop(settings, "max_bounces")
+        col.prop(settings, "seed")
+        col.prop(settings, "method")
+        col.prop(settings, "tile_size")
+
+
+# Built-in panels for the data Nimbus reads: camera, lights, world, volumes,
+# materials and output/format settings. Cycles' own settings panels are not.
+_CONTEXTS = {"data", "world", "material", "object", "output", "render", "view_layer", "scene"}
+
+
+def _compatible_panels():
+    for panel in bpy.types.Panel.__subclasses__():
+        engines = getattr(panel, "COMPAT_ENGINES", None)
+        if engines is None or ENGINE in engines:
+            continue
+        name = panel.__name__
+        if name.startswith(("CYCLES_RENDER", "RENDER_PT_eevee", "RENDER_PT_simplify")):
+            continue
+        if "BLENDER_RENDER" in engines or ("CYCLES" in engines and getattr(panel, "bl_context", "") in _CONTEXTS):
+            yield panel
+
+
+_added = []
+
+
+def register():
+    bpy.utils.register_class(NIMBUS_PT_sampling)
+    for panel in _compatible_panels():
+        panel.COMPAT_ENGINES.add(ENGINE)
+        _added.append(panel)
+
+
+def unregister():
+    for panel in _added:
+        panel.COMPAT_ENGINES.discard(ENGINE)
+    _added.clear()
+    bpy.utils.unregister_class(NIMBUS_PT_sampling)

@@ -1,0 +1,180 @@
+"""Builds the shipped scenes: procedural VDB clouds (written with Nimbus' own
+OpenVDB writer) and the .blend files that use them, in blender_scenes/generated/.
+
+    .venv/bin/python blender_scenes/make_scenes.py [--if-stale]
+
+Scenes:
+  cloud            the default scene: a cumulus cloud under a sun and a blue sky
+  grey_small       a small grey cloud (Cycles comparison tests), shifted perspective camera
+  chromatic_small  the same cloud with non-grey Color and Absorption Color, orthographic camera
+"""
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE / "generated"
+sys.path.insert(0, str(HERE.parent / "addon"))
+VERSION = "5"  # bump when the scenes change
+
+
+# ---------------------------------------------------------------- procedural density
+
+def _upsample(lattice, shape):
+    """Trilinear upsampling of a coarse lattice to `shape` (separable)."""
+    out = lattice
+    for axis, n in enumerate(shape):
+        m = out.shape[axis]
+        x = np.linspace(0, m - 1, n)
+        i0 = np.clip(np.floor(x).astype(int), 0, m - 2)
+        f = (x - i0).reshape([-1 if a == axis else 1 for a in range(3)])
+        out = np.take(out, i0, axis=axis) * (1 - f) + np.take(out, i0 + 1, axis=axis) * f
+    return out
+
+
+def fbm(shape, rng, base_cells=4, octaves=4):
+    total = np.zeros(shape)
+    amp, norm = 1.0, 0.0
+    for o in range(octaves):
+        cells = base_cells * 2 ** o
+        lattice = rng.random([cells + 2] * 3)
+        total += amp * _upsample(lattice, shape)
+        norm += amp
+        amp *= 0.5
+    return total / norm
+
+
+def cumulus(shape, seed, blobs):
+    """Union of soft ellipsoids (flat-bottomed) eroded by fractal noise; zero at the borders."""
+    rng = np.random.default_rng(seed)
+    axes = [np.linspace(-1, 1, n) for n in shape]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    field = np.zeros(shape)
+    for (cx, cy, cz, r) in blobs:
+        d = np.sqrt(((X - cx) / r) ** 2 + ((Y - cy) / r) ** 2 + ((Z - cz) / (0.8 * r)) ** 2)
+        field = np.maximum(field, 1.0 - d)
+    field *= np.clip((Z + 0.55) * 6.0, 0, 1)  # flat base
+    noise = fbm(shape, rng)
+    dens = np.clip((field - 0.35 * noise) * 4.0, 0.0, 1.0)  # noise erodes the edges: wisps
+    border = 2
+    dens[:border], dens[-border:] = 0, 0
+    dens[:, :border], dens[:, -border:] = 0, 0
+    dens[:, :, :border], dens[:, :, -border:] = 0, 0
+    return dens.astype(np.float32)
+
+
+def write_cloud_vdb(path, shape, voxel, seed, blobs):
+    from nimbus import core
+    dens = cumulus(shape, seed, blobs)
+    n = np.array(shape, float)
+    # Centre the grid on the object origin.
+    m = np.eye(4)
+    m[:3, :3] *= voxel
+    m[:3, 3] = -0.5 * (n - 1) * voxel
+    core.native.write_vdb(str(path), {"density": dens}, m.tolist())
+    return dens
+
+
+# ---------------------------------------------------------------- .blend files
+
+def build_blend(path, vdb_name, material, camera, res, sun, world, samples, bounces):
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+
+    vol = bpy.data.volumes.new("Cloud")
+    vol.filepath = "//" + vdb_name
+    ob = bpy.data.objects.new("Cloud", vol)
+    scene.collection.objects.link(ob)
+    mat = bpy.data.materials.new("CloudMaterial")
+    tree = mat.node_tree
+    tree.nodes.clear()
+    out = tree.nodes.new("ShaderNodeOutputMaterial")
+    pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+    tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+    pv.inputs["Density"].default_value = material["density"]
+    pv.inputs["Color"].default_value = (*material["color"], 1.0)
+    pv.inputs["Absorption Color"].default_value = (*material["absorption_color"], 1.0)
+    pv.inputs["Anisotropy"].default_value = material["anisotropy"]
+    vol.materials.append(mat)
+
+    cam_data = bpy.data.cameras.new("Camera")
+    for k, v in camera.get("data", {}).items():
+        setattr(cam_data, k, v)
+    cam = bpy.data.objects.new("Camera", cam_data)
+    cam.location = camera["location"]
+    cam.rotation_euler = camera["rotation"]
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+
+    sun_data = bpy.data.lights.new("Sun", "SUN")
+    sun_data.energy = sun["strength"]
+    sun_data.color = sun["color"]
+    sun_data.angle = sun["angle"]
+    sun_ob = bpy.data.objects.new("Sun", sun_data)
+    sun_ob.rotation_euler = sun["rotation"]
+    scene.collection.objects.link(sun_ob)
+
+    w = bpy.data.worlds.new("Sky")
+    bg = w.node_tree.nodes["Background"]
+    bg.inputs["Color"].default_value = (*world["color"], 1.0)
+    bg.inputs["Strength"].default_value = world["strength"]
+    scene.world = w
+
+    scene.render.resolution_x, scene.render.resolution_y = res
+    scene.render.resolution_percentage = 100
+    scene.cycles.samples = samples
+    scene.cycles.volume_bounces = bounces
+    scene.cycles.max_bounces = bounces
+    import nimbus
+    nimbus.register()
+    scene.render.engine = "NIMBUS"
+    scene.nimbus.samples = samples
+    scene.nimbus.max_bounces = bounces
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), relative_remap=True, compress=True)
+
+
+SMALL_BLOBS = [(0.0, 0.0, -0.1, 0.75), (0.35, 0.2, 0.15, 0.45), (-0.35, -0.1, 0.1, 0.5)]
+CLOUD_BLOBS = [(0.0, 0.0, -0.15, 0.6), (0.45, 0.15, 0.05, 0.45), (-0.45, -0.1, 0.0, 0.5),
+               (0.15, -0.25, 0.25, 0.4), (-0.2, 0.3, 0.2, 0.35)]
+SUN = {"strength": 3.0, "color": (1.0, 0.95, 0.85), "angle": np.radians(2.0), "rotation": (0.75, 0.2, 0.9)}
+SKY = {"color": (0.35, 0.5, 0.8), "strength": 0.6}
+
+
+def build_all():
+    OUT.mkdir(parents=True, exist_ok=True)
+    write_cloud_vdb(OUT / "cloud.vdb", (120, 90, 80), 0.025, seed=7, blobs=CLOUD_BLOBS)
+    write_cloud_vdb(OUT / "small_cloud.vdb", (40, 40, 36), 0.05, seed=3, blobs=SMALL_BLOBS)
+
+    build_blend(OUT / "cloud.blend", "cloud.vdb",
+                {"density": 18.0, "color": (0.98, 0.98, 0.98), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.5},
+                {"location": (0.0, -6.5, 0.6), "rotation": (np.radians(86), 0, 0), "data": {"lens": 50}},
+                (320, 180), SUN, SKY, samples=64, bounces=8)
+    build_blend(OUT / "grey_small.blend", "small_cloud.vdb",
+                {"density": 6.0, "color": (0.8, 0.8, 0.8), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.3},
+                {"location": (0.3, -4.0, 0.3), "rotation": (np.radians(88), 0, np.radians(3)),
+                 "data": {"lens": 60, "shift_x": 0.05, "sensor_fit": "VERTICAL", "sensor_height": 20.0}},
+                (48, 36), SUN, SKY, samples=64, bounces=4)
+    build_blend(OUT / "chromatic_small.blend", "small_cloud.vdb",
+                {"density": 5.0, "color": (0.9, 0.55, 0.3), "absorption_color": (0.2, 0.5, 0.8), "anisotropy": 0.0},
+                {"location": (0.0, -4.0, 0.0), "rotation": (np.radians(90), 0, 0),
+                 "data": {"type": "ORTHO", "ortho_scale": 2.4}},
+                (40, 40), SUN, SKY, samples=64, bounces=4)
+    (OUT / "VERSION").write_text(VERSION)
+
+
+def is_stale():
+    stamp = OUT / "VERSION"
+    if not stamp.is_file() or stamp.read_text() != VERSION:
+        return True
+    newest = Path(__file__).stat().st_mtime
+    return any(not (OUT / f).is_file() or (OUT / f).stat().st_mtime < newest
+               for f in ("cloud.blend", "grey_small.blend", "chromatic_small.blend", "cloud.vdb", "small_cloud.vdb"))
+
+
+if __name__ == "__main__":
+    if "--if-stale" in sys.argv and not is_stale():
+        sys.exit(0)
+    print("[build] generating scenes in blender_scenes/generated", flush=True)
+    build_all()
