@@ -16,7 +16,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "generated"
 sys.path.insert(0, str(HERE.parent / "addon"))
-VERSION = "5"  # bump when the scenes change
+VERSION = "6"  # bump when the scenes change
 
 
 # ---------------------------------------------------------------- procedural density
@@ -159,7 +159,7 @@ def build_all():
     build_blend(OUT / "chromatic_small.blend", "small_cloud.vdb",
                 {"density": 5.0, "color": (0.9, 0.55, 0.3), "absorption_color": (0.2, 0.5, 0.8), "anisotropy": 0.0},
                 {"location": (0.0, -4.0, 0.0), "rotation": (np.radians(90), 0, 0),
-                 "data": {"type": "ORTHO", "ortho_scale": 2.4}},
+                 "data": {"type": "ORTHO", "ortho_scale": 1.5}},
                 (40, 40), SUN, SKY, samples=64, bounces=4)
     (OUT / "VERSION").write_text(VERSION)
 

@@ -172,14 +172,17 @@ def render(args):
     scene.render.use_compositing = False
     scene.render.use_sequencer = False
 
+    if out.exists():
+        out.unlink()
     t0 = time.perf_counter()
     try:
         bpy.ops.render.render(write_still=True)
-    except RuntimeError as e:  # e.g. Blender's own "No camera found in scene"
-        raise SystemExit(f"nimbus: error: {str(e).strip()}")
+        blender_error = None
+    except RuntimeError as e:  # Blender's own errors ("No camera found in scene") and ERROR reports
+        blender_error = str(e).strip()
     wall = time.perf_counter() - t0
     if not out.is_file():
-        raise SystemExit(f"nimbus: error: the render wrote no image to {out}")
+        raise SystemExit(f"nimbus: error: {blender_error or 'the render wrote no image to ' + str(out)}")
     png = out.with_suffix(".png")
     write_png_preview(out, png)
 

@@ -10,11 +10,9 @@ Session = native.Session
 METHODS = tuple(native.methods)
 
 
-def render(scene, poll_seconds=0.1):
+def render(scene):
     """Render a scene description to completion; returns (image HxWx4 top-down, session)."""
     session = Session(scene)
     session.start()
-    while not session.done:
-        session.poll(poll_seconds)
     session.wait()
     return session.image(), session

@@ -51,10 +51,27 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         result.layers[0].passes["Combined"].rect.foreach_set(rect.ravel())
         self.end_result(result)
 
+    def _report(self, severity, msg):
+        """The one place messages reach the user: Blender's report (status bar,
+        Info editor) and the console, for headless renders."""
+        if severity == "ERROR":
+            # An ERROR report makes Blender drop the image (write_still saves nothing);
+            # error_set shows the error in the render window and keeps the image.
+            self.error_set(f"Nimbus: {msg}")
+            self.report({"WARNING"}, f"Nimbus error: {msg}")
+        else:
+            self.report({severity}, f"Nimbus: {msg}")
+        print(f"Nimbus {severity.lower()}: {msg}", flush=True)
+        LAST_RENDER["errors" if severity == "ERROR" else "warnings"].append(msg)
+
+    def _user_cancelled(self):
+        """Blender's test_break (Esc in the UI, or the job being stopped); a
+        separate method so headless tests can stand in for the user."""
+        return self.test_break()
+
     def _fail(self, msg, width, height):
         """Report an error and still write a result (Blender 5.0.1 crashes writing an EXR without one)."""
-        self.report({"ERROR"}, f"Nimbus: {msg}")
-        print(f"Nimbus error: {msg}", flush=True)
+        self._report("ERROR", msg)
         LAST_RENDER.update(error=msg)
         self._write_rect(0, 0, np.zeros((height, width, 4), np.float32), height)
 
@@ -73,9 +90,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             self._fail(str(e), width, height)
             return
         for severity, msg in messages:
-            self.report({severity}, f"Nimbus: {msg}")
-            print(f"Nimbus {severity.lower()}: {msg}", flush=True)
-            LAST_RENDER["errors" if severity == "ERROR" else "warnings"].append(msg)
+            self._report(severity, msg)
 
         self.update_stats("Nimbus", "Loading volumes")
         try:
@@ -84,19 +99,18 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             self._fail(str(e), width, height)
             return
         for msg in session.warnings:
-            self.report({"WARNING"}, f"Nimbus: {msg}")
-            LAST_RENDER["warnings"].append(msg)
+            self._report("WARNING", msg)
 
         self.session = session
         t0 = time.perf_counter()
         session.start()
         streamed = 0
         while True:
-            tiles = session.poll(0.1)
+            done = session.done  # read first: every tile finished before `done` is then drained below
+            tiles = session.poll(0.0 if done else 0.1)
             for (x, y, w, h) in tiles:
                 self._write_rect(x, y, session.read(x, y, w, h), height)
                 streamed += 1
-            done = session.done
             if tiles or done:
                 st = session.stats()
                 self.update_progress(session.progress)
@@ -104,13 +118,14 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
                                   f"Tiles {streamed} | Lookups {st['lookups']:,}")
             if done:
                 break
-            if self.test_break():
+            if self._user_cancelled():
                 session.cancel()
                 break
         session.wait()
         seconds = time.perf_counter() - t0
-        # A progressive render may have refined tiles after they were streamed: write the final image.
-        if scene.nimbus.time_limit > 0 and not session.cancelled:
+        # A progressive render may have refined tiles after they were streamed, and a cancelled
+        # one must still hand Blender a result (Blender 5.0.1 crashes writing an EXR without one).
+        if scene.nimbus.time_limit > 0 or streamed == 0:
             self._write_rect(0, 0, session.image(), height)
         st = session.stats()
         LAST_RENDER.update(seconds=seconds, spp=session.samples, lookups=st["lookups"], method=session.method,

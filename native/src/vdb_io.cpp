@@ -139,6 +139,14 @@ void write_vdb(const std::string& path, const std::vector<std::string>& names,
         openvdb::tools::Dense<const float, openvdb::tools::LayoutZYX> dense(box, arrays[g]);
         auto grid = openvdb::FloatGrid::create(0.0f);
         openvdb::tools::copyFromDense(dense, *grid, tolerance);
+        // copyFromDense drops NaN (it compares unequal to everything); keep the file faithful.
+        auto acc = grid->getAccessor();
+        const size_t count = size_t(dims[0]) * dims[1] * dims[2];
+        for (size_t n = 0; n < count; ++n)
+            if (std::isnan(arrays[g][n])) {
+                int x = int(n / (size_t(dims[1]) * dims[2])), y = int((n / dims[2]) % dims[1]), z = int(n % dims[2]);
+                acc.setValueOn(openvdb::Coord(x, y, z), arrays[g][n]);
+            }
         grid->setTransform(xf);
         grid->setName(names[g]);
         grid->setGridClass(openvdb::GRID_FOG_VOLUME);

@@ -79,11 +79,12 @@ def object_density_scale(volume, matrix):
 def _volume_file(ob, volume, warnings):
     """Path of the VDB for the current frame, or None after reporting why."""
     grids = volume.grids
-    path = grids.frame_filepath if volume.filepath else ""
-    if path:
-        path = bpy.path.abspath(path, library=volume.library)
+    if volume.filepath:
+        # frame_filepath resolves sequences to the current frame; it is empty when that file is missing.
+        path = bpy.path.abspath(grids.frame_filepath or volume.filepath, library=volume.library)
         if not os.path.isfile(path):
-            warnings.error(f"volume '{ob.name}': VDB file not found: {path}")
+            detail = f" ({grids.error_message})" if volume.is_sequence and grids.error_message else ""
+            warnings.error(f"volume '{ob.name}': VDB file not found: {path}{detail}")
             return None
         return path
     # Procedural volume (Mesh to Volume, geometry nodes): write the evaluated grids out.

@@ -1,0 +1,216 @@
+"""The add-on under the bpy module, each test in its own Blender process."""
+import json
+import textwrap
+
+import numpy as np
+import pytest
+from conftest import ROOT, SCENES, read_exr, render_cli, run_bpy_json, run_python, summary
+
+PRELUDE = textwrap.dedent("""
+    import json, bpy
+    import nimbus
+    nimbus.register()
+    from nimbus import engine as nimbus_engine
+    def result(**kw):
+        print("RESULT " + json.dumps(kw), flush=True)
+""")
+
+
+def bpy_script(body):
+    return PRELUDE + textwrap.dedent(body)
+
+
+def test_engine_registered_and_selectable():
+    r = run_bpy_json(bpy_script("""
+        scene = bpy.context.scene
+        engines = [getattr(c, "bl_idname", None) for c in bpy.types.RenderEngine.__subclasses__()]
+        scene.render.engine = "NIMBUS"
+        from bl_ui.properties_data_camera import DATA_PT_lens
+        from bl_ui.properties_world import WORLD_PT_context_world
+        result(engines=engines, selected=scene.render.engine,
+               label=nimbus_engine.NimbusRenderEngine.bl_label,
+               custom_nodes=nimbus_engine.NimbusRenderEngine.bl_use_shading_nodes_custom,
+               samples=scene.nimbus.samples,
+               camera_panel="NIMBUS" in DATA_PT_lens.COMPAT_ENGINES,
+               world_panel="NIMBUS" in WORLD_PT_context_world.COMPAT_ENGINES,
+               has_panel=hasattr(bpy.types, "NIMBUS_PT_sampling"))
+        nimbus.unregister()
+    """))
+    assert "NIMBUS" in r["engines"]
+    assert r["selected"] == "NIMBUS" and r["label"] == "Nimbus"
+    assert r["custom_nodes"] is False
+    assert r["samples"] == 64
+    assert r["camera_panel"] and r["world_panel"] and r["has_panel"]
+
+
+def test_tiles_streamed_during_render(tmp_path):
+    out = tmp_path / "t.exr"
+    r = run_bpy_json(bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        calls = []
+        E = nimbus_engine.NimbusRenderEngine
+        orig = E._write_rect  # the engine's only begin_result/end_result pair
+        def counting(self, x, y, pixels, height):
+            calls.append((x, y) + pixels.shape[:2])
+            return orig(self, x, y, pixels, height)
+        E._write_rect = counting
+        scene = bpy.context.scene
+        scene.render.engine = "NIMBUS"
+        scene.nimbus.samples = 4
+        scene.nimbus.tile_size = 16
+        scene.render.image_settings.file_format = "OPEN_EXR"
+        scene.render.filepath = {str(out)!r}
+        bpy.ops.render.render(write_still=True)
+        result(end_results=len(calls), rects=calls, info={{k: v for k, v in nimbus_engine.LAST_RENDER.items() if k != 'stats'}})
+    """))
+    # 48x36 in 16-pixel tiles: 3 x 3 tiles, each streamed as it finished.
+    assert r["end_results"] == 9
+    assert len(set(map(tuple, r["rects"]))) == 9
+    assert sum(h * w for (_, _, h, w) in r["rects"]) == 48 * 36
+    assert r["info"]["tiles_streamed"] == 9
+    img = read_exr(out)
+    assert img.shape == (36, 48, 3) and np.isfinite(img).all() and img.mean() > 0.05
+
+
+def test_cancel_is_honoured(tmp_path):
+    out = tmp_path / "c.exr"
+    r = run_bpy_json(bpy_script(f"""
+        import time
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        E = nimbus_engine.NimbusRenderEngine
+        polls = []
+        def user_cancelled(self):  # the user presses Esc after the first few polls
+            polls.append(time.perf_counter())
+            return len(polls) > 3
+        E._user_cancelled = user_cancelled
+        scene = bpy.context.scene
+        scene.render.engine = "NIMBUS"
+        scene.nimbus.samples = 1 << 22  # hours of work
+        scene.render.image_settings.file_format = "OPEN_EXR"
+        scene.render.filepath = {str(out)!r}
+        t0 = time.perf_counter()
+        bpy.ops.render.render(write_still=True)
+        after_cancel = time.perf_counter() - polls[-1]
+        result(after_cancel=after_cancel, total=time.perf_counter() - t0,
+               cancelled=nimbus_engine.LAST_RENDER.get("cancelled"))
+    """))
+    assert r["cancelled"] is True
+    assert r["after_cancel"] < 5.0  # "within about a second"; generous for a loaded CI machine
+
+
+def test_missing_vdb_is_reported_not_fatal(tmp_path):
+    out = tmp_path / "m.exr"
+    r = run_bpy_json(bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        scene = bpy.context.scene
+        bpy.data.volumes["Cloud"].filepath = "//does_not_exist.vdb"
+        reports = []
+        E = nimbus_engine.NimbusRenderEngine
+        orig = E._report  # the engine's only caller of RenderEngine.report
+        def report(self, severity, msg):
+            reports.append((severity, msg))
+            return orig(self, severity, msg)
+        E._report = report
+        scene.render.engine = "NIMBUS"
+        scene.nimbus.samples = 2
+        scene.render.image_settings.file_format = "OPEN_EXR"
+        scene.render.filepath = {str(out)!r}
+        try:
+            bpy.ops.render.render(write_still=True)
+        except RuntimeError as e:  # an ERROR report makes the operator raise, after the render
+            reports.append(("RAISED", str(e)))
+        result(reports=reports)
+    """))
+    errors = [m for k, m in r["reports"] if k == "ERROR"]
+    assert any("does_not_exist.vdb" in m and "not found" in m for m in errors), r
+    img = read_exr(out)  # an image is still written: the world background
+    assert np.isfinite(img).all() and img.mean() > 0
+
+
+def test_wrong_grid_name_is_reported(tmp_path):
+    out = tmp_path / "g.exr"
+    r = run_bpy_json(bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        scene = bpy.context.scene
+        mat = bpy.data.materials["CloudMaterial"]
+        mat.node_tree.nodes["Principled Volume"].inputs["Density Attribute"].default_value = "smoke"
+        scene.render.engine = "NIMBUS"
+        scene.nimbus.samples = 2
+        scene.render.image_settings.file_format = "OPEN_EXR"
+        scene.render.filepath = {str(out)!r}
+        try:
+            bpy.ops.render.render(write_still=True)
+        except RuntimeError:
+            pass
+        result(errors=nimbus_engine.LAST_RENDER["errors"])
+    """))
+    assert any("'smoke'" in e and "density" in e for e in r["errors"]), r
+    assert out.is_file()
+
+
+def test_no_camera_is_reported_on_the_command_line(tmp_path):
+    blend = tmp_path / "nocam.blend"
+    run_python(bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        bpy.data.objects.remove(bpy.data.objects["Camera"])
+        bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
+    """))
+    proc = render_cli(blend, "--spp", "1", "--out", tmp_path / "x.exr", check=False)
+    assert proc.returncode != 0
+    assert "camera" in (proc.stdout + proc.stderr).lower()
+    assert "Traceback" not in proc.stderr
+
+
+def test_connected_input_warns_and_uses_default(tmp_path):
+    out = tmp_path / "w.exr"
+    r = run_bpy_json(bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        mat = bpy.data.materials["CloudMaterial"]
+        nt = mat.node_tree
+        val = nt.nodes.new("ShaderNodeValue")
+        nt.links.new(val.outputs[0], nt.nodes["Principled Volume"].inputs["Density"])
+        scene = bpy.context.scene
+        scene.render.engine = "NIMBUS"
+        scene.nimbus.samples = 1
+        scene.render.image_settings.file_format = "OPEN_EXR"
+        scene.render.filepath = {str(out)!r}
+        bpy.ops.render.render(write_still=True)
+        result(warnings=nimbus_engine.LAST_RENDER["warnings"])
+    """))
+    assert any("'Density'" in w and "CloudMaterial" in w for w in r["warnings"]), r
+
+
+def test_cli_both_engines_print_summary(tmp_path):
+    for engine in ("nimbus", "cycles"):
+        out = tmp_path / f"{engine}.exr"
+        proc = render_cli("cloud", "--engine", engine, "--spp", "2", "--res", "64x36", "--threads", "2",
+                          "--max-bounces", "2", "--out", out, "--stats", tmp_path / f"{engine}.json")
+        s = summary(proc)
+        assert s["engine"] == engine
+        assert float(s["seconds"]) > 0 and int(s["spp"]) == 2
+        assert (int(s["lookups"]) > 0) if engine == "nimbus" else (s["lookups"] == "-1")
+        assert s["method"]
+        img = read_exr(out)
+        assert img.shape == (36, 64, 3) and np.isfinite(img).all()
+        assert out.with_suffix(".png").is_file()
+        stats = json.loads((tmp_path / f"{engine}.json").read_text())
+        assert stats["engine"] == engine
+
+
+def test_cli_rejects_absurd_settings(tmp_path):
+    for args in (["--spp", "0"], ["--res", "0x10"], ["--method", "teleport"], ["--time-limit", "-3"]):
+        proc = render_cli("cloud", *args, "--out", tmp_path / "a.exr", check=False)
+        assert proc.returncode != 0, args
+        assert "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_readme_headless_script(tmp_path):
+    readme = (ROOT / "README.md").read_text()
+    start = readme.index("<!-- headless-script -->")
+    block = readme[start:].split("```python", 1)[1].split("```", 1)[0]
+    assert "import bpy" in block and "scene.render.engine = 'NIMBUS'" in block
+    out = tmp_path / "readme.exr"
+    code = block.replace("/tmp/nimbus_cloud.exr", str(out))
+    run_python(code)
+    img = read_exr(out)
+    assert np.isfinite(img).all() and img.std() > 0

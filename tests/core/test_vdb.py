@@ -1,0 +1,106 @@
+"""Reading VDB files with OpenVDB: round trips, active tiles, bad files."""
+import numpy as np
+import pytest
+from scenes import grid_volume, scene
+
+
+def vdb_volume(path, matrix=None, grid="density", material=None):
+    return {"name": "v", "filepath": str(path), "grid": grid, "matrix": matrix if matrix is not None else np.eye(4),
+            "material": material or {"density": 2.0, "color": (1, 1, 1)}}
+
+
+def test_write_and_list(core, tmp_path):
+    a = np.zeros((10, 8, 6), np.float32)
+    a[2:5, 3:6, 1:4] = 0.5
+    p = tmp_path / "a.vdb"
+    core.native.write_vdb(str(p), {"density": a, "temperature": a * 2}, np.eye(4))
+    grids = {g["name"]: g for g in core.native.list_grids(str(p))}
+    assert set(grids) == {"density", "temperature"}
+    assert grids["density"]["type"] == "float"
+    assert grids["density"]["active_voxels"] == 27
+    assert grids["density"]["bbox_min"] == (2, 3, 1) and grids["density"]["bbox_max"] == (4, 5, 3)
+
+
+def test_file_matches_array_exactly(core, tmp_path):
+    # The same grid from a VDB file and from an array gives the same estimates,
+    # including the file's index->world transform composed with the object matrix.
+    rng = np.random.default_rng(2)
+    a = rng.random((12, 9, 7)).astype(np.float32)
+    vol = grid_volume(a, voxel=0.1, material={"density": 2.0, "color": (1, 1, 1)})
+    p = tmp_path / "r.vdb"
+    idx = np.asarray(vol["index_to_world"])
+    obj = np.eye(4)
+    obj[:3, 3] = (0.3, -0.2, 0.1)
+    obj[:3, :3] = np.diag([1.0, 2.0, 0.5])
+    core.native.write_vdb(str(p), {"density": a}, idx)
+    vol_world = dict(vol, index_to_world=obj @ idx)
+    o, d = (-2, -0.3, 0.05), (1, 0.1, 0.02)
+    from_array = core.native.estimate(scene([vol_world]), o, d, 0, 10, "ratio", 0, 2000, 1)
+    from_file = core.native.estimate(scene([vdb_volume(p, matrix=obj)]), o, d, 0, 10, "ratio", 0, 2000, 1)
+    # Same random streams; only float rounding of the composed transforms differs.
+    np.testing.assert_allclose(from_array, from_file, rtol=1e-4, atol=1e-6)
+    assert from_file.mean() < 0.99
+
+
+def test_active_tiles_are_read(core, tmp_path):
+    # A large constant block becomes active tiles in the VDB tree (not leaf voxels).
+    a = np.zeros((40, 40, 40), np.float32)
+    a[:32, :32, :32] = 1.0
+    p = tmp_path / "tiles.vdb"
+    core.native.write_vdb(str(p), {"density": a}, np.eye(4) * [0.1, 0.1, 0.1, 1])
+    g = core.native.list_grids(str(p))[0]
+    assert g["active_voxels"] == 32 ** 3
+    vol = vdb_volume(p, material={"density": 1.0, "color": (1, 1, 1)})
+    # Along x through the block interior: tau = 1.0 * 32 voxels * 0.1 (ramps included).
+    t = core.native.estimate(scene([vol]), (-1, 1.55, 1.55), (1, 0, 0), 0, 10, "ratio", 0, 20000, 1)
+    se = t.std(ddof=1) / np.sqrt(t.size)
+    assert abs(t.mean() - np.exp(-3.2)) < 4 * se + 1e-6
+
+
+def test_nan_voxels_become_zero_with_warning(core, tmp_path):
+    a = np.ones((6, 6, 6), np.float32)
+    a[2, 2, 2] = np.nan
+    a[3, 3, 3] = np.inf
+    p = tmp_path / "nan.vdb"
+    core.native.write_vdb(str(p), {"density": a}, np.eye(4))
+    s = core.Session(scene([vdb_volume(p)], res=(8, 8), world=(1, 1, 1)))
+    assert any("NaN/Inf" in w and "2 " in w for w in s.warnings)
+    s.start()
+    s.wait()
+    assert np.isfinite(s.image()).all()
+
+
+def test_missing_file(core, tmp_path):
+    with pytest.raises(RuntimeError, match="not found"):
+        core.Session(scene([vdb_volume(tmp_path / "nope.vdb")]))
+
+
+def test_corrupt_file(core, tmp_path):
+    p = tmp_path / "bad.vdb"
+    p.write_bytes(b"this is not a vdb file" * 50)
+    with pytest.raises(RuntimeError, match="cannot read VDB"):
+        core.Session(scene([vdb_volume(p)]))
+
+
+def test_truncated_file(core, tmp_path):
+    a = np.random.default_rng(0).random((20, 20, 20)).astype(np.float32)
+    p = tmp_path / "t.vdb"
+    core.native.write_vdb(str(p), {"density": a}, np.eye(4))
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(RuntimeError, match="cannot read"):
+        core.Session(scene([vdb_volume(p)]))
+
+
+def test_missing_grid_lists_available(core, tmp_path):
+    p = tmp_path / "g.vdb"
+    core.native.write_vdb(str(p), {"smoke": np.ones((4, 4, 4), np.float32)}, np.eye(4))
+    with pytest.raises(RuntimeError, match=r"grid 'density' not found.*smoke"):
+        core.Session(scene([vdb_volume(p)]))
+
+
+def test_nan_in_array_becomes_zero_with_warning(core):
+    a = np.ones((6, 6, 6), np.float32)
+    a[1, 2, 3] = np.nan
+    s = core.Session(scene([grid_volume(a)], res=(8, 8), world=(1, 1, 1)))
+    assert any("1 NaN/Inf" in w for w in s.warnings)
