@@ -80,14 +80,22 @@ Settings parse_settings(const py::dict& d) {
     s.seed = uint64_t(get<int64_t>(d, "seed", 0));
     s.threads = get<int>(d, "threads", s.threads);
     s.tile_size = get<int>(d, "tile_size", s.tile_size);
-    s.majorant_cell = get<int>(d, "majorant_cell", s.majorant_cell);
+    s.octree_depth = get<int>(d, "octree_depth", s.octree_depth);
     s.method = parse_method(get<std::string>(d, "method", "auto"));
+    s.scheme = parse_scheme(get<std::string>(d, "spectral_scheme", "history"));
+    s.shadow = parse_shadow(get<std::string>(d, "shadow", "auto"));
+    s.majorant_scale = get<float>(d, "majorant_scale", s.majorant_scale);
+    s.step = get<float>(d, "step", s.step);
     if (s.spp < 1 || s.spp > (1 << 24)) fail("samples per pixel must be between 1 and 16777216, got " + std::to_string(s.spp));
     if (s.time_limit < 0 || s.time_limit > 7 * 24 * 3600.0) fail("time limit must be between 0 and one week");
     if (s.max_bounces < 0 || s.max_bounces > 100000) fail("max bounces must be between 0 and 100000");
     if (s.threads < 0 || s.threads > 4096) fail("threads must be between 0 (all cores) and 4096");
     if (s.tile_size < 8 || s.tile_size > 4096) fail("tile size must be between 8 and 4096");
-    if (s.majorant_cell < 1 || s.majorant_cell > 4096) fail("majorant cell size must be between 1 and 4096 voxels");
+    if (s.octree_depth < 1 || s.octree_depth > Octree::kMaxDepth)
+        fail("octree depth must be between 1 and 16, got " + std::to_string(s.octree_depth));
+    if (!(s.majorant_scale >= 0.01f && s.majorant_scale <= 100.0f))
+        fail("majorant scale must be between 0.01 and 100");
+    if (!(s.step >= 0.01f && s.step <= 1000.0f)) fail("ray marching step must be between 0.01 and 1000 voxels");
     return s;
 }
 
@@ -195,7 +203,7 @@ std::shared_ptr<Scene> build_scene(const py::dict& d) {
         size_t i = 0;
         for (auto item : d["volumes"]) descs.push_back(parse_volume(item.cast<py::dict>(), i++));
     }
-    const int cell = scene->settings.majorant_cell;
+    const int depth = scene->settings.octree_depth;
     {
         py::gil_scoped_release nogil;  // reading VDBs and building bounds can take a while
         for (VolumeDesc& v : descs) {
@@ -208,17 +216,20 @@ std::shared_ptr<Scene> build_scene(const py::dict& d) {
             if (v.vol.grid.nonfinite_replaced > 0)
                 scene->warnings.push_back("volume '" + v.vol.name + "': " + std::to_string(v.vol.grid.nonfinite_replaced) +
                                           " NaN/Inf voxels in grid '" + v.grid_name + "' were set to 0");
-            finalize_volume(v.vol, index_to_world, cell);
+            finalize_volume(v.vol, index_to_world, depth);
+            scene->build_seconds += v.vol.build_seconds;
             scene->volumes.push_back(std::move(v.vol));
         }
     }
     for (const Volume& v : scene->volumes)
         if (!v.coeff.grey()) scene->chromatic = true;
+    plan_scene(*scene);
     return scene;
 }
 
 py::dict stats_dict(const Stats& s) {
     py::dict d;
+    d["max_weight"] = s.max_weight;
     d["lookups"] = s.lookups;
     d["node_visits"] = s.node_visits;
     d["real_collisions"] = s.real_collisions;
@@ -227,7 +238,6 @@ py::dict stats_dict(const Stats& s) {
     d["shadow_rays"] = s.shadow_rays;
     d["scatter_events"] = s.scatter_events;
     d["nonfinite"] = s.nonfinite;
-    d["max_weight"] = s.max_weight;
     return d;
 }
 
@@ -237,38 +247,95 @@ py::array_t<float> tile_array(const Session& s, const Tile& t) {
     return out;
 }
 
-// Many independent transmittance / free-path estimates along one ray, for tests
-// against closed forms. Sample i uses the stream (seed, 0, i).
-py::array_t<float> estimate(const py::dict& scene_dict, py::handle origin, py::handle direction, float tmin,
-                            float tmax, const std::string& estimator, int channel, int n, uint64_t seed) {
+// Many independent transmittance estimates along one ray, for tests against
+// closed forms: n x 3 per-channel estimates (channel >= 0 tracks only that
+// channel, as one-channel-per-path methods do). Sample i uses stream (seed, 0, i).
+py::object estimate(const py::dict& scene_dict, py::handle origin, py::handle direction, float tmin, float tmax,
+                    const std::string& estimator, int channel, int n, uint64_t seed, bool with_stats) {
     auto scene = build_scene(scene_dict);
     Ray ray{vec3(origin, "origin"), normalize(vec3(direction, "direction"))};
-    if (channel < 0 || channel > 2) fail("channel must be 0, 1 or 2");
-    if (estimator != "ratio" && estimator != "track-length" && estimator != "free-path")
-        fail("unknown estimator '" + estimator + "' (ratio, track-length, free-path)");
-    py::array_t<float> out(n);
+    if (channel < -1 || channel > 2) fail("channel must be -1 (all), 0, 1 or 2");
+    ShadowEstimator est;
+    if (estimator == "ratio") est = ShadowEstimator::Ratio;
+    else if (estimator == "track-length") est = ShadowEstimator::TrackLength;
+    else if (estimator == "residual-ratio") est = ShadowEstimator::ResidualRatio;
+    else if (estimator == "ray-marching") est = ShadowEstimator::RayMarching;
+    else fail("unknown estimator '" + estimator + "' (ratio, track-length, residual-ratio, ray-marching)");
+    py::array_t<float> out({n, 3});
     float* o = out.mutable_data();
+    Stats stats;
     {
         py::gil_scoped_release nogil;
-        Stats stats;
+        const Settings& st = scene->settings;
         for (int i = 0; i < n; ++i) {
             Rng rng(seed, 0, uint64_t(i));
-            if (estimator == "ratio") {
-                o[i] = ratio_transmittance(scene->volumes, ray, tmin, tmax, channel, rng, stats);
-            } else {
-                Collision c = delta_track(scene->volumes, ray, tmin, tmax, channel, rng, stats);
-                o[i] = estimator == "free-path" ? c.t : (c.volume < 0 ? 1.0f : 0.0f);
-            }
+            RGB T = transmittance(scene->volumes, est, st.majorant_scale, st.step, ray, tmin, tmax, channel, rng, stats);
+            for (int k = 0; k < 3; ++k) o[i * 3 + k] = T[k];
         }
     }
-    return out;
+    if (with_stats) return py::make_tuple(out, stats_dict(stats));
+    return std::move(out);
+}
+
+// Free paths with the scene's method, started as the path tracer starts them
+// (one random channel weighted by 3 on chromatic media unless spectral).
+// Returns event (0 escape, 1 absorb, 2 scatter), distance and weight per sample.
+py::dict sample_free_paths(const py::dict& scene_dict, py::handle origin, py::handle direction, float tmin, float tmax,
+                           int n, uint64_t seed) {
+    auto scene = build_scene(scene_dict);
+    Ray ray{vec3(origin, "origin"), normalize(vec3(direction, "direction"))};
+    py::array_t<int> ev(n);
+    py::array_t<float> t(n), w({n, 3});
+    int* pe = ev.mutable_data();
+    float* pt = t.mutable_data();
+    float* pw = w.mutable_data();
+    Stats stats;
+    {
+        py::gil_scoped_release nogil;
+        for (int i = 0; i < n; ++i) {
+            Rng rng(seed, 0, uint64_t(i));
+            int c = 0;
+            RGB weight(1.0f);
+            if (scene->chromatic && !scene->plan.spectral) {
+                c = std::min(int(rng.uniform() * 3.0f), 2);
+                weight = RGB(0.0f);
+                weight[c] = 3.0f;
+            } else if (scene->chromatic) {
+                c = -1;
+            }
+            FreePath fp = sample_free_path(scene->volumes, scene->plan.free_path, ray, tmin, tmax, c, weight, rng, stats);
+            pe[i] = int(fp.type);
+            pt[i] = fp.t;
+            for (int k = 0; k < 3; ++k) pw[i * 3 + k] = weight[k];
+        }
+    }
+    py::dict d;
+    d["event"] = ev;
+    d["t"] = t;
+    d["weight"] = w;
+    d["stats"] = stats_dict(stats);
+    d["method"] = method_name(scene->plan.method);
+    return d;
+}
+
+py::dict plan_dict(const Scene& s) {
+    py::dict d;
+    d["method"] = method_name(s.plan.method);
+    d["shadow"] = shadow_name(s.plan.shadow);
+    d["spectral"] = s.plan.spectral;
+    d["scheme"] = scheme_name(s.settings.scheme);
+    d["majorant_scale"] = s.settings.majorant_scale;
+    d["octree_depth"] = s.settings.octree_depth;
+    d["volumes"] = s.plan.volume_models;
+    d["build_seconds"] = s.build_seconds;
+    return d;
 }
 
 }  // namespace
 
 PYBIND11_MODULE(_nimbus_core, m) {
     m.doc() = "Nimbus volume tracker core";
-    m.attr("methods") = py::make_tuple("auto", "delta");
+    m.attr("methods") = py::cast(method_names());
 
     py::class_<Session, std::shared_ptr<Session>>(m, "Session")
         .def(py::init([](const py::dict& d) { return std::make_shared<Session>(build_scene(d)); }), py::arg("scene"))
@@ -315,7 +382,8 @@ PYBIND11_MODULE(_nimbus_core, m) {
             if (st.time_limit > 0) return std::min(1.0, s.render_seconds() / st.time_limit);
             return double(s.tiles_finished()) / std::max<size_t>(1, s.tiles().size());
         })
-        .def_property_readonly("method", [](const Session& s) { return method_name(s.scene().settings.method); })
+        .def_property_readonly("method", [](const Session& s) { return method_name(s.scene().plan.method); })
+        .def_property_readonly("plan", [](const Session& s) { return plan_dict(s.scene()); })
         .def_property_readonly("chromatic", [](const Session& s) { return s.scene().chromatic; })
         .def_property_readonly("warnings", [](const Session& s) { return s.scene().warnings; });
 
@@ -358,7 +426,42 @@ PYBIND11_MODULE(_nimbus_core, m) {
         py::arg("path"), py::arg("grids"), py::arg("index_to_world"), py::arg("tolerance") = 0.0f);
 
     m.def("estimate", &estimate, py::arg("scene"), py::arg("origin"), py::arg("direction"), py::arg("tmin"),
-          py::arg("tmax"), py::arg("estimator"), py::arg("channel") = 0, py::arg("n") = 10000, py::arg("seed") = 0);
+          py::arg("tmax"), py::arg("estimator"), py::arg("channel") = -1, py::arg("n") = 10000, py::arg("seed") = 0,
+          py::arg("with_stats") = false);
+    m.def("sample_free_paths", &sample_free_paths, py::arg("scene"), py::arg("origin"), py::arg("direction"),
+          py::arg("tmin"), py::arg("tmax"), py::arg("n") = 10000, py::arg("seed") = 0);
+    m.def(
+        "octree_leaves",
+        [](const py::dict& scene_dict, int volume) {
+            auto scene = build_scene(scene_dict);
+            if (volume < 0 || volume >= int(scene->volumes.size())) fail("no such volume");
+            auto leaves = scene->volumes[volume].octree.leaf_list();
+            py::array_t<float> out({int(leaves.size()), 8});
+            float* o = out.mutable_data();
+            for (size_t i = 0; i < leaves.size(); ++i) {
+                for (int a = 0; a < 3; ++a) {
+                    o[i * 8 + a] = leaves[i].lo[a];
+                    o[i * 8 + 3 + a] = leaves[i].hi[a];
+                }
+                o[i * 8 + 6] = leaves[i].b.dmin;
+                o[i * 8 + 7] = leaves[i].b.dmax;
+            }
+            return out;
+        },
+        py::arg("scene"), py::arg("volume") = 0);
+    m.def(
+        "lookup",
+        [](const py::dict& scene_dict, int volume, py::array_t<float, py::array::c_style | py::array::forcecast> pts) {
+            // Density at points given in the volume's array coordinates (octree space).
+            auto scene = build_scene(scene_dict);
+            if (volume < 0 || volume >= int(scene->volumes.size())) fail("no such volume");
+            if (pts.ndim() != 2 || pts.shape(1) != 3) fail("points must be an n x 3 array");
+            py::array_t<float> out(pts.shape(0));
+            for (ssize_t i = 0; i < pts.shape(0); ++i)
+                out.mutable_data()[i] = scene->volumes[volume].density(Vec3(pts.at(i, 0), pts.at(i, 1), pts.at(i, 2)));
+            return out;
+        },
+        py::arg("scene"), py::arg("volume"), py::arg("points"));
 
     m.def(
         "principled_coefficients",

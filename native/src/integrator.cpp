@@ -4,6 +4,11 @@
 namespace nimbus {
 namespace {
 
+RGB shadow(const Scene& scene, const Ray& ray, int c, Rng& rng, Stats& stats) {
+    const Settings& st = scene.settings;
+    return transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, 0.0f, kInf, c, rng, stats);
+}
+
 // Light arriving at x from the suns and the world, seen through the medium,
 // weighted by the phase function (next-event estimation). The world is
 // sampled with the phase function itself, so its weight is just L * T.
@@ -13,7 +18,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
     for (const SunLight& sun : scene.suns) {
         if (sun.radiance.is_zero()) continue;
         Vec3 wl;
-        float weight;  // phase / pdf, times the light's radiance below
+        float weight;  // phase / pdf
         if (sun.cos_half < 1.0f) {
             wl = sample_cone(sun.to_light, sun.cos_half, rng.uniform(), rng.uniform());
             float pdf = 1.0f / (2.0f * kPi * (1.0f - sun.cos_half));
@@ -22,13 +27,11 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
             wl = sun.to_light;
             weight = hg_eval(dot(wi, wl), g);
         }
-        float T = ratio_transmittance(scene.volumes, Ray{x, wl}, 0.0f, kInf, c, rng, stats);
-        if (T > 0.0f) L += sun.radiance * (weight * T);
+        L += sun.radiance * shadow(scene, Ray{x, wl}, c, rng, stats) * weight;
     }
     if (!scene.world.is_zero()) {
         Vec3 wl = hg_sample(wi, g, rng.uniform(), rng.uniform());
-        float T = ratio_transmittance(scene.volumes, Ray{x, wl}, 0.0f, kInf, c, rng, stats);
-        if (T > 0.0f) L += scene.world * T;
+        L += scene.world * shadow(scene, Ray{x, wl}, c, rng, stats);
     }
     return L;
 }
@@ -47,39 +50,40 @@ RGB trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& s
     float tmin, tmax;
     Ray ray = scene.camera.generate(u, v, tmin, tmax);
 
-    // Grey scenes track all channels at once; chromatic scenes (the delta
-    // tracking baseline) track one channel per path, chosen uniformly, and
-    // weight it by 3 so the expectation is unchanged.
+    // Model no more than the scene needs: grey media track one channel that
+    // stands for all three; chromatic media either track one channel per path
+    // (chosen uniformly, weighted by 3: delta tracking's baseline) or all three
+    // at once with per-channel weights (spectral tracking).
     int c = 0;
     RGB w(1.0f);
-    if (scene.chromatic) {
+    if (scene.chromatic && !scene.plan.spectral) {
         c = std::min(int(rng.uniform() * 3.0f), 2);
         w = RGB(0.0f);
         w[c] = 3.0f;
+    } else if (scene.chromatic) {
+        c = -1;
     }
-    const float w0 = w.max();
-    stats.max_weight = std::max(stats.max_weight, double(w0));
+    const float w0 = std::max(std::abs(w[0]), std::max(std::abs(w[1]), std::abs(w[2])));
 
     RGB L(0.0f);
     for (int vertex = 1;; ++vertex) {
-        Collision hit = delta_track(scene.volumes, ray, tmin, tmax, c, rng, stats);
-        if (hit.volume < 0) {
+        FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats);
+        if (fp.type == FreePath::Escape) {
             // Rays leaving a scattering vertex were already counted by NEE.
             if (vertex == 1) L += w * escaped_radiance(scene, ray.d);
             break;
         }
-        const Volume& vol = scene.volumes[hit.volume];
-        // Real collision: instead of absorbing with probability 1 - albedo, the
-        // path carries the albedo in its weight and Russian roulette (below)
-        // ends it; every collision then contributes direct light.
-        w *= vol.coeff.sigma_s[c] / vol.coeff.sigma_t[c];
+        if (fp.type == FreePath::Absorb) break;
         ++stats.scatter_events;
-        Vec3 x = ray.o + ray.d * hit.t;
+        const Volume& vol = scene.volumes[fp.volume];
+        Vec3 x = ray.o + ray.d * fp.t;
         L += w * direct_light(scene, vol, x, ray.d, c, rng, stats);
         // Cycles: volume_bounces = B allows B + 1 scattering vertices.
         if (vertex > scene.settings.max_bounces) break;
+        // Russian roulette on the weight (spectral weights vary; delta's stay 1).
         if (vertex >= 3) {
-            float q = std::min(1.0f, w.max() / w0);
+            float m = std::max(std::abs(w[0]), std::max(std::abs(w[1]), std::abs(w[2])));
+            float q = std::min(1.0f, m / w0);
             if (!(rng.uniform() < q)) break;
             w *= 1.0f / q;
         }

@@ -1,18 +1,166 @@
 #include "scene.h"
+#include <cstdio>
 #include <stdexcept>
 
 namespace nimbus {
+namespace {
+
+const std::pair<Method, const char*> kMethods[] = {
+    {Method::Auto, "auto"},
+    {Method::Delta, "delta"},
+    {Method::Decomposition, "decomposition"},
+    {Method::Spectral, "spectral"},
+    {Method::SpectralDecomposition, "spectral-decomposition"},
+    {Method::WeightedDelta, "weighted-delta"},
+    {Method::RayMarching, "ray-marching"},
+};
+
+std::string join(const std::vector<std::string>& v) {
+    std::string s;
+    for (const auto& x : v) s += (s.empty() ? "" : ", ") + x;
+    return s;
+}
+
+std::string percent(double x) {
+    char buf[32];
+    std::snprintf(buf, sizeof buf, "%.0f%%", 100.0 * x);
+    return buf;
+}
+
+}  // namespace
+
+std::vector<std::string> method_names() {
+    std::vector<std::string> out;
+    for (auto& m : kMethods) out.push_back(m.second);
+    return out;
+}
 
 std::string method_name(Method m) {
-    switch (m) {
-        case Method::Delta: return "delta";
-    }
+    for (auto& x : kMethods)
+        if (x.first == m) return x.second;
     return "?";
 }
 
 Method parse_method(const std::string& name) {
-    if (name == "delta" || name == "auto") return Method::Delta;
-    throw std::runtime_error("unknown method '" + name + "' (available: delta, auto)");
+    for (auto& x : kMethods)
+        if (name == x.second) return x.first;
+    throw std::runtime_error("unknown method '" + name + "' (available: " + join(method_names()) + ")");
+}
+
+std::string scheme_name(SpectralScheme s) {
+    return s == SpectralScheme::Max ? "max" : (s == SpectralScheme::Average ? "average" : "history");
+}
+
+SpectralScheme parse_scheme(const std::string& name) {
+    if (name == "max") return SpectralScheme::Max;
+    if (name == "average") return SpectralScheme::Average;
+    if (name == "history") return SpectralScheme::History;
+    throw std::runtime_error("unknown spectral scheme '" + name + "' (available: max, average, history)");
+}
+
+std::string shadow_name(ShadowEstimator s) {
+    switch (s) {
+        case ShadowEstimator::TrackLength: return "track-length";
+        case ShadowEstimator::Ratio: return "ratio";
+        case ShadowEstimator::ResidualRatio: return "residual-ratio";
+        case ShadowEstimator::RayMarching: return "ray-marching";
+    }
+    return "?";
+}
+
+ShadowChoice parse_shadow(const std::string& name) {
+    if (name == "auto") return ShadowChoice::Auto;
+    if (name == "track-length") return ShadowChoice::TrackLength;
+    if (name == "ratio") return ShadowChoice::Ratio;
+    if (name == "residual-ratio") return ShadowChoice::ResidualRatio;
+    throw std::runtime_error("unknown shadow estimator '" + name +
+                             "' (available: auto, track-length, ratio, residual-ratio)");
+}
+
+void plan_scene(Scene& scene) {
+    const Settings& st = scene.settings;
+    Plan& plan = scene.plan;
+    plan.volume_models.clear();
+
+    // How much of each volume's majorant a per-node control covers: where it is
+    // large, decomposition tracking skips most lookups.
+    double sum_min = 0, sum_max = 0;
+    for (const Volume& v : scene.volumes) {
+        sum_min += v.octree.sum_min_volume() * v.coeff.sigma_t.max();
+        sum_max += v.octree.sum_max_volume() * v.coeff.sigma_t.max();
+    }
+    const double control_share = sum_max > 0 ? sum_min / sum_max : 0.0;
+    const bool control_pays = control_share >= 0.1;
+
+    Method m = st.method;
+    if (m == Method::Auto) {
+        if (scene.chromatic) m = Method::SpectralDecomposition;
+        else m = control_pays ? Method::Decomposition : Method::Delta;
+    }
+    plan.method = m;
+    FreePathConfig& fp = plan.free_path;
+    fp.majorant_scale = st.majorant_scale;
+    fp.step = st.step;
+    const EventRule spectral_rule = st.scheme == SpectralScheme::Max
+                                        ? EventRule::Max
+                                        : (st.scheme == SpectralScheme::Average ? EventRule::Average : EventRule::History);
+    switch (m) {
+        case Method::Delta: fp.rule = EventRule::Analog; break;
+        case Method::Decomposition:
+            fp.rule = EventRule::Analog;
+            fp.control = ControlMode::Tracked;
+            break;
+        case Method::Spectral: fp.rule = spectral_rule; break;
+        case Method::SpectralDecomposition:
+            fp.rule = spectral_rule;
+            fp.control = ControlMode::Tracked;
+            break;
+        case Method::WeightedDelta: fp.rule = EventRule::History; break;
+        case Method::RayMarching:
+            fp.rule = EventRule::Analog;
+            fp.ray_marching = true;
+            break;
+        case Method::Auto: break;
+    }
+    plan.spectral = scene.chromatic && (m == Method::Spectral || m == Method::SpectralDecomposition);
+
+    switch (st.shadow) {
+        case ShadowChoice::TrackLength: plan.shadow = ShadowEstimator::TrackLength; break;
+        case ShadowChoice::Ratio: plan.shadow = ShadowEstimator::Ratio; break;
+        case ShadowChoice::ResidualRatio: plan.shadow = ShadowEstimator::ResidualRatio; break;
+        case ShadowChoice::Auto:
+            plan.shadow = m == Method::RayMarching ? ShadowEstimator::RayMarching
+                          : (fp.control == ControlMode::Tracked ? ShadowEstimator::ResidualRatio
+                                                                : ShadowEstimator::Ratio);
+            break;
+    }
+
+    for (const Volume& v : scene.volumes) {
+        const double vmax = v.octree.sum_max_volume(), vmin = v.octree.sum_min_volume();
+        const bool homogeneous = vmax > 0 && vmin >= 0.99 * vmax;
+        std::string model = v.name + ": " + (homogeneous ? "homogeneous" : (v.coeff.grey() ? "grey" : "chromatic")) +
+                            " -> " + method_name(m) + " (control " + percent(vmax > 0 ? vmin / vmax : 0) +
+                            " of majorant, " + std::to_string(v.octree.leaves()) + " leaves, depth " +
+                            std::to_string(v.octree.depth()) + ")";
+        plan.volume_models.push_back(model);
+    }
+
+    // Combinations the theory says are biased.
+    if (st.majorant_scale < 1.0f) {
+        const bool analog = fp.rule == EventRule::Analog && !fp.ray_marching;
+        if (analog)
+            scene.warnings.push_back("method '" + method_name(m) + "' with majorant scale " +
+                                     std::to_string(st.majorant_scale) +
+                                     " < 1 is biased (non-bounding majorants); use weighted-delta");
+        else if (m == Method::Spectral || m == Method::SpectralDecomposition)
+            scene.warnings.push_back("spectral tracking with non-bounding majorants (scale " +
+                                     std::to_string(st.majorant_scale) +
+                                     ") is unbiased but its weights may diverge");
+        if (plan.shadow == ShadowEstimator::TrackLength)
+            scene.warnings.push_back("track-length shadow rays with majorant scale < 1 are biased; use ratio tracking");
+    }
+    if (m == Method::RayMarching)
+        scene.warnings.push_back("ray marching is biased (step " + std::to_string(st.step) + " voxels)");
 }
 
 }  // namespace nimbus

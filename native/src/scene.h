@@ -4,6 +4,7 @@
 #include <string>
 #include <vector>
 #include "camera.h"
+#include "tracking.h"
 #include "volume.h"
 
 namespace nimbus {
@@ -25,7 +26,9 @@ struct SunLight {
     }
 };
 
-enum class Method { Delta };
+enum class Method { Auto, Delta, Decomposition, Spectral, SpectralDecomposition, WeightedDelta, RayMarching };
+enum class SpectralScheme { Max, Average, History };
+enum class ShadowChoice { Auto, TrackLength, Ratio, ResidualRatio };
 
 struct Settings {
     int spp = 16;
@@ -34,8 +37,22 @@ struct Settings {
     uint64_t seed = 0;
     int threads = 0;  // 0: all cores
     int tile_size = 32;
-    int majorant_cell = 8;  // voxels per majorant cell
+    int octree_depth = 12;  // 1 = one node per volume, at most 16
+    Method method = Method::Auto;
+    SpectralScheme scheme = SpectralScheme::History;
+    ShadowChoice shadow = ShadowChoice::Auto;
+    float majorant_scale = 1.0f;  // < 1 makes majorants non-bounding on purpose
+    float step = 1.0f;            // ray marching step, voxels
+};
+
+// What the renderer actually runs, resolved from the settings and the scene
+// ("auto" picks the simplest exact model the scene needs).
+struct Plan {
     Method method = Method::Delta;
+    FreePathConfig free_path;
+    ShadowEstimator shadow = ShadowEstimator::Ratio;
+    bool spectral = false;  // one path for all channels (else one channel per path if chromatic)
+    std::vector<std::string> volume_models;  // per volume, for stats: "grey, decomposition (...)"
 };
 
 struct Scene {
@@ -44,11 +61,21 @@ struct Scene {
     std::vector<SunLight> suns;
     RGB world{0.0f};
     Settings settings;
+    Plan plan;
     std::vector<std::string> warnings;
     bool chromatic = false;  // any volume with channel-dependent coefficients
+    double build_seconds = 0.0;
 };
 
 std::string method_name(Method m);
 Method parse_method(const std::string& name);
+std::string scheme_name(SpectralScheme s);
+SpectralScheme parse_scheme(const std::string& name);
+std::string shadow_name(ShadowEstimator s);
+ShadowChoice parse_shadow(const std::string& name);
+std::vector<std::string> method_names();
+
+// Resolve the plan (and warn about biased combinations) once volumes are loaded.
+void plan_scene(Scene& scene);
 
 }  // namespace nimbus

@@ -1,8 +1,10 @@
-// Free-path sampling and transmittance estimation. There is one tentative
-// collision loop (`track`); the estimators differ only in what they do at each
-// tentative collision (methods.md: the choice of event probabilities).
+// Free-path sampling and transmittance estimation: one tentative-collision loop
+// (`track`) serves every method; methods differ only in how they choose event
+// probabilities (EventRule) and which majorant they step with (plain, or
+// control + residual for decomposition tracking). See shared/docs/methods.md.
 #pragma once
 #include <vector>
+#include "octree.h"
 #include "rng.h"
 #include "stats.h"
 #include "volume.h"
@@ -16,95 +18,172 @@ struct Ray {
 // A ray expressed in one volume's array coordinates (t is still world distance).
 struct VolumeRay {
     Vec3 o, d;
+    VolumeRay() = default;
     VolumeRay(const Volume& v, const Ray& r) : o(v.world_to_array.point(r.o)), d(v.world_to_array.vector(r.d)) {}
     Vec3 at(float t) const { return o + d * t; }
 };
 
-// The loop shared by every estimator: walk majorant segments, draw exponential
-// steps with mu_bar = k * dmax(segment) (restarting at each segment border,
-// which is exact because the exponential is memoryless), look up the density at
-// each tentative collision and hand (t, density, mu_bar) to `event`, which
-// returns false to stop. Returns false if `event` stopped the walk.
-template <class Event>
-inline bool track(const Volume& v, const VolumeRay& r, float tmin, float tmax, float k, Rng& rng,
-                  Stats& stats, Event&& event) {
-    bool finished = true;
-    v.majorants.traverse(r.o, r.d, tmin, tmax, stats, [&](float t0, float t1, const DensityBounds& b) {
-        float mu_bar = k * b.dmax;
-        if (!(mu_bar > 0.0f)) return true;  // empty segment: nothing can collide
-        float t = t0;
-        for (;;) {
-            t -= std::log(1.0f - rng.uniform()) / mu_bar;
-            if (t >= t1) return true;
-            float dens = v.density(r.at(t));
-            ++stats.lookups;
-            if (!event(t, dens, mu_bar)) {
-                finished = false;
-                return false;
-            }
-        }
-    });
-    return finished;
-}
+// ------------------------------------------------------------------ segments
 
-struct Collision {
-    float t = kInf;
-    int volume = -1;
+constexpr int kMaxOverlap = 16;  // volumes overlapping at one point
+
+// The volumes present along one piece of a ray, with their density bounds there.
+struct Segment {
+    float t0, t1;
+    int n = 0;
+    struct Part {
+        const Volume* vol;
+        int index;
+        const VolumeRay* ray;
+        DensityBounds b;
+    } part[kMaxOverlap];
 };
 
-// Delta (Woodcock) tracking in channel c over every volume. Overlapping volumes
-// add their coefficients, so the first collision is the earliest of the
-// per-volume collisions; each volume is only tracked up to the best so far.
-inline Collision delta_track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax,
-                             int c, Rng& rng, Stats& stats) {
-    Collision hit;
-    hit.t = tmax;
-    for (size_t i = 0; i < vols.size(); ++i) {
-        const Volume& v = vols[i];
-        float k = v.coeff.sigma_t[c];
-        if (!(k > 0.0f)) continue;
-        VolumeRay r(v, ray);
-        track(v, r, tmin, hit.t, k, rng, stats, [&](float t, float dens, float mu_bar) {
-            if (rng.uniform() * mu_bar < k * dens) {
-                ++stats.real_collisions;
-                hit.t = t;
-                hit.volume = int(i);
-                return false;
-            }
-            ++stats.null_collisions;
-            return true;
-        });
+// Merges the octree walkers of every volume the ray meets into one front-to-back
+// stream of segments (overlapping volumes add their coefficients).
+class SegmentStream {
+public:
+    SegmentStream(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax);
+    bool next(Segment& seg, Stats& stats);
+
+private:
+    struct Track {
+        const Volume* vol;
+        int index;
+        VolumeRay ray;
+        OctreeWalker walker;
+        float s0, s1;
+        DensityBounds b;
+        bool alive;
+    };
+    std::vector<Track> tracks_;
+    float t_;
+};
+
+// Per-channel reduction of a scalar quantity: one channel c, or the max (c < 0).
+inline float reduce_max(const RGB& v, int c) { return c >= 0 ? v[c] : v.max(); }
+
+// Coefficients at a tentative collision: each part's density share x_i
+// (density, residual density or control density), so that
+// mu_t = sum sigma_t,i x_i and mu_s = sum sigma_s,i x_i.
+struct Mix {
+    int n = 0;
+    const Volume* vol[kMaxOverlap];
+    int index[kMaxOverlap];
+    float x[kMaxOverlap];
+    RGB mu_t() const {
+        RGB r(0.0f);
+        for (int i = 0; i < n; ++i) r += vol[i]->coeff.sigma_t * x[i];
+        return r;
     }
-    if (hit.volume < 0) hit.t = kInf;
-    return hit;
+    RGB mu_s() const {
+        RGB r(0.0f);
+        for (int i = 0; i < n; ++i) r += vol[i]->coeff.sigma_s * x[i];
+        return r;
+    }
+    RGB mu_s_of(int i) const { return vol[i]->coeff.sigma_s * x[i]; }
+};
+
+enum class ControlMode {
+    None,        // step with mu_bar >= mu_t (delta, ratio, spectral, ...)
+    Tracked,     // decomposition: control collisions sampled in closed form, residual tracked
+    ClosedForm,  // residual ratio tracking: exp(-mu_c * length) per segment, residual tracked
+};
+
+inline float sample_exp(Rng& rng, float rate) { return -std::log(1.0f - rng.uniform()) / rate; }
+
+// The loop shared by every estimator. Walks the segments, draws exponential
+// tentative collisions with each segment's majorant(s) (restarting at segment
+// borders, which is exact because the exponential is memoryless), evaluates the
+// coefficients there and calls collide(t, mix, mu_bar). With a control,
+// control collisions need no lookup, and parts whose bounds are equal (constant
+// density) are never looked up either. Returns false if a callback stopped it.
+template <class Collide, class OnSegment>
+bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c, ControlMode cm,
+           float majorant_scale, Rng& rng, Stats& stats, Collide&& collide, OnSegment&& on_segment) {
+    SegmentStream stream(vols, ray, tmin, tmax);
+    Segment seg;
+    Mix control, residual;
+    while (stream.next(seg, stats)) {
+        const bool use_control = cm != ControlMode::None;
+        RGB bound(0.0f), ctl(0.0f);
+        control.n = residual.n = seg.n;
+        for (int i = 0; i < seg.n; ++i) {
+            const Segment::Part& p = seg.part[i];
+            const float base = use_control ? p.b.dmin : 0.0f;
+            bound += p.vol->coeff.sigma_t * (p.b.dmax - base);
+            ctl += p.vol->coeff.sigma_t * base;
+            control.vol[i] = residual.vol[i] = p.vol;
+            control.index[i] = residual.index[i] = p.index;
+            control.x[i] = base;
+        }
+        const float mu_r = majorant_scale * reduce_max(bound, c);
+        float mu_c = 0.0f;
+        if (cm == ControlMode::Tracked) mu_c = reduce_max(ctl, c);
+        if (cm == ControlMode::ClosedForm && !on_segment(seg.t1 - seg.t0, ctl)) return false;
+
+        float tr = mu_r > 0.0f ? seg.t0 + sample_exp(rng, mu_r) : kInf;
+        float tc = mu_c > 0.0f ? seg.t0 + sample_exp(rng, mu_c) : kInf;
+        for (;;) {
+            if (tr <= tc) {
+                if (!(tr < seg.t1)) break;
+                for (int i = 0; i < seg.n; ++i) {
+                    const Segment::Part& p = seg.part[i];
+                    const float base = use_control ? p.b.dmin : 0.0f;
+                    if (p.b.dmax > p.b.dmin) {
+                        residual.x[i] = p.vol->density(p.ray->at(tr)) - base;
+                        ++stats.lookups;
+                    } else {
+                        residual.x[i] = p.b.dmax - base;  // constant here: no lookup needed
+                    }
+                }
+                if (!collide(tr, residual, mu_r)) return false;
+                tr += sample_exp(rng, mu_r);
+            } else {
+                if (!(tc < seg.t1)) break;
+                if (!collide(tc, control, mu_c)) return false;
+                tc += sample_exp(rng, mu_c);
+            }
+        }
+    }
+    return true;
 }
 
-// Ratio tracking (Cramer 1978; Novák et al. 2014) of the transmittance in
-// channel c over [tmin, tmax), with Russian roulette once it gets small.
-inline float ratio_transmittance(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax,
-                                 int c, Rng& rng, Stats& stats) {
-    ++stats.shadow_rays;
-    float T = 1.0f;
-    for (const Volume& v : vols) {
-        float k = v.coeff.sigma_t[c];
-        if (!(k > 0.0f)) continue;
-        VolumeRay r(v, ray);
-        bool alive = track(v, r, tmin, tmax, k, rng, stats, [&](float, float dens, float mu_bar) {
-            T *= std::max(1.0f - k * dens / mu_bar, 0.0f);
-            ++stats.null_collisions;
-            if (T <= 0.0f) return false;
-            if (T < 0.1f) {  // unbiased roulette: survive with probability 1/2
-                if (rng.uniform() < 0.5f) {
-                    T = 0.0f;
-                    return false;
-                }
-                T *= 2.0f;
-            }
-            return true;
-        });
-        if (!alive) return 0.0f;
-    }
-    return T;
-}
+// ------------------------------------------------------------------ free paths
+
+enum class EventRule {
+    Analog,   // delta tracking: P = mu/mu_bar on the tracked channel, weights untouched
+    Max,      // spectral tracking, P ~ max over channels |mu|
+    Average,  // spectral tracking, P ~ average |mu|
+    History,  // spectral tracking, P ~ average |w mu| (also weighted delta tracking)
+};
+
+struct FreePathConfig {
+    EventRule rule = EventRule::Analog;
+    ControlMode control = ControlMode::None;  // None or Tracked
+    float majorant_scale = 1.0f;
+    bool ray_marching = false;
+    float step = 1.0f;  // ray marching step in voxels
+};
+
+struct FreePath {
+    enum Type { Escape, Absorb, Scatter } type = Escape;
+    float t = kInf;
+    int volume = -1;  // the volume whose phase function scatters
+};
+
+// Samples the next real collision along the ray and updates the path weight w
+// (per channel). c >= 0 tracks channel c (its weight carries the others: grey
+// media, or one channel per path); c < 0 tracks all channels at once.
+FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig& cfg, const Ray& ray, float tmin,
+                          float tmax, int c, RGB& w, Rng& rng, Stats& stats);
+
+// ------------------------------------------------------------------ transmittance
+
+enum class ShadowEstimator { TrackLength, Ratio, ResidualRatio, RayMarching };
+
+// Transmittance estimate over [tmin, tmax) per channel (only channel c if c >= 0).
+RGB transmittance(const std::vector<Volume>& vols, ShadowEstimator est, float majorant_scale, float step,
+                  const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats);
 
 }  // namespace nimbus

@@ -1,4 +1,5 @@
 #include "volume.h"
+#include <chrono>
 #include <stdexcept>
 
 namespace nimbus {
@@ -18,7 +19,7 @@ Coefficients principled_coefficients(const PrincipledVolume& p) {
     return c;
 }
 
-void finalize_volume(Volume& v, const Affine& index_to_world, int cell_size) {
+void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth) {
     // array coordinate a = index - origin  =>  index = a + origin
     Affine shift;
     for (int i = 0; i < 3; ++i) shift.m[i][3] = float(v.grid.origin[i]);
@@ -27,7 +28,14 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int cell_size) {
     if (!(std::abs(det) > 1e-30) || !std::isfinite(det))
         throw std::runtime_error("volume '" + v.name + "' has a degenerate (zero-scale) transform");
     v.world_to_array = v.array_to_world.inverse();
-    v.majorants = MajorantGrid(v.grid, cell_size);
+    v.voxel_length = float(std::cbrt(std::abs(det)));
+    OctreeParams p;
+    p.max_depth = octree_depth;
+    p.sigma_max = v.coeff.sigma_t.max();
+    p.world_scale = v.voxel_length;
+    auto t0 = std::chrono::steady_clock::now();
+    v.octree = Octree(v.grid, p);
+    v.build_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
 
 }  // namespace nimbus

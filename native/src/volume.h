@@ -5,7 +5,7 @@
 #include <memory>
 #include <string>
 #include "grid.h"
-#include "majorant_grid.h"
+#include "octree.h"
 #include "vecmath.h"
 
 namespace nimbus {
@@ -30,17 +30,19 @@ Coefficients principled_coefficients(const PrincipledVolume& p);
 struct Volume {
     std::string name;
     DenseGrid grid;
-    MajorantGrid majorants;
+    Octree octree;          // majorant / control hierarchy
     Affine world_to_array;  // world -> array coordinates of `grid`
     Affine array_to_world;
     Coefficients coeff;
+    float voxel_length = 1.0f;  // world length of one voxel (geometric mean over axes)
+    double build_seconds = 0.0;
 
     // Density at array coordinates (clamped at zero after interpolation, as Cycles).
     float density(Vec3 pa) const { return std::max(grid.trilinear(pa), 0.0f); }
 };
 
-// Build the derived data (majorant grid, inverse transform) once the grid,
-// its index->world map and the coefficients are set.
-void finalize_volume(Volume& v, const Affine& index_to_world, int cell_size);
+// Build the derived data (hierarchy, inverse transform) once the grid, its
+// index->world map and the coefficients are set.
+void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth);
 
 }  // namespace nimbus

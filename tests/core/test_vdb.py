@@ -35,8 +35,8 @@ def test_file_matches_array_exactly(core, tmp_path):
     core.native.write_vdb(str(p), {"density": a}, idx)
     vol_world = dict(vol, index_to_world=obj @ idx)
     o, d = (-2, -0.3, 0.05), (1, 0.1, 0.02)
-    from_array = core.native.estimate(scene([vol_world]), o, d, 0, 10, "ratio", 0, 2000, 1)
-    from_file = core.native.estimate(scene([vdb_volume(p, matrix=obj)]), o, d, 0, 10, "ratio", 0, 2000, 1)
+    from_array = core.native.estimate(scene([vol_world]), o, d, 0, 10, "ratio", 0, 2000, 1)[:, 0]
+    from_file = core.native.estimate(scene([vdb_volume(p, matrix=obj)]), o, d, 0, 10, "ratio", 0, 2000, 1)[:, 0]
     # Same random streams; only float rounding of the composed transforms differs.
     np.testing.assert_allclose(from_array, from_file, rtol=1e-4, atol=1e-6)
     assert from_file.mean() < 0.99
@@ -52,7 +52,7 @@ def test_active_tiles_are_read(core, tmp_path):
     assert g["active_voxels"] == 32 ** 3
     vol = vdb_volume(p, material={"density": 1.0, "color": (1, 1, 1)})
     # Along x through the block interior: tau = 1.0 * 32 voxels * 0.1 (ramps included).
-    t = core.native.estimate(scene([vol]), (-1, 1.55, 1.55), (1, 0, 0), 0, 10, "ratio", 0, 20000, 1)
+    t = core.native.estimate(scene([vol]), (-1, 1.55, 1.55), (1, 0, 0), 0, 10, "ratio", 0, 20000, 1)[:, 0]
     se = t.std(ddof=1) / np.sqrt(t.size)
     assert abs(t.mean() - np.exp(-3.2)) < 4 * se + 1e-6
 
