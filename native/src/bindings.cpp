@@ -238,6 +238,7 @@ py::dict stats_dict(const Stats& s) {
     d["shadow_rays"] = s.shadow_rays;
     d["scatter_events"] = s.scatter_events;
     d["nonfinite"] = s.nonfinite;
+    d["diverged"] = s.diverged;
     return d;
 }
 

@@ -6,6 +6,7 @@ namespace nimbus {
 Octree::Octree(const DenseGrid& g, const OctreeParams& p) {
     // Pyramid level 0: cell (i,j,k) spans voxels i..i+1 (what a lookup inside it reads).
     std::array<int, 3> cd{std::max(1, g.dims[0] - 1), std::max(1, g.dims[1] - 1), std::max(1, g.dims[2] - 1)};
+    const std::array<int, 3> cd0 = cd;
     std::vector<DensityBounds> level(size_t(cd[0]) * cd[1] * cd[2]);
     for (int k = 0; k < cd[2]; ++k)
         for (int j = 0; j < cd[1]; ++j)
@@ -58,6 +59,10 @@ Octree::Octree(const DenseGrid& g, const OctreeParams& p) {
     root_size_ = std::exp2(std::ceil(std::log2(ext)));
     OctreeParams params = p;
     params.max_depth = std::min(std::max(1, p.max_depth), kMaxDepth);
+    // Memory and build-time guard for extreme media (the cost model would
+    // refine optically huge gradients far below a voxel): a few nodes per cell.
+    const size_t cells = size_t(cd0[0]) * cd0[1] * cd0[2];
+    params.max_nodes = std::min(p.max_nodes, std::max<size_t>(size_t(1) << 16, 4 * cells));
     nodes_.reserve(1024);
     nodes_.resize(1);
     const float lo[3] = {0, 0, 0};
@@ -115,7 +120,10 @@ double Octree::build(const DenseGrid& g, int node, const float lo[3], float size
     // Children add at least one expected visit (two visits instead of one):
     // skip splitting when even residual-free children would not pay.
     const double max_gain = residual;
-    if (depth >= p.max_depth || max_gain < 2.0 * p.visit_cost || nodes_.size() + 8 > p.max_nodes) return leaf_cost;
+    // Sub-voxel nodes stop at 1/8 voxel: below that the trilinear patch is
+    // nearly linear and bounds hardly tighten.
+    if (depth >= p.max_depth || size <= 0.125f || max_gain < 2.0 * p.visit_cost || nodes_.size() + 8 > p.max_nodes)
+        return leaf_cost;
     const int first = int(nodes_.size());
     nodes_.resize(first + 8);
     nodes_[node].first_child = first;

@@ -58,9 +58,21 @@ inline float event_measure(EventRule rule, const RGB& mu, const RGB& w, int c) {
     return 0.0f;
 }
 
-inline void note_weight(const RGB& w, Stats& stats) {
+constexpr float kDivergedWeight = 1e20f;
+
+// Records the largest |weight|; returns false when the weights diverged (then
+// the path is ended with zero weight and counted: weighted trackers with
+// non-bounding majorants can grow without bound, which is what the stability
+// tests measure, and a NaN or Inf must never reach a pixel).
+inline bool note_weight(RGB& w, Stats& stats) {
     float m = std::max(std::abs(w[0]), std::max(std::abs(w[1]), std::abs(w[2])));
+    if (!(m <= kDivergedWeight)) {
+        ++stats.diverged;
+        w = RGB(0.0f);
+        return false;
+    }
     if (m > stats.max_weight) stats.max_weight = m;
+    return true;
 }
 
 }  // namespace
@@ -150,7 +162,11 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
                   if (weighted) {
                       const float k = sum / (mu_bar * pn);  // 1 / (mu_bar * P_n)
                       w = w * (mu_n * k);
-                      note_weight(w, stats);
+                      if (!note_weight(w, stats)) {
+                          out.type = FreePath::Absorb;
+                          out.t = t;
+                          return false;
+                      }
                   }
                   return true;
               }
@@ -198,8 +214,13 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
 namespace {
 
 // Unbiased Russian roulette once the estimate is small: survive with 1/2.
-inline bool roulette(RGB& T, int c, Rng& rng) {
+inline bool roulette(RGB& T, int c, Rng& rng, Stats& stats) {
     const float m = c >= 0 ? std::abs(T[c]) : std::max(std::abs(T[0]), std::max(std::abs(T[1]), std::abs(T[2])));
+    if (!(m <= kDivergedWeight)) {  // non-bounding majorants: ratio weights may grow
+        ++stats.diverged;
+        T = RGB(0.0f);
+        return false;
+    }
     if (m <= 0.0f) return false;
     if (m < 0.1f) {
         if (rng.uniform() < 0.5f) {
@@ -260,7 +281,7 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
                       ++stats.null_collisions;
                       if (c < 0 && p_real > 0.0f) {
                           T = T * ((RGB(mu_bar) - mu_t) * (1.0f / (mu_bar * (1.0f - p_real))));
-                          return roulette(T, c, rng);
+                          return roulette(T, c, rng, stats);
                       }
                       return true;
                   },
@@ -271,7 +292,7 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
                   [&](float, const Mix& mix, float mu_bar) {
                       ++stats.null_collisions;
                       T = T * ((RGB(mu_bar) - mix.mu_t()) * (1.0f / mu_bar));
-                      return roulette(T, c, rng);
+                      return roulette(T, c, rng, stats);
                   },
                   no_segment_hook);
             return T;
@@ -281,12 +302,14 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
                   [&](float, const Mix& mix, float mu_bar) {
                       ++stats.null_collisions;
                       T = T * ((RGB(mu_bar) - mix.mu_t()) * (1.0f / mu_bar));
-                      return roulette(T, c, rng);
+                      return roulette(T, c, rng, stats);
                   },
                   [&](float len, const RGB& mu_c) {
                       // Exact: no roulette here, it would only add variance to a closed form.
                       T = T * RGB(std::exp(-mu_c[0] * len), std::exp(-mu_c[1] * len), std::exp(-mu_c[2] * len));
-                      return (c >= 0 ? T[c] : T.max()) > 0.0f;
+                      // Non-bounding majorants make ratio weights signed: test |T|.
+                      return (c >= 0 ? std::abs(T[c])
+                                     : std::max(std::abs(T[0]), std::max(std::abs(T[1]), std::abs(T[2])))) > 0.0f;
                   });
             return T;
         default: break;
