@@ -16,7 +16,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "generated"
 sys.path.insert(0, str(HERE.parent / "addon"))
-VERSION = "6"  # bump when the scenes change
+VERSION = "7"  # bump when the scenes change
 
 
 # ---------------------------------------------------------------- procedural density
@@ -57,6 +57,9 @@ def cumulus(shape, seed, blobs):
     field *= np.clip((Z + 0.55) * 6.0, 0, 1)  # flat base
     noise = fbm(shape, rng)
     dens = np.clip((field - 0.35 * noise) * 4.0, 0.0, 1.0)  # noise erodes the edges: wisps
+    # Inside, density still varies (between 0.6 and 1): real clouds are never flat,
+    # and it is where a control (the local minimum) pays off.
+    dens *= 0.6 + 0.4 * fbm(shape, rng, base_cells=8, octaves=3)
     border = 2
     dens[:border], dens[-border:] = 0, 0
     dens[:, :border], dens[:, -border:] = 0, 0

@@ -2,7 +2,8 @@
 
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
         [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
-        [--out FILE.exr] [--stats FILE.json]
+        [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio]
+        [--octree-depth N] [--majorant-scale F] [--step VOXELS] [--out FILE.exr] [--stats FILE.json]
 
 The last line printed is the summary that scripts parse:
     nimbus: engine=<name> seconds=<s> spp=<n> lookups=<n, -1 for cycles> method=<name>
@@ -76,7 +77,13 @@ def build_parser():
     p.add_argument("--res", type=parse_res, help="resolution WxH")
     p.add_argument("--seed", type=non_negative_int)
     p.add_argument("--threads", type=non_negative_int, help="render threads (0 = all cores)")
-    p.add_argument("--method", help="Nimbus free-path method (auto, delta, ...)")
+    p.add_argument("--method", help="Nimbus free-path method (auto, delta, decomposition, spectral, "
+                   "spectral-decomposition, weighted-delta, ray-marching)")
+    p.add_argument("--spectral-scheme", choices=("max", "average", "history"))
+    p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio"))
+    p.add_argument("--octree-depth", type=int, choices=range(1, 17), metavar="1..16")
+    p.add_argument("--majorant-scale", type=positive_float, help="multiply majorants (< 1: non-bounding)")
+    p.add_argument("--step", type=positive_float, help="ray marching step in voxels")
     p.add_argument("--out", help="output EXR (a PNG preview is written beside it)")
     p.add_argument("--stats", help="write render counters to this JSON file")
     return p
@@ -154,6 +161,9 @@ def render(args):
         if args.method not in core.METHODS:
             raise SystemExit(f"nimbus: error: unknown method '{args.method}' (available: {', '.join(core.METHODS)})")
         ns.method = args.method
+    for opt in ("spectral_scheme", "shadow", "octree_depth", "majorant_scale", "step"):
+        if getattr(args, opt) is not None:
+            setattr(ns, opt, getattr(args, opt))
 
     if args.engine == "cycles":
         configure_cycles(scene, ns.samples, args.time_limit, ns.max_bounces, args.threads or 0)
@@ -197,6 +207,7 @@ def render(args):
         Path(args.stats).write_text(json.dumps({"engine": args.engine, "scene": str(blend), "seconds": seconds,
                                                 "spp": spp, "lookups": lookups, "method": method,
                                                 "stats": info.get("stats", {}),
+                                                "plan": info.get("plan", {}),
                                                 "warnings": info.get("warnings", []),
                                                 "errors": info.get("errors", [])}, indent=2))
     print(f"wrote {out}")

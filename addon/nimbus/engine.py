@@ -21,6 +21,11 @@ def render_settings(scene):
         "max_bounces": s.max_bounces,
         "seed": s.seed,
         "method": s.method,
+        "spectral_scheme": s.spectral_scheme,
+        "shadow": s.shadow,
+        "octree_depth": s.octree_depth,
+        "majorant_scale": s.majorant_scale,
+        "step": s.step,
         "threads": threads,
         "tile_size": s.tile_size,
     }
@@ -43,13 +48,18 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             session.cancel()
 
     # ------------------------------------------------------------------ helpers
-    def _write_rect(self, x, y, pixels, height):
-        """pixels: h x w x 4 rows top-down at (x, y) from the top; Blender counts rows bottom-up."""
+    def _write_rect(self, x, y, pixels, height, lookups=None):
+        """pixels: h x w x 4 rows top-down at (x, y) from the top; Blender counts rows bottom-up.
+        lookups: h x w density lookups per pixel for the Lookups pass."""
         h, w = pixels.shape[:2]
         result = self.begin_result(x, height - y - h, w, h)
+        passes = result.layers[0].passes
         rect = np.ascontiguousarray(pixels[::-1], dtype=np.float32)
-        result.layers[0].passes["Combined"].rect.foreach_set(rect.ravel())
+        passes["Combined"].rect.foreach_set(rect.ravel())
+        if lookups is not None and "Lookups" in passes:
+            passes["Lookups"].rect.foreach_set(np.ascontiguousarray(lookups[::-1], dtype=np.float32).ravel())
         self.end_result(result)
+        self._wrote_result = True
 
     def _report(self, severity, msg):
         """The one place messages reach the user: Blender's report (status bar,
@@ -62,7 +72,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         else:
             self.report({severity}, f"Nimbus: {msg}")
         print(f"Nimbus {severity.lower()}: {msg}", flush=True)
-        LAST_RENDER["errors" if severity == "ERROR" else "warnings"].append(msg)
+        LAST_RENDER.setdefault("errors" if severity == "ERROR" else "warnings", []).append(msg)
 
     def _user_cancelled(self):
         """Blender's test_break (Esc in the UI, or the job being stopped); a
@@ -73,10 +83,24 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         """Report an error and still write a result (Blender 5.0.1 crashes writing an EXR without one)."""
         self._report("ERROR", msg)
         LAST_RENDER.update(error=msg)
-        self._write_rect(0, 0, np.zeros((height, width, 4), np.float32), height)
+        if not getattr(self, "_wrote_result", False):
+            self._write_rect(0, 0, np.zeros((height, width, 4), np.float32), height)
 
     # ------------------------------------------------------------------ render
     def render(self, depsgraph):
+        self._wrote_result = False
+        try:
+            self._render(depsgraph)
+        except Exception as e:  # never leave Blender without a result: it crashes writing the file
+            import traceback
+            traceback.print_exc()
+            if self.session is not None:
+                self.session.cancel()
+                self.session = None
+            width, height = render_resolution(depsgraph.scene)
+            self._fail(f"internal error: {type(e).__name__}: {e}", width, height)
+
+    def _render(self, depsgraph):
         scene = depsgraph.scene
         width, height = render_resolution(scene)
         LAST_RENDER.clear()
@@ -93,6 +117,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             self._report(severity, msg)
 
         self.update_stats("Nimbus", "Loading volumes")
+        self.add_pass("Lookups", 1, "X")
         try:
             session = core.Session(desc)
         except (RuntimeError, ValueError, TypeError) as e:
@@ -100,6 +125,9 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             return
         for msg in session.warnings:
             self._report("WARNING", msg)
+        plan = session.plan
+        for model in plan["volumes"]:
+            print(f"Nimbus: {model}; shadow rays: {plan['shadow']}", flush=True)
 
         self.session = session
         t0 = time.perf_counter()
@@ -108,14 +136,16 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         while True:
             done = session.done  # read first: every tile finished before `done` is then drained below
             tiles = session.poll(0.0 if done else 0.1)
+            if tiles:
+                lookups = session.lookups_image()
             for (x, y, w, h) in tiles:
-                self._write_rect(x, y, session.read(x, y, w, h), height)
+                self._write_rect(x, y, session.read(x, y, w, h), height, lookups[y:y + h, x:x + w])
                 streamed += 1
             if tiles or done:
                 st = session.stats()
                 self.update_progress(session.progress)
-                self.update_stats("Nimbus", f"Method {session.method} | Samples {session.samples} | "
-                                  f"Tiles {streamed} | Lookups {st['lookups']:,}")
+                self.update_stats("Nimbus", f"{session.method} ({plan['shadow']} shadows) | "
+                                  f"Samples {session.samples} | Tiles {streamed} | Lookups {st['lookups']:,}")
             if done:
                 break
             if self._user_cancelled():
@@ -126,12 +156,19 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         # A progressive render may have refined tiles after they were streamed, and a cancelled
         # one must still hand Blender a result (Blender 5.0.1 crashes writing an EXR without one).
         if scene.nimbus.time_limit > 0 or streamed == 0:
-            self._write_rect(0, 0, session.image(), height)
+            self._write_rect(0, 0, session.image(), height, session.lookups_image())
         st = session.stats()
+        st["render_seconds"] = seconds
+        st["build_seconds"] = plan["build_seconds"]
         LAST_RENDER.update(seconds=seconds, spp=session.samples, lookups=st["lookups"], method=session.method,
-                           stats=st, cancelled=session.cancelled, tiles_streamed=streamed,
+                           stats=st, plan=plan, cancelled=session.cancelled, tiles_streamed=streamed,
                            threads=session.threads)
         self.session = None
+
+
+    def update_render_passes(self, scene=None, renderlayer=None):
+        self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
+        self.register_pass(scene, renderlayer, "Lookups", 1, "X", "VALUE")
 
 
 def register():

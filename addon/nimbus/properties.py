@@ -3,8 +3,26 @@ import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty
 
 METHOD_ITEMS = [
-    ("auto", "Automatic", "Pick the simplest exact tracker for each volume"),
+    ("auto", "Automatic", "The simplest exact tracker the scene needs: decomposition (or delta) tracking for "
+     "grey media, spectral decomposition tracking for chromatic media"),
     ("delta", "Delta Tracking", "Woodcock tracking; one colour channel per path on chromatic media"),
+    ("decomposition", "Decomposition Tracking", "Control (node minimum) sampled in closed form, residual tracked"),
+    ("spectral", "Spectral Tracking", "One path for all channels with per-channel weights"),
+    ("spectral-decomposition", "Spectral Decomposition", "Spectral tracking with a chromatic control"),
+    ("weighted-delta", "Weighted Delta Tracking", "Delta tracking with weights; unbiased with non-bounding "
+     "majorants"),
+    ("ray-marching", "Ray Marching (biased)", "Fixed-step baseline, biased; step in voxels"),
+]
+SCHEME_ITEMS = [
+    ("history", "History-Aware", "Probabilities from the average of weight x coefficient"),
+    ("average", "Average", "Probabilities from the channel average"),
+    ("max", "Maximum", "Probabilities from the channel maximum"),
+]
+SHADOW_ITEMS = [
+    ("auto", "Automatic", "Residual ratio tracking with decomposition methods, ratio tracking otherwise"),
+    ("track-length", "Track Length", "Delta tracking to the light (0 or 1)"),
+    ("ratio", "Ratio Tracking", "Product of null-collision probabilities"),
+    ("residual-ratio", "Residual Ratio Tracking", "Control in closed form, ratio tracking of the residual"),
 ]
 
 
@@ -19,6 +37,16 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
     method: EnumProperty(name="Method", description="Free-path sampling method", items=METHOD_ITEMS,
                          default="auto")
     tile_size: IntProperty(name="Tile Size", description="Tile edge in pixels", default=64, min=8, max=4096)
+    spectral_scheme: EnumProperty(name="Spectral Scheme", items=SCHEME_ITEMS, default="history",
+                                  description="How spectral tracking picks event probabilities")
+    shadow: EnumProperty(name="Shadow Rays", items=SHADOW_ITEMS, default="auto",
+                         description="Transmittance estimator for shadow rays")
+    octree_depth: IntProperty(name="Octree Depth", description="Largest depth of the adaptive majorant octree "
+                              "(1 = one node per volume)", default=12, min=1, max=16)
+    majorant_scale: FloatProperty(name="Majorant Scale", description="Multiplies every majorant; below 1 they "
+                                  "no longer bound the medium (for stability studies)", default=1.0, min=0.01,
+                                  max=100.0)
+    step: FloatProperty(name="Step", description="Ray marching step in voxels", default=1.0, min=0.01, max=1000.0)
 
 
 def register():

@@ -25,6 +25,13 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
         col.prop(settings, "max_bounces")
         col.prop(settings, "seed")
         col.prop(settings, "method")
+        if settings.method in ("spectral", "spectral-decomposition"):
+            col.prop(settings, "spectral_scheme")
+        if settings.method == "ray-marching":
+            col.prop(settings, "step")
+        col.prop(settings, "shadow")
+        col.prop(settings, "octree_depth")
+        col.prop(settings, "majorant_scale")
         col.prop(settings, "tile_size")
 
 

@@ -50,9 +50,9 @@ def test_tiles_streamed_during_render(tmp_path):
         calls = []
         E = nimbus_engine.NimbusRenderEngine
         orig = E._write_rect  # the engine's only begin_result/end_result pair
-        def counting(self, x, y, pixels, height):
+        def counting(self, x, y, pixels, *args):
             calls.append((x, y) + pixels.shape[:2])
-            return orig(self, x, y, pixels, height)
+            return orig(self, x, y, pixels, *args)
         E._write_rect = counting
         scene = bpy.context.scene
         scene.render.engine = "NIMBUS"
@@ -214,3 +214,86 @@ def test_readme_headless_script(tmp_path):
     run_python(code)
     img = read_exr(out)
     assert np.isfinite(img).all() and img.std() > 0
+
+
+def test_lookups_pass_in_multilayer_exr(tmp_path):
+    import OpenEXR
+    out = tmp_path / "ml.exr"
+    r = run_bpy_json(bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        scene = bpy.context.scene
+        scene.render.engine = "NIMBUS"
+        scene.nimbus.samples = 4
+        im = scene.render.image_settings
+        im.media_type = "MULTI_LAYER_IMAGE"
+        im.color_depth = "32"
+        scene.render.filepath = {str(out)!r}
+        scene.render.use_file_extension = False
+        bpy.ops.render.render(write_still=True)
+        result(lookups=nimbus_engine.LAST_RENDER["lookups"], plan=nimbus_engine.LAST_RENDER["plan"])
+    """))
+    with OpenEXR.File(str(out)) as f:
+        chans = {k: c.pixels for p in f.parts for k, c in p.channels.items()}
+    key = next(k for k in chans if "Lookups" in k)
+    assert r["lookups"] > 0
+    assert float(chans[key].sum()) == pytest.approx(r["lookups"], rel=1e-6)
+    assert r["plan"]["method"] in ("delta", "decomposition")
+
+
+def test_stats_json_and_tracker_flags(tmp_path):
+    stats = tmp_path / "s.json"
+    proc = render_cli("chromatic_small", "--spp", "2", "--method", "spectral", "--spectral-scheme", "max",
+                      "--shadow", "track-length", "--octree-depth", "4", "--out", tmp_path / "s.exr",
+                      "--stats", stats)
+    s = summary(proc)
+    assert s["method"] == "spectral"
+    d = json.loads(stats.read_text())
+    assert d["plan"]["scheme"] == "max" and d["plan"]["shadow"] == "track-length" and d["plan"]["spectral"]
+    for key in ("lookups", "node_visits", "real_collisions", "null_collisions", "paths", "max_weight",
+                "nonfinite", "build_seconds", "render_seconds"):
+        assert key in d["stats"], key
+    assert d["stats"]["lookups"] == int(s["lookups"]) and d["stats"]["nonfinite"] == 0
+
+
+def test_biased_combination_is_warned(tmp_path):
+    proc = render_cli("grey_small", "--spp", "1", "--method", "delta", "--majorant-scale", "0.5",
+                      "--out", tmp_path / "b.exr")
+    assert "biased" in proc.stdout
+
+
+def test_decomposition_saves_lookups_on_the_cloud(tmp_path):
+    # Shipped cloud, equal samples: decomposition makes fewer lookups than delta
+    # over the same hierarchy, and both fewer than with one node per volume.
+    look = {}
+    for method in ("delta", "decomposition"):
+        for depth in (1, 12):
+            proc = render_cli("cloud", "--res", "96x54", "--spp", "4", "--method", method, "--octree-depth", depth,
+                              "--out", tmp_path / "l.exr")
+            look[method, depth] = int(summary(proc)["lookups"])
+    assert look["decomposition", 12] < look["delta", 12] < look["delta", 1], look
+    assert look["decomposition", 12] < look["decomposition", 1], look
+
+
+def test_internal_error_is_reported_and_image_written(tmp_path):
+    out = tmp_path / "e.exr"
+    r = run_bpy_json(bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        E = nimbus_engine.NimbusRenderEngine
+        E._write_rect_orig = E._write_rect
+        calls = []
+        def write_once_then_fail(self, *a, **k):  # the first tile breaks, the fallback result must still come
+            calls.append(1)
+            if len(calls) == 1:
+                raise ValueError("simulated failure")
+            return E._write_rect_orig(self, *a, **k)
+        E._write_rect = write_once_then_fail
+        scene = bpy.context.scene
+        scene.render.engine = "NIMBUS"
+        scene.nimbus.samples = 2
+        scene.render.image_settings.file_format = "OPEN_EXR"
+        scene.render.filepath = {str(out)!r}
+        bpy.ops.render.render(write_still=True)
+        result(errors=nimbus_engine.LAST_RENDER.get("errors"))
+    """))
+    assert any("simulated failure" in e for e in r["errors"]), r
+    assert out.is_file()

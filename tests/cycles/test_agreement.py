@@ -36,7 +36,8 @@ def renders(tmp_path_factory):
             out = tmp_path_factory.mktemp(f"{scene}_{engine}") / "img.exr"
             args = [scene, "--engine", engine, "--spp", SPP, "--max-bounces", BOUNCES, "--out", out]
             if method:
-                args += ["--method", method]
+                name, _, scheme = method.partition(":")
+                args += ["--method", name] + (["--spectral-scheme", scheme] if scheme else [])
             s = summary(render_cli(*args))
             assert int(s["spp"]) == SPP
             cache[key] = read_exr(out)
@@ -44,12 +45,17 @@ def renders(tmp_path_factory):
     return get
 
 
+# Every unbiased method must converge to Cycles' image.
+METHODS = ["delta", "decomposition", "spectral", "spectral:max", "spectral:average", "spectral-decomposition",
+           "weighted-delta", "auto"]
+
+
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("scene", ["grey_small", "chromatic_small"])
-def test_nimbus_matches_cycles(renders, scene):
+def test_nimbus_matches_cycles(renders, scene, method):
     img_c = renders(scene, "cycles")
-    img_n = renders(scene, "nimbus", "delta")
-    # The scenes are meant to test something: a volume fills much of the frame,
-    # and the chromatic one really is chromatic.
+    img_n = renders(scene, "nimbus", method)
+    # The scenes are meant to test something: a volume fills much of the frame.
     assert (np.abs(img_c - img_c[0, 0]).max(axis=2) > 0.02).mean() > 0.3
     compare(img_n, img_c)
 
