@@ -7,6 +7,8 @@ Scenes:
   cloud            the default scene: a cumulus cloud under a sun and a blue sky
   grey_small       a small grey cloud (Cycles comparison tests), shifted perspective camera
   chromatic_small  the same cloud with non-grey Color and Absorption Color, orthographic camera
+  chromatic_cloud  the default cloud with a chromatic material (benchmark)
+  fog              sparse fog around a dense core (benchmark)
 """
 import sys
 from pathlib import Path
@@ -16,7 +18,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "generated"
 sys.path.insert(0, str(HERE.parent / "addon"))
-VERSION = "7"  # bump when the scenes change
+VERSION = "8"  # bump when the scenes change
 
 
 # ---------------------------------------------------------------- procedural density
@@ -65,6 +67,28 @@ def cumulus(shape, seed, blobs):
     dens[:, :border], dens[:, -border:] = 0, 0
     dens[:, :, :border], dens[:, :, -border:] = 0, 0
     return dens.astype(np.float32)
+
+
+def fog_with_core(shape, seed):
+    """Sparse fog (low, noisy density everywhere) around a dense core."""
+    rng = np.random.default_rng(seed)
+    axes = [np.linspace(-1, 1, n) for n in shape]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    fog = 0.04 + 0.06 * fbm(shape, rng, base_cells=3, octaves=3)
+    r = np.sqrt((X * 1.5) ** 2 + (Y * 1.0) ** 2 + ((Z + 0.2) * 1.2) ** 2)
+    core = np.clip((0.45 - r) * 8.0, 0.0, 1.0) * (0.7 + 0.3 * fbm(shape, rng, base_cells=6, octaves=2))
+    dens = np.maximum(fog, core)
+    dens[:1], dens[-1:], dens[:, :1], dens[:, -1:], dens[:, :, :1], dens[:, :, -1:] = 0, 0, 0, 0, 0, 0
+    return dens.astype(np.float32)
+
+
+def write_vdb(path, dens, voxel):
+    from nimbus import core
+    n = np.array(dens.shape, float)
+    m = np.eye(4)
+    m[:3, :3] *= voxel
+    m[:3, 3] = -0.5 * (n - 1) * voxel  # centred on the object origin
+    core.native.write_vdb(str(path), {"density": dens}, m.tolist())
 
 
 def write_cloud_vdb(path, shape, voxel, seed, blobs):
@@ -164,6 +188,17 @@ def build_all():
                 {"location": (0.0, -4.0, 0.0), "rotation": (np.radians(90), 0, 0),
                  "data": {"type": "ORTHO", "ortho_scale": 1.5}},
                 (40, 40), SUN, SKY, samples=64, bounces=4)
+    # Benchmark scenes (python3 build.py bench): the cloud again, chromatic, and a fog.
+    build_blend(OUT / "chromatic_cloud.blend", "cloud.vdb",
+                {"density": 18.0, "color": (0.95, 0.75, 0.5), "absorption_color": (0.1, 0.3, 0.6),
+                 "anisotropy": 0.5},
+                {"location": (0.0, -6.5, 0.6), "rotation": (np.radians(86), 0, 0), "data": {"lens": 50}},
+                (320, 180), SUN, SKY, samples=64, bounces=8)
+    write_vdb(OUT / "fog.vdb", fog_with_core((96, 64, 48), seed=11), 0.06)
+    build_blend(OUT / "fog.blend", "fog.vdb",
+                {"density": 4.0, "color": (0.9, 0.9, 0.9), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.2},
+                {"location": (0.0, -7.0, 0.3), "rotation": (np.radians(88), 0, 0), "data": {"lens": 40}},
+                (320, 180), SUN, SKY, samples=64, bounces=8)
     (OUT / "VERSION").write_text(VERSION)
 
 
@@ -173,7 +208,8 @@ def is_stale():
         return True
     newest = Path(__file__).stat().st_mtime
     return any(not (OUT / f).is_file() or (OUT / f).stat().st_mtime < newest
-               for f in ("cloud.blend", "grey_small.blend", "chromatic_small.blend", "cloud.vdb", "small_cloud.vdb"))
+               for f in ("cloud.blend", "grey_small.blend", "chromatic_small.blend", "chromatic_cloud.blend",
+                         "fog.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb"))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,426 @@
+"""Speed against accuracy, side by side in one process (python3 build.py bench).
+
+    python -m nimbus.bench [--quick] [--scenes a,b] [--threads T] [--out DIR]
+
+Writes DIR/report.md (default bench/results/<date>[-quick]/), PNG charts and
+results.json. Timings are ratios measured in this one run on this machine.
+"""
+import argparse
+import datetime
+import hashlib
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+GENERATED = REPO / "blender_scenes" / "generated"
+CACHE = REPO / "bench" / "cache"
+SCENES = {
+    "cloud": "grey cloud under sun and sky",
+    "chromatic_cloud": "chromatic cloud (non-grey Color and Absorption Color)",
+    "fog": "sparse fog with a dense core",
+}
+METHODS = [
+    ("delta", {"method": "delta"}),
+    ("decomposition", {"method": "decomposition"}),
+    ("spectral-max", {"method": "spectral", "spectral_scheme": "max"}),
+    ("spectral-average", {"method": "spectral", "spectral_scheme": "average"}),
+    ("spectral-history", {"method": "spectral", "spectral_scheme": "history"}),
+    ("spectral-decomposition", {"method": "spectral-decomposition"}),
+    ("weighted-delta", {"method": "weighted-delta"}),
+    ("ray-marching", {"method": "ray-marching", "step": 1.0}),
+    ("auto", {"method": "auto"}),
+]
+PROFILES = {
+    "quick": {"res": (96, 54), "budgets": [0.3, 0.6, 1.2], "ref_spp": 256, "cycles_ref_spp": 128,
+              "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000},
+    "full": {"res": (160, 90), "budgets": [0.5, 1.0, 2.0, 4.0, 8.0], "ref_spp": 2048, "cycles_ref_spp": 512,
+             "depth_spp": 16, "throughput_spp": 32, "stress_n": 20000},
+}
+BOUNCES = 8
+EPS = 0.01  # relative MSE: mean((x - ref)^2 / (ref^2 + EPS))
+
+
+def log(msg):
+    print(f"[bench] {msg}", flush=True)
+
+
+def rel_mse(img, ref):
+    return float(np.mean((img[..., :3] - ref[..., :3]) ** 2 / (ref[..., :3] ** 2 + EPS)))
+
+
+def code_version():
+    h = hashlib.sha256()
+    for p in sorted((REPO / "native" / "src").glob("*")) + sorted((REPO / "addon" / "nimbus" / "export").glob("*.py")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+# ---------------------------------------------------------------- renderers
+
+class Bench:
+    def __init__(self, profile, threads):
+        import bpy  # noqa: F401  (Blender owns the scene files)
+        import nimbus
+        nimbus.register()
+        from nimbus import core
+        self.core = core
+        self.p = profile
+        self.threads = threads
+
+    def open(self, scene):
+        import bpy
+        bpy.ops.wm.open_mainfile(filepath=str(GENERATED / f"{scene}.blend"))
+        s = bpy.context.scene
+        s.render.resolution_x, s.render.resolution_y = self.p["res"]
+        s.render.resolution_percentage = 100
+        return s
+
+    def export(self, scene):
+        import bpy
+        from nimbus.export import export_scene
+        self.open(scene)
+        desc, _ = export_scene(bpy.context.evaluated_depsgraph_get(), {})
+        return desc
+
+    def nimbus(self, desc, settings):
+        """Returns (image, stats, plan, wall seconds incl. scene build, spp)."""
+        d = dict(desc)
+        s = {"max_bounces": BOUNCES, "threads": self.threads, "seed": 1, "tile_size": 16}
+        s.update(settings)
+        d["settings"] = s
+        # Wall time includes loading the VDB and building the hierarchy, as
+        # Cycles' includes its scene sync; the curves use these real times.
+        t0 = time.perf_counter()
+        sess = self.core.Session(d)
+        sess.start()
+        sess.wait()
+        wall = time.perf_counter() - t0
+        st = sess.stats()
+        st["render_seconds"] = sess.seconds
+        return sess.image(), st, sess.plan, wall, sess.samples
+
+    def cycles(self, scene, spp=None, time_limit=None):
+        import bpy
+        from nimbus.cli import configure_cycles
+        s = self.open(scene)
+        configure_cycles(s, spp or 1, time_limit, BOUNCES, self.threads)
+        s.render.threads_mode = "FIXED" if self.threads else "AUTO"
+        if self.threads:
+            s.render.threads = self.threads
+        im = s.render.image_settings
+        im.file_format = "OPEN_EXR"
+        im.color_depth = "32"
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "c.exr"
+            s.render.filepath = str(out)
+            s.render.use_file_extension = False
+            t0 = time.perf_counter()
+            bpy.ops.render.render(write_still=True)
+            wall = time.perf_counter() - t0
+            import OpenEXR
+            with OpenEXR.File(str(out)) as f:
+                img = np.array(f.parts[0].channels["RGBA"].pixels, np.float64)
+        return img, wall
+
+
+# ---------------------------------------------------------------- experiments
+
+def reference(b, scene, desc):
+    key = hashlib.sha256(((GENERATED / f"{scene}.blend").read_bytes() + code_version().encode()
+                          + repr((b.p["res"], b.p["ref_spp"], BOUNCES)).encode())).hexdigest()[:20]
+    path = CACHE / f"{scene}-{key}.npz"
+    if path.is_file():
+        z = np.load(path)
+        return z["nimbus"], z["cycles"], float(z["seconds"]), True
+    log(f"{scene}: reference ({b.p['ref_spp']} spp, auto) and Cycles cross-check ({b.p['cycles_ref_spp']} spp)")
+    ref, _, _, secs, _ = b.nimbus(desc, {"method": "auto", "spp": b.p["ref_spp"]})
+    cyc, _ = b.cycles(scene, spp=b.p["cycles_ref_spp"])
+    CACHE.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, nimbus=ref, cycles=cyc, seconds=secs)
+    return ref, cyc, secs, False
+
+
+def convergence(b, scene, desc, ref):
+    rows = []
+    for name, settings in METHODS:
+        for budget in b.p["budgets"]:
+            img, st, plan, wall, spp = b.nimbus(desc, dict(settings, time_limit=budget, spp=1 << 20))
+            rows.append({"method": name, "budget": budget, "seconds": wall, "spp": spp,
+                         "rel_mse": rel_mse(img, ref), "lookups": st["lookups"], "chosen": plan["method"]})
+        log(f"{scene}: {name} done")
+    for budget in b.p["budgets"]:
+        img, wall = b.cycles(scene, time_limit=budget)
+        rows.append({"method": "cycles", "budget": budget, "seconds": wall, "spp": -1,
+                     "rel_mse": rel_mse(img, ref), "lookups": -1, "chosen": "cycles"})
+    log(f"{scene}: cycles done")
+    return rows
+
+
+def at_budget(rows, method, budget):
+    """Relative MSE at a sampling-time budget (both renderers honour the same time limit)."""
+    return next(r["rel_mse"] for r in rows if r["method"] == method and r["budget"] == budget)
+
+
+def wall_at_budget(rows, method, budget):
+    return next(r["seconds"] for r in rows if r["method"] == method and r["budget"] == budget)
+
+
+def depth_table(b, desc, costs):
+    rows = []
+    for depth in (1, 4, 8, 16):
+        for method in ("delta", "decomposition"):
+            _, st, plan, wall, _ = b.nimbus(desc, {"method": method, "octree_depth": depth, "spp": b.p["depth_spp"],
+                                                  "shadow": "ratio" if method == "delta" else "residual-ratio"})
+            t_lookup = st["lookups"] * costs["lookup_ns"] * 1e-9
+            t_visit = st["node_visits"] * costs["visit_ns"] * 1e-9
+            busy = st["render_seconds"] * max(1, b.threads or 2)  # thread-seconds
+            rows.append({"depth": depth, "method": method, "node_visits": st["node_visits"],
+                         "lookups": st["lookups"], "seconds": st["render_seconds"],
+                         "t_lookups": t_lookup, "t_traversal": t_visit,
+                         "t_rest": max(0.0, busy - t_lookup - t_visit)})
+    return rows
+
+
+def throughput(b, desc, costs):
+    out = {}
+    for threads in (1, 2):
+        _, st, plan, _, spp = b.nimbus(desc, {"method": "auto", "spp": b.p["throughput_spp"], "threads": threads})
+        out[threads] = (st, plan)
+    st, plan = out[2]
+    w, h = b.p["res"]
+    image_bytes = w * h * 4 * 4 * 2
+    return {
+        "samples_per_s": st["paths"] / st["render_seconds"],
+        "samples_per_s_1_thread": out[1][0]["paths"] / out[1][0]["render_seconds"],
+        "scaling_2_over_1": (st["paths"] / st["render_seconds"]) / (out[1][0]["paths"] / out[1][0]["render_seconds"]),
+        "lookups_per_s": st["lookups"] / st["render_seconds"],
+        "ns_per_lookup": costs["lookup_ns"], "ns_per_node_visit": costs["visit_ns"],
+        "lookups_per_real_collision": st["lookups"] / max(1, st["real_collisions"]),
+        "grid_bytes": plan["grid_bytes"], "octree_bytes": plan["octree_bytes"], "vdb_bytes": plan["vdb_bytes"],
+        "image_bytes": image_bytes,
+        "memory_ratio": (plan["grid_bytes"] + plan["octree_bytes"]) / max(1, plan["vdb_bytes"]),
+    }
+
+
+def stability(n):
+    sys.path.insert(0, str(REPO / "tests" / "core"))
+    from nimbus import core
+    import stress
+    return stress.record(core, n=n)
+
+
+# ---------------------------------------------------------------- charts and report
+
+def charts(out, results, cmd):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    figs = {}
+    for scene, res in results["scenes"].items():
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        for name in [m for m, _ in METHODS] + ["cycles"]:
+            pts = sorted((r["budget"], r["rel_mse"]) for r in res["convergence"] if r["method"] == name)
+            style = {"color": "black", "linewidth": 2.5} if name == "cycles" else {}
+            ax.loglog([p[0] for p in pts], [p[1] for p in pts], marker="o", markersize=3, label=name, **style)
+        ax.set_xlabel("sampling time limit, seconds (same for both renderers)")
+        ax.set_ylabel("relative MSE")
+        ax.set_title(f"{scene}: {SCENES[scene]}")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        f = f"convergence_{scene}.png"
+        fig.savefig(out / f, dpi=110)
+        plt.close(fig)
+        figs[scene] = f
+    # Equal-time bars
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    names = [m for m, _ in METHODS] + ["cycles"]
+    width = 0.8 / max(1, len(results["scenes"]))
+    for i, (scene, res) in enumerate(results["scenes"].items()):
+        vals = [res["equal_time"][n] for n in names]
+        ax.bar(np.arange(len(names)) + i * width, vals, width, label=scene)
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, rotation=35, ha="right", fontsize=8)
+    ax.set_ylabel(f"relative MSE at {results['equal_time_budget']} s")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "equal_time.png", dpi=110)
+    plt.close(fig)
+    figs["equal_time"] = "equal_time.png"
+    # Stability
+    rows = results["stability"]
+    media = sorted({r["medium"] for r in rows})
+    methods = [m for m in dict.fromkeys(r["method"] for r in rows)]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for k, (key, label) in enumerate((("max_weight", "largest |weight|"), ("variance", "variance (max over channels)"))):
+        ax = axes[k]
+        w = 0.8 / len(media)
+        for i, m in enumerate(media):
+            vals = []
+            for meth in methods:
+                r = next(r for r in rows if r["medium"] == m and r["method"] == meth)
+                v = r[key] if key == "max_weight" else max(r[key])
+                vals.append(max(v, 1e-12))
+            ax.bar(np.arange(len(methods)) + i * w, vals, w, label=m)
+        ax.set_yscale("log")
+        ax.set_xticks(np.arange(len(methods)) + 0.4 - w / 2, methods, rotation=45, ha="right", fontsize=7)
+        ax.set_title(label)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "stability.png", dpi=110)
+    plt.close(fig)
+    figs["stability"] = "stability.png"
+    return figs
+
+
+def targets(results):
+    t = []
+    scenes = results["scenes"]
+    ok = all(r["equal_time"]["auto"] <= 0.5 * r["equal_time"]["cycles"] for r in scenes.values())
+    t.append(("Equal-time relative MSE of auto at most half of Cycles' on every benchmark scene", ok))
+    if "chromatic_cloud" in scenes:
+        e = scenes["chromatic_cloud"]["equal_time"]
+        t.append(("Chromatic cloud: spectral-decomposition at most 1/3.5 of delta's equal-time MSE",
+                  e["spectral-decomposition"] <= e["delta"] / 3.5))
+    dt = results.get("depth_table", [])
+    deep = [(r["depth"], r["method"], r["lookups"]) for r in dt if r["depth"] >= 8]
+    if deep:
+        ok = all(next(x[2] for x in deep if x[0] == d and x[1] == "decomposition")
+                 <= 0.5 * next(x[2] for x in deep if x[0] == d and x[1] == "delta") for d in {x[0] for x in deep})
+        t.append(("Cloud, depth >= 8: decomposition at most half the lookups of delta", ok))
+    tp = results["throughput"]
+    t.append(("Average density lookup <= 25 ns", tp["ns_per_lookup"] <= 25.0))
+    t.append(("2 threads at least 1.8x the throughput of 1", tp["scaling_2_over_1"] >= 1.8))
+    t.append(("Peak memory at most twice the VDB's in-core size plus image buffers",
+              tp["grid_bytes"] + tp["octree_bytes"] + tp["image_bytes"] <= 2 * tp["vdb_bytes"] + tp["image_bytes"]))
+    return t
+
+
+def report(out, results, figs, cmd):
+    L = [f"# Nimbus benchmark ({results['profile']})", "",
+         f"Reproduce everything below: `{cmd}`", "",
+         f"Date {results['date']}, code {results['code']}, threads {results['threads']}, resolution "
+         f"{results['res'][0]}x{results['res'][1]}, {BOUNCES} bounces. Times are wall-clock seconds of this one run, "
+         "Nimbus and Cycles side by side in one process; compare ratios, not absolute numbers.", "",
+         "## Targets", ""]
+    for text, ok in targets(results):
+        L.append(f"- {'**met**' if ok else '**not met**'}: {text}")
+    L += ["", "## References", "",
+          "| scene | reference | Cycles cross-check: relative MSE | channel means (Nimbus / Cycles) |",
+          "|---|---|---|---|"]
+    for scene, r in results["scenes"].items():
+        a = r["reference"]
+        L.append(f"| {scene} | auto, {results['ref_spp']} spp ({a['seconds']:.1f} s) | {a['rel_mse_vs_cycles']:.2e} "
+                 f"(Cycles at {results['cycles_ref_spp']} spp) | "
+                 f"{' '.join(f'{m:.4f}' for m in a['mean_nimbus'])} / {' '.join(f'{m:.4f}' for m in a['mean_cycles'])} |")
+    L += ["", f"## Equal time ({results['equal_time_budget']} s of sampling)", "",
+          f"Command: `{cmd}`", "", f"![equal time]({figs['equal_time']})", "",
+          "Relative MSE against the reference when both renderers sample for the same time limit; ratios per scene "
+          f"in the order {', '.join(results['scenes'])}. Wall time adds scene set-up (Nimbus: VDB load and octree; "
+          "Cycles: scene sync), shown in the last column.", "",
+          "| method | " + " | ".join(results["scenes"]) + " | ratio to Cycles | ratio to delta | wall seconds |",
+          "|---|" + "---|" * (len(results["scenes"]) + 3)]
+    for name in [m for m, _ in METHODS] + ["cycles"]:
+        vals = [r["equal_time"][name] for r in results["scenes"].values()]
+        rc = [r["equal_time"][name] / r["equal_time"]["cycles"] for r in results["scenes"].values()]
+        rd = [r["equal_time"][name] / r["equal_time"]["delta"] for r in results["scenes"].values()]
+        wall = [r["wall_at_equal_time"][name] for r in results["scenes"].values()]
+        L.append(f"| {name} | " + " | ".join(f"{v:.2e}" for v in vals) + " | " + ", ".join(f"{x:.3g}" for x in rc)
+                 + " | " + ", ".join(f"{x:.3g}" for x in rd) + " | " + ", ".join(f"{x:.1f}" for x in wall) + " |")
+    L += ["", "## Convergence", ""]
+    for scene in results["scenes"]:
+        L += [f"Command: `{cmd.split(' --scenes')[0]} --scenes {scene}`", "", f"![{scene}]({figs[scene]})", ""]
+    if results.get("depth_table"):
+        L += ["## Octree depth on the cloud (the seed's table)", "",
+              f"Command: `{cmd.split(' --scenes')[0]} --scenes cloud`", "",
+              "Time split estimated from the counters times the measured unit costs "
+              f"({results['throughput']['ns_per_lookup']:.1f} ns per lookup, "
+              f"{results['throughput']['ns_per_node_visit']:.1f} ns per node visit), in thread-seconds.", "",
+              "| depth | node visits (delta / decomp) | lookups delta | lookups decomposition | time lookups d / dc | "
+              "time traversal d / dc | rest d / dc |", "|---|---|---|---|---|---|---|"]
+        for depth in (1, 4, 8, 16):
+            d = next(r for r in results["depth_table"] if r["depth"] == depth and r["method"] == "delta")
+            c = next(r for r in results["depth_table"] if r["depth"] == depth and r["method"] == "decomposition")
+            L.append(f"| {depth} | {d['node_visits']:,} / {c['node_visits']:,} | {d['lookups']:,} | {c['lookups']:,} | "
+                     f"{d['t_lookups']:.3f} / {c['t_lookups']:.3f} s | {d['t_traversal']:.3f} / {c['t_traversal']:.3f} s"
+                     f" | {d['t_rest']:.3f} / {c['t_rest']:.3f} s |")
+    tp = results["throughput"]
+    L += ["", "## Throughput (cloud, auto)", "", f"Command: `{cmd.split(' --scenes')[0]} --scenes cloud`", "",
+          f"- samples/s: {tp['samples_per_s']:,.0f} (1 thread: {tp['samples_per_s_1_thread']:,.0f}; "
+          f"2 threads / 1 thread = {tp['scaling_2_over_1']:.2f})",
+          f"- lookups/s: {tp['lookups_per_s']:,.0f}; {tp['ns_per_lookup']:.1f} ns per lookup at random points; "
+          f"{tp['ns_per_node_visit']:.1f} ns per node visit",
+          f"- lookups per real collision: {tp['lookups_per_real_collision']:.2f}",
+          f"- memory: dense grid {tp['grid_bytes'] / 1e6:.2f} MB + octree {tp['octree_bytes'] / 1e6:.2f} MB vs the "
+          f"VDB's in-core size {tp['vdb_bytes'] / 1e6:.2f} MB (ratio {tp['memory_ratio']:.2f}); image buffers "
+          f"{tp['image_bytes'] / 1e6:.2f} MB", ""]
+    L += ["## Stability on stress media", "", f"Command: `{cmd}`", "", f"![stability]({figs['stability']})", "",
+          "| medium | method | mean (R G B) | exact | largest weight | NaN/Inf | diverged |", "|---|---|---|---|---|---|---|"]
+    for r in results["stability"]:
+        L.append(f"| {r['medium']} | {r['method']} | {' '.join(f'{v:.4f}' for v in r['mean'])} | "
+                 f"{' '.join(f'{v:.4f}' for v in r['exact'])} | {r['max_weight']:.3g} | {r['nonfinite']} | "
+                 f"{r['diverged']} |")
+    (out / "report.md").write_text("\n".join(L) + "\n")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="build.py bench")
+    ap.add_argument("--quick", action="store_true", help="small images and budgets (a smoke run, < 5 minutes)")
+    ap.add_argument("--scenes", default=",".join(SCENES), help="comma-separated: " + ", ".join(SCENES))
+    ap.add_argument("--threads", type=int, default=0, help="render threads (0 = all cores)")
+    ap.add_argument("--out", help="output folder (default bench/results/<date>[-quick])")
+    args = ap.parse_args(argv)
+    scenes = [s for s in args.scenes.split(",") if s]
+    for s in scenes:
+        if s not in SCENES:
+            raise SystemExit(f"bench: unknown scene '{s}' (available: {', '.join(SCENES)})")
+    profile = "quick" if args.quick else "full"
+    p = PROFILES[profile]
+    date = datetime.date.today().isoformat()
+    out = Path(args.out) if args.out else REPO / "bench" / "results" / (date + ("-quick" if args.quick else ""))
+    out.mkdir(parents=True, exist_ok=True)
+    cmd = "python3 build.py bench" + (" --quick" if args.quick else "") + \
+        (f" --scenes {','.join(scenes)}" if scenes != list(SCENES) else "") + \
+        (f" --threads {args.threads}" if args.threads else "")
+
+    b = Bench(p, args.threads)
+    results = {"profile": profile, "date": date, "code": code_version(), "threads": args.threads or "all",
+               "res": p["res"], "ref_spp": p["ref_spp"], "cycles_ref_spp": p["cycles_ref_spp"],
+               "equal_time_budget": p["budgets"][-1], "scenes": {}}
+    for scene in scenes:
+        desc = b.export(scene)
+        ref, cyc, secs, cached = reference(b, scene, desc)
+        conv = convergence(b, scene, desc, ref)
+        names = [m for m, _ in METHODS] + ["cycles"]
+        results["scenes"][scene] = {
+            "reference": {"seconds": secs, "cached": cached, "rel_mse_vs_cycles": rel_mse(cyc, ref),
+                          "mean_nimbus": ref[..., :3].mean(axis=(0, 1)).tolist(),
+                          "mean_cycles": cyc[..., :3].mean(axis=(0, 1)).tolist()},
+            "convergence": conv,
+            "equal_time": {n: at_budget(conv, n, p["budgets"][-1]) for n in names},
+            "wall_at_equal_time": {n: wall_at_budget(conv, n, p["budgets"][-1]) for n in names},
+        }
+    cloud = b.export("cloud")
+    costs = b.core.native.unit_costs(dict(cloud, settings={}), 2_000_000 if not args.quick else 500_000)
+    results["throughput"] = throughput(b, cloud, costs)
+    results["depth_table"] = depth_table(b, cloud, costs) if "cloud" in scenes else []
+    log("stability")
+    results["stability"] = stability(p["stress_n"])
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    figs = charts(out, results, cmd)
+    report(out, results, figs, cmd)
+    log(f"wrote {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    import os
+    code = main()
+    sys.stdout.flush()
+    os._exit(code)
