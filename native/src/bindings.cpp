@@ -3,6 +3,7 @@
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
+#include <chrono>
 #include <sstream>
 #include <stdexcept>
 #include "session.h"
@@ -329,6 +330,63 @@ py::dict plan_dict(const Scene& s) {
     d["octree_depth"] = s.settings.octree_depth;
     d["volumes"] = s.plan.volume_models;
     d["build_seconds"] = s.build_seconds;
+    size_t grid_bytes = 0, octree_bytes = 0, vdb_bytes = 0;
+    for (const Volume& v : s.volumes) {
+        grid_bytes += v.grid.bytes();
+        octree_bytes += v.octree.nodes().size() * sizeof(OctreeNode);
+        vdb_bytes += v.grid.vdb_bytes;
+    }
+    d["grid_bytes"] = grid_bytes;
+    d["octree_bytes"] = octree_bytes;
+    d["vdb_bytes"] = vdb_bytes;
+    return d;
+}
+
+// Unit costs for the benchmark's time breakdown: nanoseconds per density
+// lookup at random points inside volume 0, and per octree node visit along
+// random rays through it (single thread).
+py::dict unit_costs(const py::dict& scene_dict, int n, uint64_t seed) {
+    auto scene = build_scene(scene_dict);
+    if (scene->volumes.empty()) fail("unit_costs needs a volume");
+    const Volume& v = scene->volumes[0];
+    double lookup_ns, visit_ns;
+    uint64_t visits = 0;
+    {
+        py::gil_scoped_release nogil;
+        Rng rng(seed, 1, 2);
+        std::vector<Vec3> pts(static_cast<size_t>(n));
+        for (auto& p : pts)
+            p = Vec3(rng.uniform() * (v.grid.dims[0] - 1), rng.uniform() * (v.grid.dims[1] - 1),
+                     rng.uniform() * (v.grid.dims[2] - 1));
+        volatile float sink = 0;
+        auto t0 = std::chrono::steady_clock::now();
+        float acc = 0;
+        for (const Vec3& p : pts) acc += v.density(p);
+        auto t1 = std::chrono::steady_clock::now();
+        sink = acc;
+        (void)sink;
+        lookup_ns = std::chrono::duration<double, std::nano>(t1 - t0).count() / n;
+        Stats st;
+        const int rays = std::max(1, n / 100);
+        const float* ext = v.octree.extent();
+        t0 = std::chrono::steady_clock::now();
+        for (int i = 0; i < rays; ++i) {
+            Vec3 o(rng.uniform() * ext[0], rng.uniform() * ext[1], rng.uniform() * ext[2]);
+            Vec3 d = normalize(Vec3(rng.uniform() - 0.5f, rng.uniform() - 0.5f, rng.uniform() - 0.5f));
+            OctreeWalker w(v.octree, o, d, -1e30f, 1e30f);
+            float a, b;
+            DensityBounds bb;
+            while (w.next(a, b, bb, st)) {
+            }
+        }
+        t1 = std::chrono::steady_clock::now();
+        visits = st.node_visits;
+        visit_ns = std::chrono::duration<double, std::nano>(t1 - t0).count() / std::max<uint64_t>(1, visits);
+    }
+    py::dict d;
+    d["lookup_ns"] = lookup_ns;
+    d["visit_ns"] = visit_ns;
+    d["visits_measured"] = visits;
     return d;
 }
 
@@ -429,6 +487,7 @@ PYBIND11_MODULE(_nimbus_core, m) {
     m.def("estimate", &estimate, py::arg("scene"), py::arg("origin"), py::arg("direction"), py::arg("tmin"),
           py::arg("tmax"), py::arg("estimator"), py::arg("channel") = -1, py::arg("n") = 10000, py::arg("seed") = 0,
           py::arg("with_stats") = false);
+    m.def("unit_costs", &unit_costs, py::arg("scene"), py::arg("n") = 2000000, py::arg("seed") = 0);
     m.def("sample_free_paths", &sample_free_paths, py::arg("scene"), py::arg("origin"), py::arg("direction"),
           py::arg("tmin"), py::arg("tmax"), py::arg("n") = 10000, py::arg("seed") = 0);
     m.def(

@@ -18,6 +18,7 @@ struct DenseGrid {
     std::vector<float> data;
     uint64_t nonfinite_replaced = 0;  // NaN/Inf voxels found on load and set to 0
     uint64_t negative_voxels = 0;     // negative voxels (density is clamped after interpolation)
+    size_t vdb_bytes = 0;             // in-core size of the grid as OpenVDB held it (0 for arrays)
 
     size_t index(int i, int j, int k) const {
         return (size_t(k) * dims[1] + size_t(j)) * dims[0] + size_t(i);

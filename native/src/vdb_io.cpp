@@ -100,6 +100,7 @@ DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, A
     }
 
     DenseGrid out;
+    out.vdb_bytes = size_t(grid->memUsage());
     openvdb::CoordBBox bbox = grid->evalActiveVoxelBoundingBox();  // includes active tiles
     if (bbox.empty()) {
         int lo[3] = {0, 0, 0}, n[3] = {1, 1, 1};
@@ -118,7 +119,9 @@ DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, A
     int lo[3] = {bbox.min().x(), bbox.min().y(), bbox.min().z()};
     int n[3] = {dim.x(), dim.y(), dim.z()};
     // LayoutXYZ: x fastest, as DenseGrid stores it.
+    const size_t vdb_bytes = out.vdb_bytes;
     out.assign(lo, n, dense.data(), dense.xStride(), dense.yStride(), dense.zStride());
+    out.vdb_bytes = vdb_bytes;
     return out;
 }
 
