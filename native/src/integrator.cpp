@@ -63,7 +63,7 @@ RGB trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& s
     } else if (scene.chromatic) {
         c = -1;
     }
-    const float w0 = std::max(std::abs(w[0]), std::max(std::abs(w[1]), std::abs(w[2])));
+    const float w0 = w.max_abs();
 
     RGB L(0.0f);
     for (int vertex = 1;; ++vertex) {
@@ -82,8 +82,7 @@ RGB trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& s
         if (vertex > scene.settings.max_bounces) break;
         // Russian roulette on the weight (spectral weights vary; delta's stay 1).
         if (vertex >= 3) {
-            float m = std::max(std::abs(w[0]), std::max(std::abs(w[1]), std::abs(w[2])));
-            float q = std::min(1.0f, m / w0);
+            float q = std::min(1.0f, w.max_abs() / w0);
             if (!(rng.uniform() < q)) break;
             w *= 1.0f / q;
         }

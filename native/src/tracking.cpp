@@ -65,7 +65,7 @@ constexpr float kDivergedWeight = 1e20f;
 // non-bounding majorants can grow without bound, which is what the stability
 // tests measure, and a NaN or Inf must never reach a pixel).
 inline bool note_weight(RGB& w, Stats& stats) {
-    float m = std::max(std::abs(w[0]), std::max(std::abs(w[1]), std::abs(w[2])));
+    const float m = w.max_abs();
     if (!(m <= kDivergedWeight)) {
         ++stats.diverged;
         w = RGB(0.0f);
@@ -215,7 +215,7 @@ namespace {
 
 // Unbiased Russian roulette once the estimate is small: survive with 1/2.
 inline bool roulette(RGB& T, int c, Rng& rng, Stats& stats) {
-    const float m = c >= 0 ? std::abs(T[c]) : std::max(std::abs(T[0]), std::max(std::abs(T[1]), std::abs(T[2])));
+    const float m = c >= 0 ? std::abs(T[c]) : T.max_abs();
     if (!(m <= kDivergedWeight)) {  // non-bounding majorants: ratio weights may grow
         ++stats.diverged;
         T = RGB(0.0f);
@@ -263,6 +263,12 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
     if (est == ShadowEstimator::RayMarching) return march_transmittance(vols, step, ray, tmin, tmax, rng, stats);
     RGB T(1.0f);
     auto no_segment_hook = [](float, const RGB&) { return true; };
+    // Ratio tracking's weight at a tentative collision (also on the residual).
+    auto ratio_step = [&](float, const Mix& mix, float mu_bar) {
+        ++stats.null_collisions;
+        T = T * ((RGB(mu_bar) - mix.mu_t()) * (1.0f / mu_bar));
+        return roulette(T, c, rng, stats);
+    };
     switch (est) {
         case ShadowEstimator::TrackLength:
             // Delta tracking to the light; T = 0 at a real collision. Tracking all
@@ -288,28 +294,17 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
                   no_segment_hook);
             return T;
         case ShadowEstimator::Ratio:
-            track(vols, ray, tmin, tmax, c, ControlMode::None, majorant_scale, rng, stats,
-                  [&](float, const Mix& mix, float mu_bar) {
-                      ++stats.null_collisions;
-                      T = T * ((RGB(mu_bar) - mix.mu_t()) * (1.0f / mu_bar));
-                      return roulette(T, c, rng, stats);
-                  },
+            track(vols, ray, tmin, tmax, c, ControlMode::None, majorant_scale, rng, stats, ratio_step,
                   no_segment_hook);
             return T;
         case ShadowEstimator::ResidualRatio:
             // Control in closed form per segment, ratio tracking of the residual.
-            track(vols, ray, tmin, tmax, c, ControlMode::ClosedForm, majorant_scale, rng, stats,
-                  [&](float, const Mix& mix, float mu_bar) {
-                      ++stats.null_collisions;
-                      T = T * ((RGB(mu_bar) - mix.mu_t()) * (1.0f / mu_bar));
-                      return roulette(T, c, rng, stats);
-                  },
+            track(vols, ray, tmin, tmax, c, ControlMode::ClosedForm, majorant_scale, rng, stats, ratio_step,
                   [&](float len, const RGB& mu_c) {
                       // Exact: no roulette here, it would only add variance to a closed form.
                       T = T * RGB(std::exp(-mu_c[0] * len), std::exp(-mu_c[1] * len), std::exp(-mu_c[2] * len));
                       // Non-bounding majorants make ratio weights signed: test |T|.
-                      return (c >= 0 ? std::abs(T[c])
-                                     : std::max(std::abs(T[0]), std::max(std::abs(T[1]), std::abs(T[2])))) > 0.0f;
+                      return (c >= 0 ? std::abs(T[c]) : T.max_abs()) > 0.0f;
                   });
             return T;
         default: break;

@@ -38,6 +38,7 @@ struct RGB {
     float max() const { return std::max(c[0], std::max(c[1], c[2])); }
     float min() const { return std::min(c[0], std::min(c[1], c[2])); }
     float avg() const { return (c[0] + c[1] + c[2]) * (1.0f / 3.0f); }
+    float max_abs() const { return std::max(std::abs(c[0]), std::max(std::abs(c[1]), std::abs(c[2]))); }
     bool is_grey() const { return c[0] == c[1] && c[1] == c[2]; }
     bool is_zero() const { return c[0] == 0 && c[1] == 0 && c[2] == 0; }
 };
