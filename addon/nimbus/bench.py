@@ -175,7 +175,10 @@ def depth_table(b, desc, costs):
     rows = []
     for depth in (1, 4, 8, 16):
         for method in ("delta", "decomposition"):
+            # Cheap node visits in the build's cost model, so that the depth cap (not the
+            # cost model) limits refinement, as in the seed's table.
             _, st, plan, wall, _ = b.nimbus(desc, {"method": method, "octree_depth": depth, "spp": b.p["depth_spp"],
+                                                  "octree_visit_cost": 0.25,
                                                   "shadow": "ratio" if method == "delta" else "residual-ratio"})
             t_lookup = st["lookups"] * costs["lookup_ns"] * 1e-9
             t_visit = st["node_visits"] * costs["visit_ns"] * 1e-9
@@ -339,7 +342,8 @@ def report(out, results, figs, cmd):
     if results.get("depth_table"):
         L += ["## Octree depth on the cloud (the seed's table)", "",
               f"Command: `{cmd.split(' --scenes')[0]} --scenes cloud`", "",
-              "Time split estimated from the counters times the measured unit costs "
+              "The octree is built with a node-visit cost of 0.25 lookups here, so that the depth cap rather than "
+              "the cost model limits refinement. Time split estimated from the counters times the measured unit costs "
               f"({results['throughput']['ns_per_lookup']:.1f} ns per lookup, "
               f"{results['throughput']['ns_per_node_visit']:.1f} ns per node visit), in thread-seconds.", "",
               "| depth | node visits (delta / decomp) | lookups delta | lookups decomposition | time lookups d / dc | "

@@ -3,7 +3,8 @@
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
         [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
         [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio]
-        [--octree-depth N] [--majorant-scale F] [--step VOXELS] [--out FILE.exr] [--stats FILE.json]
+        [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
+        [--out FILE.exr] [--stats FILE.json]
 
 The last line printed is the summary that scripts parse:
     nimbus: engine=<name> seconds=<s> spp=<n> lookups=<n, -1 for cycles> method=<name>
@@ -82,6 +83,9 @@ def build_parser():
     p.add_argument("--spectral-scheme", choices=("max", "average", "history"))
     p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio"))
     p.add_argument("--octree-depth", type=int, choices=range(1, 17), metavar="1..16")
+    p.add_argument("--octree-visit-cost", type=positive_float,
+                   help="cost of an octree node visit in lookups for the octree's split decisions (default: "
+                        "the measured 4; smaller builds finer trees)")
     p.add_argument("--majorant-scale", type=positive_float, help="multiply majorants (< 1: non-bounding)")
     p.add_argument("--step", type=positive_float, help="ray marching step in voxels")
     p.add_argument("--out", help="output EXR (a PNG preview is written beside it)")
@@ -161,7 +165,7 @@ def render(args):
         if args.method not in core.METHODS:
             raise SystemExit(f"nimbus: error: unknown method '{args.method}' (available: {', '.join(core.METHODS)})")
         ns.method = args.method
-    for opt in ("spectral_scheme", "shadow", "octree_depth", "majorant_scale", "step"):
+    for opt in ("spectral_scheme", "shadow", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
         if getattr(args, opt) is not None:
             setattr(ns, opt, getattr(args, opt))
 

@@ -24,6 +24,7 @@ def render_settings(scene):
         "spectral_scheme": s.spectral_scheme,
         "shadow": s.shadow,
         "octree_depth": s.octree_depth,
+        "octree_visit_cost": s.octree_visit_cost,
         "majorant_scale": s.majorant_scale,
         "step": s.step,
         "threads": threads,

@@ -43,6 +43,9 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                          description="Transmittance estimator for shadow rays")
     octree_depth: IntProperty(name="Octree Depth", description="Largest depth of the adaptive majorant octree "
                               "(1 = one node per volume)", default=12, min=1, max=16)
+    octree_visit_cost: FloatProperty(name="Octree Visit Cost", description="Cost of a node visit in density "
+                                     "lookups for the octree's split decisions (smaller: finer trees)",
+                                     default=4.0, min=0.01, max=1000.0)
     majorant_scale: FloatProperty(name="Majorant Scale", description="Multiplies every majorant; below 1 they "
                                   "no longer bound the medium (for stability studies)", default=1.0, min=0.01,
                                   max=100.0)

@@ -31,6 +31,7 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
             col.prop(settings, "step")
         col.prop(settings, "shadow")
         col.prop(settings, "octree_depth")
+        col.prop(settings, "octree_visit_cost")
         col.prop(settings, "majorant_scale")
         col.prop(settings, "tile_size")
 

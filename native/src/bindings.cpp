@@ -82,6 +82,7 @@ Settings parse_settings(const py::dict& d) {
     s.threads = get<int>(d, "threads", s.threads);
     s.tile_size = get<int>(d, "tile_size", s.tile_size);
     s.octree_depth = get<int>(d, "octree_depth", s.octree_depth);
+    s.octree_visit_cost = get<float>(d, "octree_visit_cost", s.octree_visit_cost);
     s.method = parse_method(get<std::string>(d, "method", "auto"));
     s.scheme = parse_scheme(get<std::string>(d, "spectral_scheme", "history"));
     s.shadow = parse_shadow(get<std::string>(d, "shadow", "auto"));
@@ -94,6 +95,8 @@ Settings parse_settings(const py::dict& d) {
     if (s.tile_size < 8 || s.tile_size > 4096) fail("tile size must be between 8 and 4096");
     if (s.octree_depth < 1 || s.octree_depth > Octree::kMaxDepth)
         fail("octree depth must be between 1 and 16, got " + std::to_string(s.octree_depth));
+    if (!(s.octree_visit_cost >= 0.01f && s.octree_visit_cost <= 1000.0f))
+        fail("octree visit cost must be between 0.01 and 1000 lookups");
     if (!(s.majorant_scale >= 0.01f && s.majorant_scale <= 100.0f))
         fail("majorant scale must be between 0.01 and 100");
     if (!(s.step >= 0.01f && s.step <= 1000.0f)) fail("ray marching step must be between 0.01 and 1000 voxels");
@@ -217,7 +220,7 @@ std::shared_ptr<Scene> build_scene(const py::dict& d) {
             if (v.vol.grid.nonfinite_replaced > 0)
                 scene->warnings.push_back("volume '" + v.vol.name + "': " + std::to_string(v.vol.grid.nonfinite_replaced) +
                                           " NaN/Inf voxels in grid '" + v.grid_name + "' were set to 0");
-            finalize_volume(v.vol, index_to_world, depth);
+            finalize_volume(v.vol, index_to_world, depth, scene->settings.octree_visit_cost);
             scene->build_seconds += v.vol.build_seconds;
             scene->volumes.push_back(std::move(v.vol));
         }
@@ -328,6 +331,7 @@ py::dict plan_dict(const Scene& s) {
     d["scheme"] = scheme_name(s.settings.scheme);
     d["majorant_scale"] = s.settings.majorant_scale;
     d["octree_depth"] = s.settings.octree_depth;
+    d["octree_visit_cost"] = s.settings.octree_visit_cost;
     d["volumes"] = s.plan.volume_models;
     d["build_seconds"] = s.build_seconds;
     size_t grid_bytes = 0, octree_bytes = 0, vdb_bytes = 0;

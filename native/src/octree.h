@@ -28,7 +28,7 @@ struct OctreeParams {
     int max_depth = 12;          // 1 = one node for the whole volume; at most 16
     float sigma_max = 1.0f;      // largest per-unit-density extinction of any channel
     float world_scale = 1.0f;    // world length of one voxel (geometric mean)
-    float visit_cost = 0.25f;    // cost of a node visit in units of a lookup (a DDA step vs 8 reads)
+    float visit_cost = 4.0f;     // node visit / lookup cost: the benchmark measures ~60 ns vs ~14 ns
     size_t max_nodes = 1 << 24;  // memory guard
 };
 

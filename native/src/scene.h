@@ -38,6 +38,7 @@ struct Settings {
     int threads = 0;  // 0: all cores
     int tile_size = 32;
     int octree_depth = 12;  // 1 = one node per volume, at most 16
+    float octree_visit_cost = 4.0f;  // node visit cost in lookups, for the octree's split decisions
     Method method = Method::Auto;
     SpectralScheme scheme = SpectralScheme::History;
     ShadowChoice shadow = ShadowChoice::Auto;

@@ -19,7 +19,7 @@ Coefficients principled_coefficients(const PrincipledVolume& p) {
     return c;
 }
 
-void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth) {
+void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost) {
     // array coordinate a = index - origin  =>  index = a + origin
     Affine shift;
     for (int i = 0; i < 3; ++i) shift.m[i][3] = float(v.grid.origin[i]);
@@ -31,6 +31,7 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth) 
     v.voxel_length = float(std::cbrt(std::abs(det)));
     OctreeParams p;
     p.max_depth = octree_depth;
+    p.visit_cost = visit_cost;
     p.sigma_max = v.coeff.sigma_t.max();
     p.world_scale = v.voxel_length;
     auto t0 = std::chrono::steady_clock::now();

@@ -43,6 +43,6 @@ struct Volume {
 
 // Build the derived data (hierarchy, inverse transform) once the grid, its
 // index->world map and the coefficients are set.
-void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth);
+void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost);
 
 }  // namespace nimbus

@@ -263,12 +263,13 @@ def test_biased_combination_is_warned(tmp_path):
 
 def test_decomposition_saves_lookups_on_the_cloud(tmp_path):
     # Shipped cloud, equal samples: decomposition makes fewer lookups than delta
-    # over the same hierarchy, and both fewer than with one node per volume.
+    # over the same hierarchy, and both fewer than with one node per volume. The
+    # hierarchy is the fine one the seed's table is about (cheap node visits).
     look = {}
     for method in ("delta", "decomposition"):
         for depth in (1, 12):
             proc = render_cli("cloud", "--res", "96x54", "--spp", "4", "--method", method, "--octree-depth", depth,
-                              "--out", tmp_path / "l.exr")
+                              "--octree-visit-cost", "0.25", "--out", tmp_path / "l.exr")
             look[method, depth] = int(summary(proc)["lookups"])
     assert look["decomposition", 12] < look["delta", 12] < look["delta", 1], look
     assert look["decomposition", 12] < look["decomposition", 1], look

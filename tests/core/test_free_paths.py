@@ -90,7 +90,7 @@ def test_decomposition_saves_lookups(core, tmp_path):
     dens = (0.8 + 0.4 * rng.random((48, 48, 48))).astype(np.float32)
     vol = grid_volume(dens, voxel=0.02, material={"density": 30.0, "color": (0.9, 0.9, 0.9)})
     look = {}
-    for m in ("delta", "decomposition"):
-        r = core.native.sample_free_paths(scene([vol], method=m), (0.01, 0.01, 0.02), (1, 0.1, 0.05), 0, 10, 4000, 3)
+    for m in ("delta", "decomposition"):  # a fine hierarchy (cheap visits), so nodes have a control
+        r = core.native.sample_free_paths(scene([vol], method=m, octree_visit_cost=0.25), (0.01, 0.01, 0.02), (1, 0.1, 0.05), 0, 10, 4000, 3)
         look[m] = r["stats"]["lookups"]
     assert look["decomposition"] < 0.5 * look["delta"], look

@@ -79,8 +79,9 @@ def test_residual_ratio_uses_the_control(core):
     assert 0.02 < exact < 0.5
     out = {}
     for est in ("ratio", "residual-ratio"):
-        v, st = core.native.estimate(scene([vol]), med.origin, med.direction, 0, med.length, est, 0, N, 2,
-                                     with_stats=True)
+        # A fine hierarchy (cheap node visits) so that interior nodes have a control.
+        v, st = core.native.estimate(scene([vol], octree_visit_cost=0.25), med.origin, med.direction, 0,
+                                     med.length, est, 0, N, 2, with_stats=True)
         check_mean(v[:, 0], exact, est)
         out[est] = (v[:, 0].std(), st["lookups"])
     assert out["residual-ratio"][1] < 0.5 * out["ratio"][1], out
