@@ -166,7 +166,6 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
                            threads=session.threads)
         self.session = None
 
-
     def update_render_passes(self, scene=None, renderlayer=None):
         self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
         self.register_pass(scene, renderlayer, "Lookups", 1, "X", "VALUE")
