@@ -20,6 +20,27 @@ def bpy_script(body):
     return PRELUDE + textwrap.dedent(body)
 
 
+def render_script(setup, result_expr, out, samples=2, blend="grey_small.blend"):
+    """A bpy script: open a shipped scene, run `setup`, render it with Nimbus
+    to an EXR at `out` (an operator error after the render is kept, not
+    raised), then print RESULT `result_expr` (a dict expression)."""
+    return bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / blend)!r})
+        scene = bpy.context.scene
+    """) + textwrap.dedent(setup) + textwrap.dedent(f"""
+        scene.render.engine = "NIMBUS"
+        scene.nimbus.samples = {samples}
+        scene.render.image_settings.file_format = "OPEN_EXR"
+        scene.render.filepath = {str(out)!r}
+        raised = None
+        try:
+            bpy.ops.render.render(write_still=True)
+        except RuntimeError as e:  # an ERROR report makes the operator raise, after the render
+            raised = str(e)
+        print("RESULT " + json.dumps({result_expr}), flush=True)
+    """)
+
+
 def test_engine_registered_and_selectable():
     r = run_bpy_json(bpy_script("""
         scene = bpy.context.scene
@@ -100,9 +121,7 @@ def test_cancel_is_honoured(tmp_path):
 
 def test_missing_vdb_is_reported_not_fatal(tmp_path):
     out = tmp_path / "m.exr"
-    r = run_bpy_json(bpy_script(f"""
-        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
-        scene = bpy.context.scene
+    r = run_bpy_json(render_script("""
         bpy.data.volumes["Cloud"].filepath = "//does_not_exist.vdb"
         reports = []
         E = nimbus_engine.NimbusRenderEngine
@@ -111,16 +130,7 @@ def test_missing_vdb_is_reported_not_fatal(tmp_path):
             reports.append((severity, msg))
             return orig(self, severity, msg)
         E._report = report
-        scene.render.engine = "NIMBUS"
-        scene.nimbus.samples = 2
-        scene.render.image_settings.file_format = "OPEN_EXR"
-        scene.render.filepath = {str(out)!r}
-        try:
-            bpy.ops.render.render(write_still=True)
-        except RuntimeError as e:  # an ERROR report makes the operator raise, after the render
-            reports.append(("RAISED", str(e)))
-        result(reports=reports)
-    """))
+    """, "dict(reports=reports)", out))
     errors = [m for k, m in r["reports"] if k == "ERROR"]
     assert any("does_not_exist.vdb" in m and "not found" in m for m in errors), r
     img = read_exr(out)  # an image is still written: the world background
@@ -129,21 +139,10 @@ def test_missing_vdb_is_reported_not_fatal(tmp_path):
 
 def test_wrong_grid_name_is_reported(tmp_path):
     out = tmp_path / "g.exr"
-    r = run_bpy_json(bpy_script(f"""
-        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
-        scene = bpy.context.scene
+    r = run_bpy_json(render_script("""
         mat = bpy.data.materials["CloudMaterial"]
         mat.node_tree.nodes["Principled Volume"].inputs["Density Attribute"].default_value = "smoke"
-        scene.render.engine = "NIMBUS"
-        scene.nimbus.samples = 2
-        scene.render.image_settings.file_format = "OPEN_EXR"
-        scene.render.filepath = {str(out)!r}
-        try:
-            bpy.ops.render.render(write_still=True)
-        except RuntimeError:
-            pass
-        result(errors=nimbus_engine.LAST_RENDER["errors"])
-    """))
+    """, 'dict(errors=nimbus_engine.LAST_RENDER["errors"])', out))
     assert any("'smoke'" in e and "density" in e for e in r["errors"]), r
     assert out.is_file()
 
@@ -163,20 +162,11 @@ def test_no_camera_is_reported_on_the_command_line(tmp_path):
 
 def test_connected_input_warns_and_uses_default(tmp_path):
     out = tmp_path / "w.exr"
-    r = run_bpy_json(bpy_script(f"""
-        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
-        mat = bpy.data.materials["CloudMaterial"]
-        nt = mat.node_tree
+    r = run_bpy_json(render_script("""
+        nt = bpy.data.materials["CloudMaterial"].node_tree
         val = nt.nodes.new("ShaderNodeValue")
         nt.links.new(val.outputs[0], nt.nodes["Principled Volume"].inputs["Density"])
-        scene = bpy.context.scene
-        scene.render.engine = "NIMBUS"
-        scene.nimbus.samples = 1
-        scene.render.image_settings.file_format = "OPEN_EXR"
-        scene.render.filepath = {str(out)!r}
-        bpy.ops.render.render(write_still=True)
-        result(warnings=nimbus_engine.LAST_RENDER["warnings"])
-    """))
+    """, 'dict(warnings=nimbus_engine.LAST_RENDER["warnings"])', out, samples=1))
     assert any("'Density'" in w and "CloudMaterial" in w for w in r["warnings"]), r
 
 
@@ -277,8 +267,7 @@ def test_decomposition_saves_lookups_on_the_cloud(tmp_path):
 
 def test_internal_error_is_reported_and_image_written(tmp_path):
     out = tmp_path / "e.exr"
-    r = run_bpy_json(bpy_script(f"""
-        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+    r = run_bpy_json(render_script("""
         E = nimbus_engine.NimbusRenderEngine
         E._write_rect_orig = E._write_rect
         calls = []
@@ -288,13 +277,6 @@ def test_internal_error_is_reported_and_image_written(tmp_path):
                 raise ValueError("simulated failure")
             return E._write_rect_orig(self, *a, **k)
         E._write_rect = write_once_then_fail
-        scene = bpy.context.scene
-        scene.render.engine = "NIMBUS"
-        scene.nimbus.samples = 2
-        scene.render.image_settings.file_format = "OPEN_EXR"
-        scene.render.filepath = {str(out)!r}
-        bpy.ops.render.render(write_still=True)
-        result(errors=nimbus_engine.LAST_RENDER.get("errors"))
-    """))
+    """, 'dict(errors=nimbus_engine.LAST_RENDER.get("errors"))', out))
     assert any("simulated failure" in e for e in r["errors"]), r
     assert out.is_file()
