@@ -3,7 +3,9 @@
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
+#include <algorithm>
 #include <chrono>
+#include <map>
 #include <sstream>
 #include <stdexcept>
 #include "session.h"
@@ -103,49 +105,223 @@ Settings parse_settings(const py::dict& d) {
     return s;
 }
 
+// A volume object's shader, reduced to what the tracker needs (Cycles'
+// semantics, shared/docs/cycles.md): media that scale a grid (or fill the
+// shading domain when they name no grid), and emission. Closures combine as
+// Add/Mix Shader do in Cycles: their coefficients add, weighted.
+struct MediumSpec {
+    std::string grid;  // "" = constant over the domain
+    Coefficients coeff;
+};
+struct BlackbodySpec {
+    std::string grid;
+    Emitter e;
+};
+struct ShaderSpec {
+    std::vector<MediumSpec> media;
+    RGB domain_emission{0.0f};
+    std::vector<BlackbodySpec> blackbody;
+};
+
+// Adds sigma_s/sigma_a (per unit grid value) with phase g to the medium on `grid`;
+// a different g on the same grid becomes another medium (overlapping media add exactly).
+void add_medium(ShaderSpec& sh, const std::string& grid, const RGB& sigma_s, const RGB& sigma_a, float g) {
+    if (sigma_s.is_zero() && sigma_a.is_zero()) return;
+    g = std::min(std::max(g, -0.999f), 0.999f);
+    for (MediumSpec& m : sh.media)
+        if (m.grid == grid && (sigma_s.is_zero() || m.coeff.sigma_s.is_zero() || m.coeff.g == g)) {
+            if (m.coeff.sigma_s.is_zero()) m.coeff.g = g;
+            m.coeff.sigma_s += sigma_s;
+            m.coeff.sigma_t += sigma_s + sigma_a;
+            return;
+        }
+    MediumSpec m;
+    m.grid = grid;
+    m.coeff.sigma_s = sigma_s;
+    m.coeff.sigma_t = sigma_s + sigma_a;
+    m.coeff.g = g;
+    sh.media.push_back(m);
+}
+
+RGB clamp0(const RGB& c) { return RGB(std::max(c[0], 0.0f), std::max(c[1], 0.0f), std::max(c[2], 0.0f)); }
+
+ShaderSpec parse_shader(const py::dict& d, const std::string& what, const std::string& density_grid, float k) {
+    ShaderSpec sh;
+    std::vector<py::dict> closures;
+    if (d.contains("shader")) {
+        for (auto c : d["shader"]) closures.push_back(c.cast<py::dict>());
+    } else {
+        py::dict m = d.contains("material") ? d["material"].cast<py::dict>() : py::dict();
+        m = py::dict(m);
+        m["type"] = "principled";
+        if (!m.contains("grid")) m["grid"] = density_grid;
+        closures.push_back(m);
+    }
+    for (const py::dict& c : closures) {
+        const std::string type = get<std::string>(c, "type", "principled");
+        const float w = get<float>(c, "weight", 1.0f) * k;  // mix weight x object density factor
+        if (!(w > 0.0f)) continue;
+        const std::string grid = get<std::string>(c, "grid", "");
+        if (type == "principled") {
+            PrincipledVolume p;
+            p.density = get<float>(c, "density", p.density) * w;
+            p.color = rgb(c, "color", p.color);
+            p.absorption_color = rgb(c, "absorption_color", p.absorption_color);
+            p.anisotropy = get<float>(c, "anisotropy", p.anisotropy);
+            Coefficients co = principled_coefficients(p);
+            add_medium(sh, grid, co.sigma_s, co.sigma_t - co.sigma_s, co.g);
+            const float strength = get<float>(c, "emission_strength", 0.0f);
+            if (strength > 0.0f) sh.domain_emission += rgb(c, "emission_color", RGB(1.0f)) * (strength * w);
+            const float bb = get<float>(c, "blackbody_intensity", 0.0f);
+            if (bb > 0.0f) {
+                Emitter e;
+                e.kind = Emitter::Temperature;
+                e.temperature = std::max(get<float>(c, "temperature", 1000.0f), 0.0f);
+                e.intensity = bb;
+                e.tint = rgb(c, "blackbody_tint", RGB(1.0f));
+                e.weight = w;
+                const std::string tgrid = get<std::string>(c, "temperature_grid", "");
+                if (!tgrid.empty()) sh.blackbody.push_back({tgrid, e});
+                else sh.domain_emission += e.at(1.0f);  // constant temperature: uniform in the domain
+            }
+        } else if (type == "scatter") {
+            const float dens = std::max(get<float>(c, "density", 1.0f), 0.0f) * w;
+            add_medium(sh, grid, clamp0(rgb(c, "color", RGB(0.8f))) * dens, RGB(0.0f), get<float>(c, "anisotropy", 0.0f));
+        } else if (type == "absorption") {
+            const float dens = std::max(get<float>(c, "density", 1.0f), 0.0f) * w;
+            add_medium(sh, grid, RGB(0.0f), clamp0(RGB(1.0f) - rgb(c, "color", RGB(0.8f))) * dens, 0.0f);
+        } else if (type == "emission") {
+            sh.domain_emission += clamp0(rgb(c, "color", RGB(1.0f))) * (std::max(get<float>(c, "strength", 1.0f), 0.0f) * w);
+        } else {
+            fail(what + ": unknown closure type '" + type + "' (principled, scatter, absorption, emission)");
+        }
+    }
+    return sh;
+}
+
 // What must be read while holding the GIL; the grids are loaded without it.
 struct VolumeDesc {
-    Volume vol;
-    std::string filepath, grid_name;
+    std::string name, filepath;
+    ShaderSpec shader;
+    std::vector<std::string> grid_names;  // every grid the shader reads
+    std::map<std::string, DenseGrid> arrays;  // for array volumes
     Affine object_to_world, index_to_world;
     bool from_file = false;
+    float clipping = 0.001f;
+    int padding = 1;
+    float emission_rate = 1.0f;  // tentative collisions per voxel where it emits
 };
+
+DenseGrid array_grid(py::handle h, const int lo[3], const std::string& what) {
+    auto arr = py::array_t<float, py::array::c_style | py::array::forcecast>::ensure(h);
+    if (!arr || arr.ndim() != 3) fail(what + " must be a 3D array indexed [x][y][z]");
+    int n[3] = {int(arr.shape(0)), int(arr.shape(1)), int(arr.shape(2))};
+    if (n[0] < 1 || n[1] < 1 || n[2] < 1) fail(what + " is empty");
+    DenseGrid g;
+    g.assign(lo, n, arr.data(), size_t(n[1]) * n[2], size_t(n[2]), 1);
+    return g;
+}
 
 VolumeDesc parse_volume(const py::dict& d, size_t i) {
     VolumeDesc v;
-    v.vol.name = get<std::string>(d, "name", "volume " + std::to_string(i));
-    const std::string what = "volume '" + v.vol.name + "'";
-    PrincipledVolume p;
-    if (d.contains("material")) {
-        py::dict m = d["material"].cast<py::dict>();
-        p.density = get<float>(m, "density", p.density);
-        p.color = rgb(m, "color", p.color);
-        p.absorption_color = rgb(m, "absorption_color", p.absorption_color);
-        p.anisotropy = get<float>(m, "anisotropy", p.anisotropy);
-    }
-    p.density *= get<float>(d, "density_scale", 1.0f);
-    v.vol.coeff = principled_coefficients(p);
+    v.name = get<std::string>(d, "name", "volume " + std::to_string(i));
+    const std::string what = "volume '" + v.name + "'";
+    const std::string density_grid = get<std::string>(d, "grid", "density");
+    v.shader = parse_shader(d, what, density_grid, get<float>(d, "density_scale", 1.0f));
+    v.clipping = get<float>(d, "clipping", v.clipping);
+    v.padding = std::min(std::max(get<int>(d, "padding", v.padding), 0), 8);
+    v.emission_rate = get<float>(d, "emission_rate", v.emission_rate);
+    if (!(v.emission_rate >= 0.01f && v.emission_rate <= 1000.0f)) fail(what + ": emission rate must be in [0.01, 1000] per voxel");
+    auto need = [&](const std::string& g) {
+        if (!g.empty() && std::find(v.grid_names.begin(), v.grid_names.end(), g) == v.grid_names.end())
+            v.grid_names.push_back(g);
+    };
+    for (const MediumSpec& m : v.shader.media) need(m.grid);
+    for (const BlackbodySpec& b : v.shader.blackbody) need(b.grid);
+    if (v.grid_names.empty()) need(density_grid);  // the domain still comes from the grids
     if (d.contains("filepath")) {
         v.from_file = true;
         v.filepath = d["filepath"].cast<std::string>();
-        v.grid_name = get<std::string>(d, "grid", "density");
         v.object_to_world = d.contains("matrix") ? matrix(d["matrix"], what + " matrix") : Affine();
     } else if (d.contains("density_array")) {
-        auto arr = py::array_t<float, py::array::c_style | py::array::forcecast>::ensure(d["density_array"]);
-        if (!arr || arr.ndim() != 3) fail(what + ": 'density_array' must be a 3D array indexed [x][y][z]");
         int lo[3] = {0, 0, 0};
-        int n[3] = {int(arr.shape(0)), int(arr.shape(1)), int(arr.shape(2))};
-        if (n[0] < 1 || n[1] < 1 || n[2] < 1) fail(what + ": 'density_array' is empty");
         if (d.contains("index_min")) {
             auto m = numbers(d["index_min"], 3, what + " index_min");
             for (int a = 0; a < 3; ++a) lo[a] = int(m[a]);
         }
-        v.vol.grid.assign(lo, n, arr.data(), size_t(n[1]) * n[2], size_t(n[2]), 1);
+        v.arrays[density_grid] = array_grid(d["density_array"], lo, what + ": 'density_array'");
+        if (d.contains("grids"))
+            for (auto item : d["grids"].cast<py::dict>()) {
+                const std::string name = item.first.cast<std::string>();
+                v.arrays[name] = array_grid(item.second, lo, what + ": grid '" + name + "'");
+            }
+        for (const std::string& g : v.grid_names)
+            if (!v.arrays.count(g)) fail(what + ": the shader reads grid '" + g + "', which was not given");
         v.index_to_world = d.contains("index_to_world") ? matrix(d["index_to_world"], what + " index_to_world") : Affine();
     } else {
         fail(what + " needs a 'filepath' or a 'density_array'");
     }
     return v;
+}
+
+// Loads the grids (no GIL) and turns one volume object into tracker volumes:
+// one per medium, plus emitters.
+void build_volumes(VolumeDesc& v, Scene& scene) {
+    std::map<std::string, DenseGrid> grids = std::move(v.arrays);
+    Affine index_to_world = v.index_to_world;
+    if (v.from_file) {
+        for (const std::string& g : v.grid_names) {
+            Affine index_to_file;
+            grids[g] = load_vdb_grid(v.filepath, g, index_to_file);
+            index_to_world = v.object_to_world * index_to_file;
+        }
+    }
+    for (auto& [name, g] : grids)
+        if (g.nonfinite_replaced > 0)
+            scene.warnings.push_back("volume '" + v.name + "': " + std::to_string(g.nonfinite_replaced) +
+                                     " NaN/Inf voxels in grid '" + name + "' were set to 0");
+    const Settings& st = scene.settings;
+    auto add = [&](Volume&& vol) {
+        finalize_volume(vol, index_to_world, st.octree_depth, st.octree_visit_cost);
+        scene.build_seconds += vol.build_seconds;
+        scene.volumes.push_back(std::move(vol));
+    };
+    const ShaderSpec& sh = v.shader;
+    const bool need_domain = !sh.domain_emission.is_zero() ||
+                             std::any_of(sh.media.begin(), sh.media.end(), [](const MediumSpec& m) { return m.grid.empty(); });
+    DenseGrid mask;
+    if (need_domain) {
+        std::vector<const DenseGrid*> all;
+        for (auto& [name, g] : grids) all.push_back(&g);
+        mask = domain_mask(all, v.clipping, v.padding);
+    }
+    for (size_t i = 0; i < sh.media.size(); ++i) {
+        const MediumSpec& m = sh.media[i];
+        Volume vol;
+        vol.name = sh.media.size() > 1 ? v.name + " [" + std::to_string(i + 1) + "]" : v.name;
+        vol.grid = m.grid.empty() ? mask : grids.at(m.grid);
+        vol.nearest = m.grid.empty();
+        vol.coeff = m.coeff;
+        add(std::move(vol));
+    }
+    if (!sh.domain_emission.is_zero()) {
+        Volume vol;
+        vol.name = v.name + " (emission)";
+        vol.grid = mask;
+        vol.emitter.kind = Emitter::Domain;
+        vol.emitter.radiance = sh.domain_emission;
+        vol.nearest = true;
+        vol.emitter.rate = v.emission_rate;
+        add(std::move(vol));
+    }
+    for (const BlackbodySpec& b : sh.blackbody) {
+        Volume vol;
+        vol.name = v.name + " (blackbody '" + b.grid + "')";
+        vol.grid = grids.at(b.grid);
+        vol.emitter = b.e;
+        vol.emitter.rate = v.emission_rate;
+        add(std::move(vol));
+    }
 }
 
 std::shared_ptr<Scene> build_scene(const py::dict& d) {
@@ -207,26 +383,14 @@ std::shared_ptr<Scene> build_scene(const py::dict& d) {
         size_t i = 0;
         for (auto item : d["volumes"]) descs.push_back(parse_volume(item.cast<py::dict>(), i++));
     }
-    const int depth = scene->settings.octree_depth;
     {
         py::gil_scoped_release nogil;  // reading VDBs and building bounds can take a while
-        for (VolumeDesc& v : descs) {
-            Affine index_to_world = v.index_to_world;
-            if (v.from_file) {
-                Affine index_to_file;
-                v.vol.grid = load_vdb_grid(v.filepath, v.grid_name, index_to_file);
-                index_to_world = v.object_to_world * index_to_file;
-            }
-            if (v.vol.grid.nonfinite_replaced > 0)
-                scene->warnings.push_back("volume '" + v.vol.name + "': " + std::to_string(v.vol.grid.nonfinite_replaced) +
-                                          " NaN/Inf voxels in grid '" + v.grid_name + "' were set to 0");
-            finalize_volume(v.vol, index_to_world, depth, scene->settings.octree_visit_cost);
-            scene->build_seconds += v.vol.build_seconds;
-            scene->volumes.push_back(std::move(v.vol));
-        }
+        for (VolumeDesc& v : descs) build_volumes(v, *scene);
     }
-    for (const Volume& v : scene->volumes)
+    for (const Volume& v : scene->volumes) {
         if (!v.coeff.grey()) scene->chromatic = true;
+        if (v.emits()) scene->emissive = true;
+    }
     plan_scene(*scene);
     return scene;
 }
@@ -246,9 +410,18 @@ py::dict stats_dict(const Stats& s) {
     return d;
 }
 
-py::array_t<float> tile_array(const Session& s, const Tile& t) {
+int pass_index(const std::string& name) {
+    if (name == "combined") return kCombined;
+    if (name == "volume_direct") return kVolumeDirect;
+    if (name == "volume_indirect") return kVolumeIndirect;
+    if (name == "emission") return kEmission;
+    fail("unknown pass '" + name + "' (combined, volume_direct, volume_indirect, emission)");
+}
+
+py::array_t<float> tile_array(const Session& s, const Tile& t, const std::string& pass = "combined") {
+    const int p = pass_index(pass);
     py::array_t<float> out({t.h, t.w, 4});
-    s.read_pixels(t, out.mutable_data());
+    s.read_pixels(t, out.mutable_data(), p);
     return out;
 }
 
@@ -417,11 +590,17 @@ PYBIND11_MODULE(_nimbus_core, m) {
                  return out;
              },
              py::arg("timeout") = 0.1)
-        .def("read", [](const Session& s, int x, int y, int w, int h) { return tile_array(s, Tile{x, y, w, h}); })
+        .def("read",
+             [](const Session& s, int x, int y, int w, int h, const std::string& pass) {
+                 return tile_array(s, Tile{x, y, w, h}, pass);
+             },
+             py::arg("x"), py::arg("y"), py::arg("w"), py::arg("h"), py::arg("pass_") = "combined")
         .def("image",
-             [](const Session& s) {
-                 return tile_array(s, Tile{0, 0, s.scene().camera.width, s.scene().camera.height});
-             })
+             [](const Session& s, const std::string& pass) {
+                 return tile_array(s, Tile{0, 0, s.scene().camera.width, s.scene().camera.height}, pass);
+             },
+             py::arg("pass_") = "combined")
+        .def_property_readonly("emissive", [](const Session& s) { return s.scene().emissive; })
         .def("lookups_image",
              [](const Session& s) {
                  auto v = s.lookups_per_pixel();
@@ -527,6 +706,13 @@ PYBIND11_MODULE(_nimbus_core, m) {
         },
         py::arg("scene"), py::arg("volume"), py::arg("points"));
 
+    m.def(
+        "blackbody_emission",
+        [](float kelvin, float intensity, std::array<float, 3> tint) {
+            RGB e = blackbody_emission(kelvin, intensity, RGB(tint[0], tint[1], tint[2]));
+            return py::make_tuple(e[0], e[1], e[2]);
+        },
+        py::arg("kelvin"), py::arg("intensity") = 1.0f, py::arg("tint") = std::array<float, 3>{1.0f, 1.0f, 1.0f});
     m.def(
         "principled_coefficients",
         [](float density, std::array<float, 3> color, std::array<float, 3> absorption, float g) {

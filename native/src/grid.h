@@ -42,11 +42,25 @@ struct DenseGrid {
         return c0 + fz * (c1 - c0);
     }
 
+    // Value of the voxel containing p (voxel centres at integers: round).
+    float nearest(Vec3 p) const {
+        const float x = p.x + 0.5f, y = p.y + 0.5f, z = p.z + 0.5f;
+        if (!(x >= 0.0f && y >= 0.0f && z >= 0.0f)) return 0.0f;
+        int i = int(x), j = int(y), k = int(z);
+        if (i >= dims[0] || j >= dims[1] || k >= dims[2]) return 0.0f;
+        return at(i, j, k);
+    }
+
     // Fill from a dense block of index-space values starting at `lo` (x fastest),
     // adding the zero border and replacing NaN/Inf voxels by 0.
     void assign(const int lo[3], const int n[3], const float* values, size_t sx, size_t sy, size_t sz);
     size_t bytes() const { return data.size() * sizeof(float); }
 };
+
+// The region where Cycles shades a volume object: voxels where any of the
+// object's grids exceeds `clipping` in magnitude, grown by `padding` voxels
+// (1 inside, 0 outside; index space of the grids, which share one transform).
+DenseGrid domain_mask(const std::vector<const DenseGrid*>& grids, float clipping, int padding);
 
 struct GridInfo {
     std::string name, type;

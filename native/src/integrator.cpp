@@ -45,7 +45,7 @@ RGB escaped_radiance(const Scene& scene, Vec3 d) {
 
 }  // namespace
 
-RGB trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats) {
+PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats) {
     ++stats.paths;
     float tmin, tmax;
     Ray ray = scene.camera.generate(u, v, tmin, tmax);
@@ -65,19 +65,27 @@ RGB trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& s
     }
     const float w0 = w.max_abs();
 
-    RGB L(0.0f);
+    PathSample out;
+    RGB* const L = out.L;
+    const bool emission = scene.emissive;
     for (int vertex = 1;; ++vertex) {
-        FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats);
+        RGB emitted(0.0f);
+        FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats,
+                                       emission ? &emitted : nullptr);
+        L[vertex == 1 ? kEmission : kVolumeIndirect] += emitted;
+        L[kCombined] += emitted;
         if (fp.type == FreePath::Escape) {
             // Rays leaving a scattering vertex were already counted by NEE.
-            if (vertex == 1) L += w * escaped_radiance(scene, ray.d);
+            if (vertex == 1) L[kCombined] += w * escaped_radiance(scene, ray.d);
             break;
         }
         if (fp.type == FreePath::Absorb) break;
         ++stats.scatter_events;
         const Volume& vol = scene.volumes[fp.volume];
         Vec3 x = ray.o + ray.d * fp.t;
-        L += w * direct_light(scene, vol, x, ray.d, c, rng, stats);
+        const RGB direct = w * direct_light(scene, vol, x, ray.d, c, rng, stats);
+        L[vertex == 1 ? kVolumeDirect : kVolumeIndirect] += direct;
+        L[kCombined] += direct;
         // Cycles: volume_bounces = B allows B + 1 scattering vertices.
         if (vertex > scene.settings.max_bounces) break;
         // Russian roulette on the weight (spectral weights vary; delta's stay 1).
@@ -90,7 +98,7 @@ RGB trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& s
         tmin = 0.0f;
         tmax = kInf;
     }
-    return L;
+    return out;
 }
 
 }  // namespace nimbus

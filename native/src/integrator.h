@@ -5,7 +5,16 @@
 
 namespace nimbus {
 
+// Light passes, as Cycles splits them: Combined is everything; Volume Direct is
+// light scattered once towards the camera (next-event estimation at the first
+// vertex), Volume Indirect everything scattered at later vertices (including
+// emission seen through them), Emission the volume emission seen directly.
+enum Pass { kCombined = 0, kVolumeDirect, kVolumeIndirect, kEmission, kPassCount };
+struct PathSample {
+    RGB L[kPassCount];
+};
+
 // Radiance estimate of one camera sample through (u, v) on the image plane.
-RGB trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats);
+PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats);
 
 }  // namespace nimbus

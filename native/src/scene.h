@@ -65,6 +65,7 @@ struct Scene {
     Plan plan;
     std::vector<std::string> warnings;
     bool chromatic = false;  // any volume with channel-dependent coefficients
+    bool emissive = false;   // any emitter
     double build_seconds = 0.0;
 };
 

@@ -8,7 +8,7 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
     for (int y = 0; y < cam.height; y += ts)
         for (int x = 0; x < cam.width; x += ts)
             tiles_.push_back({x, y, std::min(ts, cam.width - x), std::min(ts, cam.height - y)});
-    accum_.assign(size_t(cam.width) * cam.height * 3, 0.0f);
+    accum_.assign(size_t(cam.width) * cam.height * 3 * kPassCount, 0.0f);
     lookups_.assign(size_t(cam.width) * cam.height, 0.0f);
     tile_samples_.assign(tiles_.size(), 0);
     tile_locks_.reset(new std::mutex[tiles_.size()]);
@@ -40,7 +40,8 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
     const uint64_t seed = scene_->settings.seed;
     // Render into a local buffer and commit it whole, so a cancelled tile never
     // leaves half a pass in the image.
-    std::vector<float> sums(size_t(t.w) * t.h * 3, 0.0f), looks(size_t(t.w) * t.h, 0.0f);
+    const size_t npix = size_t(t.w) * t.h;
+    std::vector<float> sums(npix * 3 * kPassCount, 0.0f), looks(npix, 0.0f);
     for (int y = t.y; y < t.y + t.h; ++y) {
         for (int x = t.x; x < t.x + t.w; ++x) {
             if (cancelled_) return;
@@ -52,12 +53,14 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 // Box filter of one pixel: uniform jitter inside the pixel.
                 float u = (x + rng.uniform()) / cam.width;
                 float v = (y + rng.uniform()) / cam.height;
-                RGB L = trace_camera_sample(*scene_, u, v, rng, stats);
+                PathSample ps = trace_camera_sample(*scene_, u, v, rng, stats);
+                const RGB& L = ps.L[kCombined];
                 if (!(std::isfinite(L[0]) && std::isfinite(L[1]) && std::isfinite(L[2]))) {
                     ++stats.nonfinite;  // never let one bad sample poison a pixel
                     continue;
                 }
-                for (int c = 0; c < 3; ++c) sums[local * 3 + c] += L[c];
+                for (int p = 0; p < kPassCount; ++p)
+                    for (int c = 0; c < 3; ++c) sums[(p * npix + local) * 3 + c] += ps.L[p][c];
             }
             looks[local] = float(stats.lookups - lookups_before);
         }
@@ -67,7 +70,9 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
         for (int x = 0; x < t.w; ++x) {
             const size_t pixel = size_t(t.y + y) * cam.width + (t.x + x);
             const size_t local = size_t(y) * t.w + x;
-            for (int c = 0; c < 3; ++c) accum_[pixel * 3 + c] += sums[local * 3 + c];
+            const size_t image = size_t(cam.width) * cam.height;
+            for (int p = 0; p < kPassCount; ++p)
+                for (int c = 0; c < 3; ++c) accum_[(p * image + pixel) * 3 + c] += sums[(p * npix + local) * 3 + c];
             lookups_[pixel] += looks[local];
         }
     std::lock_guard<std::mutex> lock(mutex_);
@@ -140,8 +145,9 @@ std::vector<Tile> Session::poll(double timeout_s) {
     return out;
 }
 
-void Session::read_pixels(const Tile& t, float* rgba) const {
+void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
     const int width = scene_->camera.width;
+    const size_t offset = size_t(pass) * width * scene_->camera.height * 3;
     size_t idx = 0;
     while (idx < tiles_.size() && !(tiles_[idx].x == t.x && tiles_[idx].y == t.y)) ++idx;
     if (idx == tiles_.size()) return;
@@ -154,7 +160,7 @@ void Session::read_pixels(const Tile& t, float* rgba) const {
     float inv = n > 0 ? 1.0f / float(n) : 0.0f;
     for (int y = 0; y < t.h; ++y)
         for (int x = 0; x < t.w; ++x) {
-            const float* a = &accum_[(size_t(t.y + y) * width + (t.x + x)) * 3];
+            const float* a = &accum_[offset + (size_t(t.y + y) * width + (t.x + x)) * 3];
             float* o = &rgba[(size_t(y) * t.w + x) * 4];
             o[0] = a[0] * inv;
             o[1] = a[1] * inv;

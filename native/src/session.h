@@ -34,8 +34,8 @@ public:
 
     const Scene& scene() const { return *scene_; }
     const std::vector<Tile>& tiles() const { return tiles_; }
-    // Mean radiance of a pixel rectangle, RGBA rows top-down (alpha = 1).
-    void read_pixels(const Tile& t, float* rgba) const;
+    // Mean radiance of a pixel rectangle in one pass, RGBA rows top-down (alpha = 1).
+    void read_pixels(const Tile& t, float* rgba, int pass = kCombined) const;
     Stats stats() const;
     std::vector<float> lookups_per_pixel() const;
     // Samples every pixel has received (progressive renders finish whole passes).
@@ -50,7 +50,7 @@ private:
 
     std::shared_ptr<const Scene> scene_;
     std::vector<Tile> tiles_;
-    std::vector<float> accum_;    // RGB sums per pixel
+    std::vector<float> accum_;    // RGB sums per pixel and pass (pass-major)
     std::vector<float> lookups_;  // density lookups per pixel
     std::vector<int> tile_samples_;
     // One lock per tile: in progressive mode two passes of a tile may be in flight.

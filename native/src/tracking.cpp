@@ -4,10 +4,12 @@ namespace nimbus {
 
 // ------------------------------------------------------------------ segment stream
 
-SegmentStream::SegmentStream(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax) : t_(tmin) {
+SegmentStream::SegmentStream(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, bool emitters)
+    : t_(tmin) {
     tracks_.reserve(vols.size());
     for (size_t i = 0; i < vols.size(); ++i) {
         const Volume& v = vols[i];
+        if (v.emits() && !emitters) continue;
         VolumeRay r(v, ray);
         tracks_.push_back(Track{&v, int(i), r, OctreeWalker(v.octree, r.o, r.d, tmin, tmax), 0, 0, {}, true});
     }
@@ -84,13 +86,13 @@ namespace {
 // Biased fixed-step baseline (Cycles' "Biased" mode): optical depth by the
 // midpoint rule on jittered steps of `step` voxels, free path by inverting it.
 FreePath march_free_path(const std::vector<Volume>& vols, const FreePathConfig& cfg, const Ray& ray, float tmin,
-                         float tmax, int c, Rng& rng, Stats& stats) {
+                         float tmax, int c, const RGB& w, Rng& rng, Stats& stats, RGB* emitted) {
     const float target = -std::log(1.0f - rng.uniform());
     const float jitter = rng.uniform();
     float tau = 0.0f;
     FreePath out;
     Segment seg;
-    SegmentStream stream(vols, ray, tmin, tmax);
+    SegmentStream stream(vols, ray, tmin, tmax, emitted != nullptr);
     Mix mix;
     while (stream.next(seg, stats)) {
         float h = kInf;
@@ -102,12 +104,14 @@ FreePath march_free_path(const std::vector<Volume>& vols, const FreePathConfig& 
             for (int i = 0; i < seg.n; ++i) {
                 mix.vol[i] = seg.part[i].vol;
                 mix.index[i] = seg.part[i].index;
-                mix.x[i] = seg.part[i].vol->density(seg.part[i].ray->at(tm));
+                mix.x[i] = seg.part[i].vol->value(seg.part[i].ray->at(tm));
                 ++stats.lookups;
             }
             const RGB mu_t = mix.mu_t();
             const float mu = mu_t[c < 0 ? 0 : c];
-            if (tau + mu * (b - a) >= target && mu > 0.0f) {
+            const bool hit = tau + mu * (b - a) >= target && mu > 0.0f;
+            if (emitted) *emitted += w * mix.emission() * ((hit ? a + (target - tau) / mu : b) - a);
+            if (hit) {
                 out.t = a + (target - tau) / mu;
                 ++stats.real_collisions;
                 const RGB mu_s = mix.mu_s();
@@ -139,12 +143,14 @@ FreePath march_free_path(const std::vector<Volume>& vols, const FreePathConfig& 
 // ------------------------------------------------------------------ free paths
 
 FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig& cfg, const Ray& ray, float tmin,
-                          float tmax, int c, RGB& w, Rng& rng, Stats& stats) {
-    if (cfg.ray_marching) return march_free_path(vols, cfg, ray, tmin, tmax, c, rng, stats);
+                          float tmax, int c, RGB& w, Rng& rng, Stats& stats, RGB* emitted) {
+    if (cfg.ray_marching) return march_free_path(vols, cfg, ray, tmin, tmax, c, w, rng, stats, emitted);
     FreePath out;
     const EventRule rule = cfg.rule;
     track(vols, ray, tmin, tmax, c, cfg.control, cfg.majorant_scale, rng, stats,
           [&](float t, const Mix& mix, float mu_bar) {
+              // Emission before the event: the path reached t with weight w.
+              if (emitted && !mix.control) *emitted += w * mix.emission() * (1.0f / mu_bar);
               const RGB mu_t = mix.mu_t(), mu_s = mix.mu_s();
               const RGB mu_a = mu_t - mu_s;
               const RGB mu_n = RGB(mu_bar) - mu_t;
@@ -205,7 +211,7 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
               }
               return false;
           },
-          [](float, const RGB&) { return true; });
+          [](float, const RGB&) { return true; }, emitted != nullptr);
     return out;
 }
 

@@ -43,7 +43,8 @@ struct Segment {
 // stream of segments (overlapping volumes add their coefficients).
 class SegmentStream {
 public:
-    SegmentStream(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax);
+    // Emitters take part only if `emitters` (free paths collect emission, shadow rays do not).
+    SegmentStream(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, bool emitters = false);
     bool next(Segment& seg, Stats& stats);
 
 private:
@@ -68,6 +69,7 @@ inline float reduce_max(const RGB& v, int c) { return c >= 0 ? v[c] : v.max(); }
 // mu_t = sum sigma_t,i x_i and mu_s = sum sigma_s,i x_i.
 struct Mix {
     int n = 0;
+    bool control = false;  // a control collision (no lookups; emission is collected at the others)
     const Volume* vol[kMaxOverlap];
     int index[kMaxOverlap];
     float x[kMaxOverlap];
@@ -82,6 +84,12 @@ struct Mix {
         return r;
     }
     RGB mu_s_of(int i) const { return vol[i]->coeff.sigma_s * x[i]; }
+    RGB emission() const {
+        RGB r(0.0f);
+        for (int i = 0; i < n; ++i)
+            if (vol[i]->emits()) r += vol[i]->emitter.at(x[i]);
+        return r;
+    }
 };
 
 enum class ControlMode {
@@ -97,27 +105,38 @@ inline float sample_exp(Rng& rng, float rate) { return -std::log(1.0f - rng.unif
 // borders, which is exact because the exponential is memoryless), evaluates the
 // coefficients there and calls collide(t, mix, mu_bar). With a control,
 // control collisions need no lookup, and parts whose bounds are equal (constant
-// density) are never looked up either. Returns false if a callback stopped it.
+// density) are never looked up either. With `emitters`, emitting parts raise the
+// residual majorant to their rate and are read at residual collisions (their
+// value is the mask or temperature; they add no extinction). Returns false if a
+// callback stopped it.
 template <class Collide, class OnSegment>
 bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c, ControlMode cm,
-           float majorant_scale, Rng& rng, Stats& stats, Collide&& collide, OnSegment&& on_segment) {
-    SegmentStream stream(vols, ray, tmin, tmax);
+           float majorant_scale, Rng& rng, Stats& stats, Collide&& collide, OnSegment&& on_segment,
+           bool emitters = false) {
+    SegmentStream stream(vols, ray, tmin, tmax, emitters);
     Segment seg;
     Mix control, residual;
+    control.control = true;
     while (stream.next(seg, stats)) {
         const bool use_control = cm != ControlMode::None;
         RGB bound(0.0f), ctl(0.0f);
+        float emit_rate = 0.0f;
         control.n = residual.n = seg.n;
         for (int i = 0; i < seg.n; ++i) {
             const Segment::Part& p = seg.part[i];
+            control.vol[i] = residual.vol[i] = p.vol;
+            control.index[i] = residual.index[i] = p.index;
+            if (p.vol->emits()) {
+                emit_rate = std::max(emit_rate, p.vol->emitter.rate);
+                control.x[i] = 0.0f;
+                continue;
+            }
             const float base = use_control ? p.b.dmin : 0.0f;
             bound += p.vol->coeff.sigma_t * (p.b.dmax - base);
             ctl += p.vol->coeff.sigma_t * base;
-            control.vol[i] = residual.vol[i] = p.vol;
-            control.index[i] = residual.index[i] = p.index;
             control.x[i] = base;
         }
-        const float mu_r = majorant_scale * reduce_max(bound, c);
+        const float mu_r = std::max(majorant_scale * reduce_max(bound, c), emit_rate);
         float mu_c = 0.0f;
         if (cm == ControlMode::Tracked) mu_c = reduce_max(ctl, c);
         if (cm == ControlMode::ClosedForm && !on_segment(seg.t1 - seg.t0, ctl)) return false;
@@ -129,9 +148,9 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                 if (!(tr < seg.t1)) break;
                 for (int i = 0; i < seg.n; ++i) {
                     const Segment::Part& p = seg.part[i];
-                    const float base = use_control ? p.b.dmin : 0.0f;
+                    const float base = use_control && !p.vol->emits() ? p.b.dmin : 0.0f;
                     if (p.b.dmax > p.b.dmin) {
-                        residual.x[i] = p.vol->density(p.ray->at(tr)) - base;
+                        residual.x[i] = p.vol->value(p.ray->at(tr)) - base;
                         ++stats.lookups;
                     } else {
                         residual.x[i] = p.b.dmax - base;  // constant here: no lookup needed
@@ -175,8 +194,10 @@ struct FreePath {
 // Samples the next real collision along the ray and updates the path weight w
 // (per channel). c >= 0 tracks channel c (its weight carries the others: grey
 // media, or one channel per path); c < 0 tracks all channels at once.
+// If `emitted` is given, emission along the way is added to it, weighted by the
+// path weight (collision estimator: w * L_e / mu_bar at every residual tentative collision).
 FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig& cfg, const Ray& ray, float tmin,
-                          float tmax, int c, RGB& w, Rng& rng, Stats& stats);
+                          float tmax, int c, RGB& w, Rng& rng, Stats& stats, RGB* emitted = nullptr);
 
 // ------------------------------------------------------------------ transmittance
 

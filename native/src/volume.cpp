@@ -19,6 +19,52 @@ Coefficients principled_coefficients(const PrincipledVolume& p) {
     return c;
 }
 
+namespace {
+
+// Piecewise fit of the blackbody colour in Rec.709 that Cycles uses (same
+// breakpoints and coefficients, so emission matches it): R and G are
+// a/T + b*T + c, B is a cubic in T, on 7 temperature bands.
+struct BlackbodyBand {
+    float t_min;
+    float r[3], g[3], b[4];
+};
+constexpr BlackbodyBand kBlackbody[7] = {
+    {800.0f, {1.61919106e+03f, -2.05010916e-03f, 5.02995757e+00f}, {-4.88999748e+02f, 6.04330754e-04f, -7.55807526e-02f},
+     {5.96945309e-11f, -4.85742887e-08f, -9.70622247e-05f, -4.07936148e-03f}},
+    {965.0f, {2.48845471e+03f, -1.11330907e-03f, 3.22621544e+00f}, {-7.55994277e+02f, 3.16730098e-04f, 4.78306139e-01f},
+     {2.40430366e-11f, 5.55021075e-08f, -1.98503712e-04f, 2.89312858e-02f}},
+    {1167.0f, {3.34143193e+03f, -4.86551192e-04f, 1.76486769e+00f}, {-1.02363977e+03f, 1.20223470e-04f, 9.36662319e-01f},
+     {-1.40949732e-11f, 1.89878968e-07f, -3.56632824e-04f, 9.10767778e-02f}},
+    {1449.0f, {4.09461742e+03f, -1.27446582e-04f, 7.25731635e-01f}, {-1.26571316e+03f, 4.87340896e-06f, 1.27054498e+00f},
+     {-3.61460868e-11f, 2.84822009e-07f, -4.93211319e-04f, 1.56723440e-01f}},
+    {1902.0f, {4.67028036e+03f, 2.91258199e-05f, 1.26703442e-01f}, {-1.42529332e+03f, -4.01150431e-05f, 1.43972784e+00f},
+     {-1.97075738e-11f, 1.75359352e-07f, -2.50542825e-04f, -2.22783266e-02f}},
+    {3315.0f, {4.59509185e+03f, 2.87495649e-05f, 1.50345020e-01f}, {-1.17554822e+03f, -2.16378048e-05f, 1.30408023e+00f},
+     {-1.61997957e-13f, -1.64216008e-08f, 3.86216271e-04f, -7.38077418e-01f}},
+    {6365.0f, {3.78717450e+03f, 9.35907826e-06f, 3.99075871e-01f}, {-5.00799571e+02f, -4.59832026e-06f, 1.09098763e+00f},
+     {6.72650283e-13f, -2.73078809e-08f, 4.24098264e-04f, -7.52335691e-01f}},
+};
+
+}  // namespace
+
+RGB blackbody_rec709(float t) {
+    if (t >= 12000.0f) return RGB(0.8262954810464208f, 0.9945080501520986f, 1.566307710274283f);
+    if (t < 800.0f) return RGB(5.413294490189271f, -0.20319390035873933f, -0.0822535242887164f);
+    int i = 6;
+    while (t < kBlackbody[i].t_min) --i;
+    const BlackbodyBand& k = kBlackbody[i];
+    const float inv = 1.0f / t;
+    return RGB(k.r[0] * inv + k.r[1] * t + k.r[2], k.g[0] * inv + k.g[1] * t + k.g[2],
+               ((k.b[0] * t + k.b[1]) * t + k.b[2]) * t + k.b[3]);
+}
+
+RGB blackbody_emission(float T, float intensity, const RGB& tint) {
+    const float T4 = (T * T) * (T * T);
+    const float sigma = 5.670373e-8f * 1e-6f / kPi;  // Stefan-Boltzmann, Cycles' units
+    const float scale = sigma * (1.0f + intensity * (T4 - 1.0f));
+    return scale > 0.0f ? tint * blackbody_rec709(T) * scale : RGB(0.0f);
+}
+
 void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost) {
     // array coordinate a = index - origin  =>  index = a + origin
     Affine shift;
@@ -29,10 +75,12 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, 
         throw std::runtime_error("volume '" + v.name + "' has a degenerate (zero-scale) transform");
     v.world_to_array = v.array_to_world.inverse();
     v.voxel_length = float(std::cbrt(std::abs(det)));
+    if (v.emits()) v.emitter.rate /= v.voxel_length;  // given per voxel, kept per world unit
     OctreeParams p;
     p.max_depth = octree_depth;
     p.visit_cost = visit_cost;
-    p.sigma_max = v.coeff.sigma_t.max();
+    // An emitter's "majorant" is its collision rate wherever it may emit.
+    p.sigma_max = v.emits() ? v.emitter.rate : v.coeff.sigma_t.max();
     p.world_scale = v.voxel_length;
     auto t0 = std::chrono::steady_clock::now();
     v.octree = Octree(v.grid, p);

@@ -27,6 +27,36 @@ struct Coefficients {
 };
 Coefficients principled_coefficients(const PrincipledVolume& p);
 
+// Cycles' blackbody colour (Rec.709, the fit of svm_math_blackbody_color_rec709;
+// components may be negative outside Rec.709's gamut, as there).
+RGB blackbody_rec709(float kelvin);
+// Principled Volume's blackbody emission for temperature T (kelvin):
+// tint * sigma_SB * 1e-6 / pi * mix(1, T^4, intensity) * colour(T).
+RGB blackbody_emission(float kelvin, float intensity, const RGB& tint);
+
+// Volume emission. Cycles evaluates emission wherever it shades the volume,
+// independent of density, so an emitter is a field of its own: a constant
+// radiance inside the volume's domain (Emission Strength x Color, or a
+// blackbody of constant temperature), or the blackbody of a temperature grid.
+// It adds no extinction; tracking collects it at tentative collisions, whose
+// rate inside emitting regions is raised to at least `rate` so that regions
+// without density still get samples (Cycles' majorant is max(sigma, emission)
+// for the same reason).
+struct Emitter {
+    enum Kind { None, Domain, Temperature } kind = None;
+    RGB radiance{0.0f};  // Domain: emitted radiance per unit length inside the domain
+    float temperature = 1000.0f, intensity = 1.0f;  // Temperature: T = temperature * max(grid, 0)
+    RGB tint{1.0f};
+    float weight = 1.0f;  // Cycles' object density factor, which scales emission too
+    float rate = 1.0f;    // tentative collisions, at least, where it may emit: per voxel until
+                          // finalize_volume, per world unit after
+    RGB at(float value) const {
+        if (kind == Domain) return value > 0.5f ? radiance : RGB(0.0f);
+        const float T = temperature * std::max(value, 0.0f);
+        return T > 0.0f ? blackbody_emission(T, intensity, tint) * weight : RGB(0.0f);
+    }
+};
+
 struct Volume {
     std::string name;
     DenseGrid grid;
@@ -34,11 +64,20 @@ struct Volume {
     Affine world_to_array;  // world -> array coordinates of `grid`
     Affine array_to_world;
     Coefficients coeff;
+    bool nearest = false;  // read the voxel containing a point (a domain mask), not trilinear
+    Emitter emitter;  // kind != None: this entry only emits (its grid is a domain mask or temperatures)
     float voxel_length = 1.0f;  // world length of one voxel (geometric mean over axes)
     double build_seconds = 0.0;
 
     // Density at array coordinates (clamped at zero after interpolation, as Cycles).
-    float density(Vec3 pa) const { return std::max(grid.trilinear(pa), 0.0f); }
+    float density(Vec3 pa) const { return nearest ? grid.nearest(pa) : std::max(grid.trilinear(pa), 0.0f); }
+    bool emits() const { return emitter.kind != Emitter::None; }
+    // What a tentative collision reads: density, a domain mask (the voxel
+    // containing the point, as Cycles' voxel-aligned volume mesh) or temperature.
+    float value(Vec3 pa) const {
+        if (emitter.kind == Emitter::Temperature) return grid.trilinear(pa);
+        return density(pa);
+    }
 };
 
 // Build the derived data (hierarchy, inverse transform) once the grid, its
