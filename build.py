@@ -1,18 +1,23 @@
 #!/usr/bin/env python3
-"""Nimbus build driver: set-up, native build, renders, tests.
+"""Nimbus build driver: set-up, native build, renders, tests, the extension package.
 
     python3 build.py setup      apt packages, .venv, native module, scenes (idempotent)
     python3 build.py render ... render a shipped scene or a .blend (see --help)
     python3 build.py test       run the test suite
     python3 build.py bench ...  speed/accuracy benchmark
+    python3 build.py package [--out PATH]
+                                set-up, then the Blender extension zip (Install from Disk);
+                                default dist/nimbus-<version>-linux-x64.zip
 
 Runs with any Python 3; the work happens in .venv (Python 3.11, as bpy needs).
 """
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import sys
+import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -24,6 +29,13 @@ NATIVE_BUILD = ROOT / "native" / "build"
 ADDON = ROOT / "addon"
 PACKAGE = ADDON / "nimbus"
 SCENES = ROOT / "blender_scenes"
+DIST = ROOT / "dist"
+MANIFEST = PACKAGE / "blender_manifest.toml"
+# Repository tools in the package that an installed extension does not ship: they find
+# scenes and tests through the repository and import the package as `nimbus`, while
+# Blender imports an installed extension as `bl_ext.<repository>.nimbus`.
+PACKAGE_DEV_ONLY = ("cli.py", "bench.py")
+PACKAGE_PLATFORM = "linux-x64"
 
 # Debian packages whose headers OpenVDB's C++ headers include.
 APT_PACKAGES = ["g++", "libopenvdb-dev", "libboost-dev", "libtbb-dev", "libblosc-dev", "libimath-dev"]
@@ -152,6 +164,73 @@ def setup():
     build_scenes()
 
 
+# ---------------------------------------------------------------- extension package
+
+def manifest_value(key):
+    """A top-level string value of the extension manifest (build.py runs on any Python 3,
+    so no tomllib)."""
+    m = re.search(rf'^{key}\s*=\s*"([^"]*)"', MANIFEST.read_text(), re.MULTILINE)
+    if not m:
+        sys.exit(f"[build] {MANIFEST.relative_to(ROOT)} has no {key}")
+    return m.group(1)
+
+
+def package_files():
+    """(source path, name in the zip) of everything the installed extension needs: the
+    manifest at the root, the package's Python files and data, and the native module
+    built for this Python; no caches, dot-files or repository tools."""
+    native = native_module_path()
+    if not native.is_file():
+        sys.exit(f"[build] {native.relative_to(ROOT)} is missing; run `python3 build.py setup`")
+    files = []
+    for path in sorted(PACKAGE.rglob("*")):
+        rel = path.relative_to(PACKAGE)
+        if not path.is_file() or path.is_symlink():
+            continue
+        if any(part == "__pycache__" or part.startswith(".") for part in rel.parts):
+            continue
+        if path.suffix in (".pyc", ".pyo", ".o", ".zip") or str(rel) in PACKAGE_DEV_ONLY:
+            continue
+        if path.suffix == ".so" and path != native:  # native modules built for other Pythons
+            continue
+        files.append((path, rel.as_posix()))
+    return files
+
+
+def blender_ext_cli():
+    """Blender's own extension tool (`blender --command extension ...`), shipped in bpy."""
+    found = sorted(VENV.glob("lib/python*/site-packages/bpy/*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+    return found[-1] if found else None
+
+
+def default_package_path():
+    return DIST / f"{manifest_value('id')}-{manifest_value('version')}-{PACKAGE_PLATFORM}.zip"
+
+
+def write_package(out=None):
+    """Write the extension zip (deterministic: sorted names, fixed times) and check it
+    with Blender's validator; returns its path. Needs the native module built."""
+    out = Path(out if out else default_package_path()).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name("." + out.name + ".tmp")
+    with zipfile.ZipFile(tmp, "w") as zf:
+        for src, name in package_files():
+            info = zipfile.ZipInfo(name, date_time=(2025, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = ((0o755 if os.access(src, os.X_OK) else 0o644) | 0o100000) << 16
+            zf.writestr(info, src.read_bytes(), compresslevel=9)
+    cli = blender_ext_cli()
+    if cli is None:
+        tmp.unlink()
+        sys.exit("[build] Blender's extension tool is missing from .venv (bpy); run `python3 build.py setup`")
+    res = subprocess.run([VENV_PY, cli, "validate", tmp], capture_output=True, text=True)
+    if res.returncode != 0:
+        tmp.unlink()
+        sys.exit("[build] Blender rejects the package:\n" + res.stdout + res.stderr)
+    os.replace(tmp, out)
+    return out
+
+
 # ---------------------------------------------------------------- commands
 
 def venv_exec(args, cwd=ROOT):
@@ -181,7 +260,20 @@ def main(argv):
     if cmd == "bench":
         setup()
         venv_exec(["-m", "nimbus.bench"] + rest)
-    sys.exit(f"[build] unknown command '{cmd}' (setup, render, test, bench)")
+    if cmd == "package":
+        out = None
+        if rest[:1] == ["--out"] and len(rest) == 2:
+            out = rest[1]
+        elif len(rest) == 1 and rest[0].startswith("--out="):
+            out = rest[0][len("--out="):]
+        elif rest:
+            sys.exit("[build] usage: python3 build.py package [--out PATH.zip]")
+        setup()
+        path = write_package(out)
+        log(f"package written: {path}")
+        print(path)
+        return 0
+    sys.exit(f"[build] unknown command '{cmd}' (setup, render, test, bench, package)")
 
 
 if __name__ == "__main__":

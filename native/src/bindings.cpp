@@ -238,6 +238,10 @@ VolumeDesc parse_volume(const py::dict& d, size_t i) {
     };
     for (const MediumSpec& m : v.shader.media) need(m.grid);
     for (const BlackbodySpec& b : v.shader.blackbody) need(b.grid);
+    // Cycles shades the box of every grid the shader requests (even one it does
+    // not read with these settings); the add-on names them.
+    if (d.contains("domain_grids"))
+        for (auto g : d["domain_grids"]) need(g.cast<std::string>());
     if (v.grid_names.empty()) need(density_grid);  // the domain still comes from the grids
     if (d.contains("filepath")) {
         v.from_file = true;

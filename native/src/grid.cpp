@@ -23,33 +23,32 @@ void DenseGrid::assign(const int lo[3], const int n[3], const float* values, siz
 }
 
 DenseGrid domain_mask(const std::vector<const DenseGrid*>& grids, float clipping, int padding) {
-    DenseGrid m;
-    if (grids.empty()) return m;
-    int lo[3], hi[3];  // index bounds of the union, plus padding
-    for (int a = 0; a < 3; ++a) {
-        lo[a] = grids[0]->origin[a];
-        hi[a] = grids[0]->origin[a] + grids[0]->dims[a];
-        for (const DenseGrid* g : grids) {
-            lo[a] = std::min(lo[a], g->origin[a]);
-            hi[a] = std::max(hi[a], g->origin[a] + g->dims[a]);
-        }
-        lo[a] -= padding;
-        hi[a] += padding;
-    }
-    const int n[3] = {hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]};
-    std::vector<float> inside(size_t(n[0]) * n[1] * n[2], 0.0f);
-    auto idx = [&](int i, int j, int k) { return (size_t(k) * n[1] + j) * n[0] + i; };
+    int lo[3] = {INT32_MAX, INT32_MAX, INT32_MAX}, hi[3] = {INT32_MIN, INT32_MIN, INT32_MIN};
     for (const DenseGrid* g : grids)
         for (int k = 0; k < g->dims[2]; ++k)
             for (int j = 0; j < g->dims[1]; ++j)
                 for (int i = 0; i < g->dims[0]; ++i) {
                     if (!(std::abs(g->at(i, j, k)) > clipping)) continue;
-                    const int x = g->origin[0] + i - lo[0], y = g->origin[1] + j - lo[1], z = g->origin[2] + k - lo[2];
-                    for (int dz = -padding; dz <= padding; ++dz)
-                        for (int dy = -padding; dy <= padding; ++dy)
-                            for (int dx = -padding; dx <= padding; ++dx) inside[idx(x + dx, y + dy, z + dz)] = 1.0f;
+                    const int idx[3] = {g->origin[0] + i, g->origin[1] + j, g->origin[2] + k};
+                    for (int a = 0; a < 3; ++a) {
+                        lo[a] = std::min(lo[a], idx[a]);
+                        hi[a] = std::max(hi[a], idx[a]);
+                    }
                 }
-    m.assign(lo, n, inside.data(), 1, size_t(n[0]), size_t(n[0]) * n[1]);
+    DenseGrid m;
+    if (lo[0] > hi[0]) {  // nothing above the clipping value: an empty domain
+        const int z[3] = {0, 0, 0}, one[3] = {1, 1, 1};
+        const float zero = 0.0f;
+        m.assign(z, one, &zero, 1, 1, 1);
+        return m;
+    }
+    int start[3], n[3];
+    for (int a = 0; a < 3; ++a) {
+        start[a] = lo[a] - padding;
+        n[a] = hi[a] - lo[a] + 1 + 2 * padding;
+    }
+    std::vector<float> ones(size_t(n[0]) * n[1] * n[2], 1.0f);
+    m.assign(start, n, ones.data(), 1, size_t(n[0]), size_t(n[0]) * n[1]);
     return m;
 }
 

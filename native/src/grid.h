@@ -42,11 +42,11 @@ struct DenseGrid {
         return c0 + fz * (c1 - c0);
     }
 
-    // Value of the voxel containing p (voxel centres at integers: round).
-    float nearest(Vec3 p) const {
-        const float x = p.x + 0.5f, y = p.y + 0.5f, z = p.z + 0.5f;
-        if (!(x >= 0.0f && y >= 0.0f && z >= 0.0f)) return 0.0f;
-        int i = int(x), j = int(y), k = int(z);
+    // Value of cell floor(p), the cell [i, i+1) that Cycles' volume mesh
+    // assigns to voxel i (for domain masks; density uses trilinear).
+    float cell(Vec3 p) const {
+        if (!(p.x >= 0.0f && p.y >= 0.0f && p.z >= 0.0f)) return 0.0f;
+        int i = int(p.x), j = int(p.y), k = int(p.z);
         if (i >= dims[0] || j >= dims[1] || k >= dims[2]) return 0.0f;
         return at(i, j, k);
     }
@@ -57,9 +57,11 @@ struct DenseGrid {
     size_t bytes() const { return data.size() * sizeof(float); }
 };
 
-// The region where Cycles shades a volume object: voxels where any of the
-// object's grids exceeds `clipping` in magnitude, grown by `padding` voxels
-// (1 inside, 0 outside; index space of the grids, which share one transform).
+// The region where Cycles (null scattering) shades a volume object: one box,
+// the index bounding box [lo, hi] of the voxels where any of the object's grids
+// exceeds `clipping` in magnitude, dilated by `padding` (1 for linear
+// interpolation), as cells: [lo - padding, hi + padding + 1) in index space.
+// 1 inside, 0 outside; the grids share one transform.
 DenseGrid domain_mask(const std::vector<const DenseGrid*>& grids, float clipping, int padding);
 
 struct GridInfo {

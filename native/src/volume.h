@@ -64,16 +64,15 @@ struct Volume {
     Affine world_to_array;  // world -> array coordinates of `grid`
     Affine array_to_world;
     Coefficients coeff;
-    bool nearest = false;  // read the voxel containing a point (a domain mask), not trilinear
+    bool nearest = false;  // a domain mask: read cell floor(p), not trilinear
     Emitter emitter;  // kind != None: this entry only emits (its grid is a domain mask or temperatures)
     float voxel_length = 1.0f;  // world length of one voxel (geometric mean over axes)
     double build_seconds = 0.0;
 
     // Density at array coordinates (clamped at zero after interpolation, as Cycles).
-    float density(Vec3 pa) const { return nearest ? grid.nearest(pa) : std::max(grid.trilinear(pa), 0.0f); }
+    float density(Vec3 pa) const { return nearest ? grid.cell(pa) : std::max(grid.trilinear(pa), 0.0f); }
     bool emits() const { return emitter.kind != Emitter::None; }
-    // What a tentative collision reads: density, a domain mask (the voxel
-    // containing the point, as Cycles' voxel-aligned volume mesh) or temperature.
+    // What a tentative collision reads: density, a domain mask or temperature.
     float value(Vec3 pa) const {
         if (emitter.kind == Emitter::Temperature) return grid.trilinear(pa);
         return density(pa);

@@ -164,8 +164,8 @@ def test_connected_input_warns_and_uses_default(tmp_path):
     out = tmp_path / "w.exr"
     r = run_bpy_json(render_script("""
         nt = bpy.data.materials["CloudMaterial"].node_tree
-        val = nt.nodes.new("ShaderNodeValue")
-        nt.links.new(val.outputs[0], nt.nodes["Principled Volume"].inputs["Density"])
+        tex = nt.nodes.new("ShaderNodeTexNoise")  # not evaluated by Nimbus
+        nt.links.new(tex.outputs["Fac"], nt.nodes["Principled Volume"].inputs["Density"])
     """, 'dict(warnings=nimbus_engine.LAST_RENDER["warnings"])', out, samples=1))
     assert any("'Density'" in w and "CloudMaterial" in w for w in r["warnings"]), r
 
@@ -228,6 +228,18 @@ def test_lookups_pass_in_multilayer_exr(tmp_path):
     assert r["lookups"] > 0
     assert float(chans[key].sum()) == pytest.approx(r["lookups"], rel=1e-6)
     assert r["plan"]["method"] in ("delta", "decomposition")
+
+    def rgb(name):
+        px = np.asarray(chans[f"ViewLayer.{name}"], np.float64)  # the OpenEXR module groups RGB(A)
+        return px[..., :3]
+    combined = rgb("Combined")
+    passes = {name: rgb(name) for name in ("VolumeDir", "VolumeInd", "Emit")}
+    assert all(np.isfinite(p).all() for p in passes.values())
+    assert passes["VolumeDir"].mean() > 0 and passes["VolumeInd"].mean() > 0
+    assert passes["Emit"].max() == 0  # the scene does not emit
+    # Combined = the light passes + the background seen directly (>= 0, and 0 where the volume is opaque).
+    rest = combined - sum(passes.values())
+    assert rest.min() > -1e-4 * combined.max()
 
 
 def test_stats_json_and_tracker_flags(tmp_path):

@@ -1,0 +1,71 @@
+"""Volume emission against Cycles: blackbody from a temperature grid, and a
+node graph (Add/Mix Shader, Volume Scatter/Absorption/Emission, Attribute x
+Math into Density)."""
+import numpy as np
+from helpers import compare, make_blend, render
+
+SPP = 1024
+
+
+def test_blackbody_from_temperature_grid(tmp_path):
+    blend = make_blend(tmp_path, """
+        dens = blob(32)
+        temp = blob(32, radius=0.6, soft=0.5)      # hot core, cooler rim
+        write_vdb("fire.vdb", {"density": dens, "temperature": temp}, 0.05)
+        mat, tree, out = material("Fire")
+        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+        pv.inputs["Density"].default_value = 3.0
+        pv.inputs["Color"].default_value = (0.6, 0.6, 0.6, 1)
+        pv.inputs["Blackbody Intensity"].default_value = 1.0
+        pv.inputs["Blackbody Tint"].default_value = (1.0, 0.9, 0.8, 1)
+        pv.inputs["Temperature"].default_value = 3500.0
+        volume_object("Fire", "//fire.vdb", mat)
+        camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
+        light("SUN", rotation=(0.6, 0.2, 0.8), energy=1.0)
+        world((0.1, 0.1, 0.15))
+    """)
+    cyc, _ = render(blend, "cycles", SPP, tmp_path)
+    nim, proc = render(blend, "nimbus", SPP, tmp_path)
+    assert "not rendered" not in proc.stdout
+    # Fire must dominate: the centre is red, unlike the sun- and sky-lit rim.
+    c = cyc[12:20, 12:20].mean(axis=(0, 1))
+    assert c[0] > 0.2 and c[0] > 2.5 * c[2], c
+    compare(nim, cyc)
+
+
+def test_node_graph_emission_scatter_absorption(tmp_path):
+    blend = make_blend(tmp_path, """
+        write_vdb("smoke.vdb", {"density": blob(28), "heat": blob(28, radius=0.5)}, 0.06)
+        mat, tree, out = material("Graph")
+        attr = tree.nodes.new("ShaderNodeAttribute"); attr.attribute_name = "density"
+        mul = tree.nodes.new("ShaderNodeMath"); mul.operation = "MULTIPLY"
+        mul.inputs[1].default_value = 4.0
+        tree.links.new(attr.outputs["Fac"], mul.inputs[0])
+        sca = tree.nodes.new("ShaderNodeVolumeScatter")
+        sca.inputs["Color"].default_value = (0.9, 0.7, 0.5, 1)
+        sca.inputs["Anisotropy"].default_value = 0.4
+        tree.links.new(mul.outputs[0], sca.inputs["Density"])
+        ab = tree.nodes.new("ShaderNodeVolumeAbsorption")
+        ab.inputs["Color"].default_value = (0.5, 0.8, 0.9, 1)
+        tree.links.new(attr.outputs["Fac"], ab.inputs["Density"])
+        add = tree.nodes.new("ShaderNodeAddShader")
+        tree.links.new(sca.outputs[0], add.inputs[0]); tree.links.new(ab.outputs[0], add.inputs[1])
+        em = tree.nodes.new("ShaderNodeEmission")
+        em.inputs["Color"].default_value = (0.2, 0.5, 1.0, 1); em.inputs["Strength"].default_value = 0.6
+        mix = tree.nodes.new("ShaderNodeMixShader"); mix.inputs[0].default_value = 0.3
+        tree.links.new(add.outputs[0], mix.inputs[1]); tree.links.new(em.outputs[0], mix.inputs[2])
+        tree.links.new(mix.outputs[0], out.inputs["Volume"])
+        ob = volume_object("Smoke", "//smoke.vdb", mat)
+        ob.scale = (1.2, 0.8, 1.0)
+        camera(location=(0, -4, 0), type="ORTHO", ortho_scale=2.2)
+        light("SUN", rotation=(0.7, -0.3, 0.5), energy=2.0)
+        world((0.05, 0.05, 0.05))
+    """)
+    cyc, _ = render(blend, "cycles", SPP, tmp_path)
+    nim, proc = render(blend, "nimbus", SPP, tmp_path)
+    assert "does not evaluate" not in proc.stdout and "not a volume shader" not in proc.stdout, proc.stdout
+    # The emission fills the volume's box (Cycles' domain), not only the density.
+    corner = cyc[3:5, 3:5].mean(axis=(0, 1))
+    assert corner[2] > 0.02, corner
+    compare(nim, cyc)
