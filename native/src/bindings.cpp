@@ -328,6 +328,42 @@ void build_volumes(VolumeDesc& v, Scene& scene) {
     }
 }
 
+// A point, spot or area light (Cycles' conventions; the add-on resolves Blender's settings).
+LocalLight parse_light(const py::dict& d) {
+    LocalLight l;
+    const std::string type = get<std::string>(d, "type", "POINT");
+    const std::string what = "light '" + get<std::string>(d, "name", type) + "'";
+    if (type == "POINT") l.type = LocalLight::Point;
+    else if (type == "SPOT") l.type = LocalLight::Spot;
+    else if (type == "AREA") l.type = LocalLight::Area;
+    else fail(what + ": unknown light type '" + type + "' (POINT, SPOT, AREA; suns go in 'suns')");
+    l.power = rgb(d, "power", RGB(10.0f));
+    l.normalized = get<bool>(d, "normalize", true);
+    l.pos = vec3(d["position"], what + " position");
+    l.radius = std::max(get<float>(d, "radius", 0.0f), 0.0f);
+    l.sphere = !get<bool>(d, "soft_falloff", true);
+    if (l.type == LocalLight::Spot) {
+        Affine m = d.contains("matrix") ? matrix(d["matrix"], what + " matrix") : Affine();
+        if (!(std::abs(m.det3()) > 1e-30)) fail(what + " has a zero-scale matrix");
+        l.world_to_light = m.inverse();
+        const float size = std::min(std::max(get<float>(d, "spot_size", kPi / 4), 0.0f), kPi);
+        const float blend = std::min(std::max(get<float>(d, "spot_blend", 0.15f), 0.0f), 1.0f);
+        l.cos_half = std::cos(0.5f * size);
+        l.spot_smooth = blend > 0.0f ? 1.0f / ((1.0f - l.cos_half) * blend) : kInf;
+    }
+    if (l.type == LocalLight::Area) {
+        l.u = vec3(d["u"], what + " u");
+        l.v = vec3(d["v"], what + " v");
+        Vec3 n = vec3(d["normal"], what + " normal");
+        if (!(length(n) > 0.0f)) fail(what + " has a zero normal");
+        l.normal = normalize(n);
+        l.ellipse = get<bool>(d, "ellipse", false);
+        l.spread = std::min(std::max(get<float>(d, "spread", kPi), 0.0f), kPi);
+    }
+    l.finalize();
+    return l;
+}
+
 std::shared_ptr<Scene> build_scene(const py::dict& d) {
     auto scene = std::make_shared<Scene>();
     scene->settings = parse_settings(d.contains("settings") ? d["settings"].cast<py::dict>() : py::dict());
@@ -378,9 +414,13 @@ std::shared_ptr<Scene> build_scene(const py::dict& d) {
             sun.to_light = normalize(dir);
             sun.irradiance = rgb(s, "irradiance", RGB(1.0f));
             sun.angle = std::min(std::max(get<float>(s, "angle", 0.0f), 0.0f), kPi);
+            sun.normalize = get<bool>(s, "normalize", true);
             sun.finalize();
             scene->suns.push_back(sun);
         }
+
+    if (d.contains("lights"))
+        for (auto item : d["lights"]) scene->lights.push_back(parse_light(item.cast<py::dict>()));
 
     std::vector<VolumeDesc> descs;
     if (d.contains("volumes")) {

@@ -9,7 +9,7 @@ RGB shadow(const Scene& scene, const Ray& ray, int c, Rng& rng, Stats& stats) {
     return transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, 0.0f, kInf, c, rng, stats);
 }
 
-// Light arriving at x from the suns and the world, seen through the medium,
+// Light arriving at x from the suns, the local lights and the world, seen through the medium,
 // weighted by the phase function (next-event estimation). The world is
 // sampled with the phase function itself, so its weight is just L * T.
 RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, Rng& rng, Stats& stats) {
@@ -28,6 +28,16 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
             weight = hg_eval(dot(wi, wl), g);
         }
         L += sun.radiance * shadow(scene, Ray{x, wl}, c, rng, stats) * weight;
+    }
+    for (const LocalLight& light : scene.lights) {
+        Vec3 wl;
+        float dist;
+        RGB weight;
+        if (!light.sample(x, rng, wl, dist, weight)) continue;
+        const Settings& st = scene.settings;
+        L += weight * transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, Ray{x, wl}, 0.0f,
+                                    dist, c, rng, stats) *
+             hg_eval(dot(wi, wl), g);
     }
     if (!scene.world.is_zero()) {
         Vec3 wl = hg_sample(wi, g, rng.uniform(), rng.uniform());

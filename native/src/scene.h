@@ -4,6 +4,7 @@
 #include <string>
 #include <vector>
 #include "camera.h"
+#include "lights.h"
 #include "tracking.h"
 #include "volume.h"
 
@@ -15,6 +16,7 @@ struct SunLight {
     Vec3 to_light;  // unit vector pointing towards the sun
     RGB irradiance;
     float angle = 0.0f;
+    bool normalize = true;  // off: the disk's radiance is the strength itself
     // Derived: cone cosine and the disk's radiance.
     float cos_half = 1.0f;
     RGB radiance;
@@ -22,7 +24,7 @@ struct SunLight {
         float half = 0.5f * angle;
         cos_half = std::cos(half);
         float s = std::sin(half);
-        radiance = (half > 0.0f) ? irradiance * (1.0f / (kPi * s * s)) : irradiance;
+        radiance = (half > 0.0f && normalize) ? irradiance * (1.0f / (kPi * s * s)) : irradiance;
     }
 };
 
@@ -60,6 +62,7 @@ struct Scene {
     Camera camera;
     std::vector<Volume> volumes;
     std::vector<SunLight> suns;
+    std::vector<LocalLight> lights;  // point, spot, area
     RGB world{0.0f};
     Settings settings;
     Plan plan;

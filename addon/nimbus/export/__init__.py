@@ -22,6 +22,7 @@ def export_scene(depsgraph, settings):
         "camera": export_camera(scene, depsgraph),
         "volumes": [],
         "suns": [],
+        "lights": [],
         "world": export_world(scene, warnings),
         "settings": settings,
     }
@@ -30,7 +31,8 @@ def export_scene(depsgraph, settings):
         if ob.type == "VOLUME":
             desc["volumes"].extend(export_volumes(inst, depsgraph, warnings))
         elif ob.type == "LIGHT":
-            desc["suns"].extend(export_lights(inst, warnings))
+            for kind, light in export_lights(inst, warnings):
+                desc[kind].append(light)
     if not desc["volumes"]:
         warnings.add("the scene has no visible volume objects; Nimbus renders volumes only")
     return desc, list(warnings)  # [(severity, message)]

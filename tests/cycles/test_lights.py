@@ -1,0 +1,40 @@
+"""Point, spot and area lights against Cycles, on a grey blob under a black sky
+(the light is outside the camera's view: only its light in the volume counts)."""
+import pytest
+from helpers import compare, make_blend, render
+
+SPP = 1024
+
+LIGHTS = {
+    "point": 'light("POINT", location=(1.2, -0.8, 0.9), energy=60.0, shadow_soft_size=0.15)',
+    "point_sphere": 'light("POINT", location=(1.2, -0.8, 0.9), energy=150.0, shadow_soft_size=0.3, '
+                    'use_soft_falloff=False, color=(1.0, 0.7, 0.4))',
+    "spot": 'light("SPOT", location=(0.0, -1.0, 1.6), rotation=(0.55, 0.0, 0.0), energy=150.0, '
+            'spot_size=0.6, spot_blend=0.4, shadow_soft_size=0.05, use_temperature=True, temperature=4000.0)',
+    "area_rect": 'light("AREA", location=(1.3, 0.0, 0.6), rotation=(0.0, 1.2, 0.0), energy=40.0, '
+                 'shape="RECTANGLE", size=0.8, size_y=0.3, exposure=0.5)',
+    "area_disk": 'light("AREA", location=(-0.6, -0.5, 1.4), rotation=(0.35, -0.3, 0.0), energy=30.0, '
+                 'shape="DISK", size=0.6)',
+}
+
+
+@pytest.mark.parametrize("kind", sorted(LIGHTS))
+def test_light_matches_cycles(tmp_path, kind):
+    blend = make_blend(tmp_path, f"""
+        write_vdb("blob.vdb", {{"density": blob(32)}}, 0.05)
+        mat, tree, out = material("Grey")
+        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+        pv.inputs["Density"].default_value = 4.0
+        pv.inputs["Color"].default_value = (0.8, 0.8, 0.8, 1)
+        pv.inputs["Anisotropy"].default_value = 0.2
+        volume_object("Blob", "//blob.vdb", mat)
+        camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
+        world((0, 0, 0))
+        {LIGHTS[kind]}
+    """)
+    cyc, _ = render(blend, "cycles", SPP, tmp_path)
+    nim, proc = render(blend, "nimbus", SPP, tmp_path)
+    assert "ignored" not in proc.stdout, proc.stdout
+    assert cyc.mean() > 0.02  # the light reaches the volume
+    compare(nim, cyc)
