@@ -9,6 +9,8 @@ Scenes:
   chromatic_small  the same cloud with non-grey Color and Absorption Color, orthographic camera
   chromatic_cloud  the default cloud with a chromatic material (benchmark)
   fog              sparse fog around a dense core (benchmark)
+  plume_sequence   animation: a rising plume as a 4-frame VDB sequence (plume_0001.vdb ...) and a
+                   keyframed camera, frames 1-4 (try `--frames 1-4`)
 """
 import sys
 from pathlib import Path
@@ -18,7 +20,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "generated"
 sys.path.insert(0, str(HERE.parent / "addon"))
-VERSION = "8"  # bump when the scenes change
+VERSION = "9"  # bump when the scenes change
 
 
 # ---------------------------------------------------------------- procedural density
@@ -101,6 +103,61 @@ def write_cloud_vdb(path, shape, voxel, seed, blobs):
     m[:3, 3] = -0.5 * (n - 1) * voxel
     core.native.write_vdb(str(path), {"density": dens}, m.tolist())
     return dens
+
+
+def plume(shape, frame, frames, seed):
+    """A smoke plume rising out of the bottom of the box, `frame` in 0..frames-1:
+    its head climbs and its noise scrolls up with it, so every frame differs."""
+    rng = np.random.default_rng(seed)
+    nx, ny, nz = shape
+    rise = 4  # voxels the noise moves up per frame
+    tall = fbm((nx, ny, nz + rise * (frames - 1)), rng, base_cells=3, octaves=3)
+    s = rise * (frames - 1 - frame)
+    noise = tall[:, :, s:s + nz]
+    X, Y, Z = np.meshgrid(*[np.linspace(-1, 1, n) for n in shape], indexing="ij")
+    radius = 0.25 + 0.35 * (Z + 1) / 2  # widens as it rises
+    sway = 0.15 * np.sin(2.5 * Z + 0.8 * frame)
+    column = np.clip((radius - np.sqrt((X - sway) ** 2 + Y ** 2)) / radius * 3, 0, 1)
+    top = -0.35 + 0.4 * frame
+    column *= np.clip((top - Z) * 3 + 1, 0, 1)  # the head, rounded by the noise
+    dens = np.clip((column - 0.35 * noise) * 2.5, 0, 1)
+    dens[:1], dens[-1:], dens[:, :1], dens[:, -1:], dens[:, :, -1:] = 0, 0, 0, 0, 0
+    return dens.astype(np.float32)
+
+
+def build_plume_sequence(frames=4):
+    """A VDB sequence (plume_0001.vdb ...) and a .blend that plays it, frames 1..frames,
+    with a keyframed camera moving sideways."""
+    import bpy
+    for k in range(frames):
+        write_vdb(OUT / f"plume_{k + 1:04d}.vdb", plume((32, 32, 32), k, frames, seed=5), 0.05)
+    path = OUT / "plume_sequence.blend"
+    build_blend(path, "plume_0001.vdb",
+                {"density": 10.0, "color": (0.85, 0.85, 0.85), "absorption_color": (0.0, 0.0, 0.0),
+                 "anisotropy": 0.3},
+                {"location": (-0.3, -3.2, 0.0), "rotation": (np.radians(90), 0, 0), "data": {"lens": 50}},
+                (48, 36), SUN, SKY, samples=32, bounces=4)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    scene = bpy.context.scene
+    vol = bpy.data.volumes["Cloud"]
+    vol.is_sequence = True  # set by the file browser in the UI, not when filepath is assigned
+    vol.frame_start = 1
+    vol.frame_duration = frames
+    vol.frame_offset = 0
+    vol.sequence_mode = "CLIP"
+    scene.frame_start, scene.frame_end = 1, frames
+    scene.frame_current = 1
+    cam = scene.camera
+    cam.keyframe_insert("location", frame=1)
+    cam.location.x = 0.3
+    cam.keyframe_insert("location", frame=frames)
+    from bpy_extras import anim_utils
+    for fc in anim_utils.action_get_channelbag_for_slot(cam.animation_data.action,
+                                                         cam.animation_data.action_slot).fcurves:
+        for key in fc.keyframe_points:
+            key.interpolation = "LINEAR"  # the same step every frame
+    scene.frame_set(1)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), relative_remap=True, compress=True)
 
 
 # ---------------------------------------------------------------- .blend files
@@ -199,6 +256,7 @@ def build_all():
                 {"density": 4.0, "color": (0.9, 0.9, 0.9), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.2},
                 {"location": (0.0, -7.0, 0.3), "rotation": (np.radians(88), 0, 0), "data": {"lens": 40}},
                 (320, 180), SUN, SKY, samples=64, bounces=8)
+    build_plume_sequence()
     (OUT / "VERSION").write_text(VERSION)
 
 
@@ -209,7 +267,8 @@ def is_stale():
     newest = Path(__file__).stat().st_mtime
     return any(not (OUT / f).is_file() or (OUT / f).stat().st_mtime < newest
                for f in ("cloud.blend", "grey_small.blend", "chromatic_small.blend", "chromatic_cloud.blend",
-                         "fog.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb"))
+                         "fog.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb", "plume_sequence.blend",
+                         "plume_0001.vdb"))
 
 
 if __name__ == "__main__":

@@ -4,14 +4,21 @@
         [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
         [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio]
         [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
-        [--out FILE.exr] [--stats FILE.json]
+        [--frames A-B | --frames N] [--out FILE.exr] [--stats FILE.json]
 
 The last line printed is the summary that scripts parse:
     nimbus: engine=<name> seconds=<s> spp=<n> lookups=<n, -1 for cycles> method=<name>
+With --frames, each frame prints `frame <n>: seconds=... spp=... lookups=... method=...` after
+its `wrote` lines, and the one final summary line is over all frames (seconds and lookups
+summed, the smallest spp, the methods used joined by ',') and ends with ` frames=<A-B>`.
+Output files: a '#' run in the --out file name is the frame number, zero-padded (Blender's rule:
+out_###.exr -> out_002.exr; without --frames, the scene's current frame); with --frames and no
+'#', _0002 goes before the extension (out/<scene>_<engine>_0002.exr without --out).
 """
 import argparse
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -60,6 +67,22 @@ def non_negative_int(text):
     return v
 
 
+MAX_FRAME = 1048574  # Blender's MAXFRAME
+
+
+def parse_frames(text):
+    m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"frames must look like 1-3 or 5, got '{text}'")
+    first = int(m.group(1))
+    last = int(m.group(2)) if m.group(2) is not None else first
+    if last < first:
+        raise argparse.ArgumentTypeError(f"the last frame comes before the first in '{text}'")
+    if last > MAX_FRAME:
+        raise argparse.ArgumentTypeError(f"frames go up to {MAX_FRAME} in Blender, got '{text}'")
+    return first, last
+
+
 def positive_float(text):
     v = float(text)
     if not (v > 0 and v < 7 * 24 * 3600):
@@ -76,7 +99,8 @@ def build_parser():
     g.add_argument("--time-limit", type=positive_float, help="render for this many seconds")
     p.add_argument("--max-bounces", type=non_negative_int, help="volume bounces (Cycles' meaning)")
     p.add_argument("--res", type=parse_res, help="resolution WxH")
-    p.add_argument("--seed", type=non_negative_int)
+    p.add_argument("--seed", type=non_negative_int,
+                   help="sampling seed of either engine (default: the scene's Nimbus seed; 0 for Cycles)")
     p.add_argument("--threads", type=non_negative_int, help="render threads (0 = all cores)")
     p.add_argument("--method", help="Nimbus free-path method (auto, delta, decomposition, spectral, "
                    "spectral-decomposition, weighted-delta, ray-marching)")
@@ -88,12 +112,16 @@ def build_parser():
                         "the measured 4; smaller builds finer trees)")
     p.add_argument("--majorant-scale", type=positive_float, help="multiply majorants (< 1: non-bounding)")
     p.add_argument("--step", type=positive_float, help="ray marching step in voxels")
-    p.add_argument("--out", help="output EXR (a PNG preview is written beside it)")
+    p.add_argument("--frames", type=parse_frames, metavar="A-B",
+                   help="render frames A to B (or one frame N) of the animation, one image per frame "
+                        "(default: the scene's current frame)")
+    p.add_argument("--out", help="output EXR (a PNG preview is written beside it); with --frames, '#'s in the "
+                   "file name are the frame number, or _0001 is added before the extension")
     p.add_argument("--stats", help="write render counters to this JSON file")
     return p
 
 
-def configure_cycles(scene, spp, time_limit, bounces, threads):
+def configure_cycles(scene, spp, time_limit, bounces, threads, seed=0):
     """The fair Cycles settings of shared/docs/cycles.md."""
     scene.render.engine = "CYCLES"
     c = scene.cycles
@@ -116,7 +144,7 @@ def configure_cycles(scene, spp, time_limit, bounces, threads):
     c.sample_clamp_indirect = 0.0
     c.pixel_filter_type = "BOX"
     c.filter_width = 1.0
-    c.seed = 0
+    c.seed = seed
     c.use_animated_seed = False
 
 
@@ -137,7 +165,6 @@ def render(args):
     import bpy
 
     import nimbus
-    from nimbus import engine as nimbus_engine
 
     blend = resolve_scene(args.scene)
     bpy.ops.wm.open_mainfile(filepath=str(blend))
@@ -170,7 +197,7 @@ def render(args):
             setattr(ns, opt, getattr(args, opt))
 
     if args.engine == "cycles":
-        configure_cycles(scene, ns.samples, args.time_limit, ns.max_bounces, args.threads or 0)
+        configure_cycles(scene, ns.samples, args.time_limit, ns.max_bounces, args.threads or 0, args.seed or 0)
     else:
         scene.render.engine = "NIMBUS"
 
@@ -181,13 +208,46 @@ def render(args):
     im.file_format = "OPEN_EXR"
     im.color_depth = "32"
     im.exr_codec = "ZIP"
-    scene.render.filepath = str(out)
     scene.render.use_file_extension = False
     scene.render.use_compositing = False
     scene.render.use_sequencer = False
 
+    if args.frames is None:
+        rec = render_frame(args, scene, ns, frame_output(scene, out, scene.frame_current, still=True))
+        return report([rec], args, blend)
+    first, last = args.frames
+    records = []
+    for frame in range(first, last + 1):
+        scene.frame_set(frame)
+        rec = render_frame(args, scene, ns, frame_output(scene, out, frame), frame)
+        print(f"frame {frame}: seconds={rec['seconds']:.3f} spp={rec['spp']} lookups={rec['lookups']} "
+              f"method={rec['method']}", flush=True)
+        records.append(rec)
+    return report(records, args, blend)
+
+
+def frame_output(scene, out, frame, still=False):
+    """The image path of `frame`: a '#' run in the file name is the frame (Blender's own
+    frame_path); without one, an animation frame gets _0001 before the extension."""
+    if "#" not in out.name:
+        if still:
+            return out
+        out = out.with_name(f"{out.stem}_####{out.suffix}")
+    scene.render.filepath = str(out)
+    return Path(scene.render.frame_path(frame=frame))
+
+
+def render_frame(args, scene, ns, out, frame=None):
+    """Render the scene's current frame to `out` (EXR and PNG preview); what it did, as a dict."""
+    import bpy
+
+    from nimbus import engine as nimbus_engine
+
+    scene.render.filepath = str(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists():
         out.unlink()
+    where = f"frame {frame}: " if frame is not None else ""
     t0 = time.perf_counter()
     try:
         bpy.ops.render.render(write_still=True)
@@ -196,7 +256,7 @@ def render(args):
         blender_error = str(e).strip()
     wall = time.perf_counter() - t0
     if not out.is_file():
-        raise SystemExit(f"nimbus: error: {blender_error or 'the render wrote no image to ' + str(out)}")
+        raise SystemExit(f"nimbus: error: {where}{blender_error or 'the render wrote no image to ' + str(out)}")
     png = out.with_suffix(".png")
     write_png_preview(out, png)
 
@@ -207,19 +267,48 @@ def render(args):
     else:
         seconds, spp, lookups = wall, scene.cycles.samples if not args.time_limit else -1, -1
         method = "null-scattering"
-    if args.stats:
-        Path(args.stats).write_text(json.dumps({"engine": args.engine, "scene": str(blend), "seconds": seconds,
-                                                "spp": spp, "lookups": lookups, "method": method,
-                                                "stats": info.get("stats", {}),
-                                                "plan": info.get("plan", {}),
-                                                "warnings": info.get("warnings", []),
-                                                "errors": info.get("errors", [])}, indent=2))
     print(f"wrote {out}")
     print(f"wrote {png}")
     errors = ([info["error"]] if info.get("error") else []) + info.get("errors", [])
     for e in errors:
-        print(f"nimbus: error: {e}", file=sys.stderr)
-    print(f"nimbus: engine={args.engine} seconds={seconds:.3f} spp={spp} lookups={lookups} method={method}",
+        print(f"nimbus: error: {where}{e}", file=sys.stderr)
+    return {"frame": frame if frame is not None else scene.frame_current, "file": str(out), "seconds": seconds,
+            "spp": spp, "lookups": lookups, "method": method, "stats": info.get("stats", {}),
+            "plan": info.get("plan", {}), "warnings": info.get("warnings", []), "errors": errors}
+
+
+def _sum_stats(all_stats):
+    """Counters summed over frames; maxima ('max_*') the largest."""
+    total = {}
+    for st in all_stats:
+        for k, v in st.items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                total[k] = max(total.get(k, v), v) if k.startswith("max") else total.get(k, 0) + v
+    return total
+
+
+def report(records, args, blend):
+    """The --stats file and the summary line; the exit status."""
+    animation = args.frames is not None
+    seconds = sum(r["seconds"] for r in records)
+    spps = [r["spp"] for r in records]
+    spp = -1 if -1 in spps else min(spps)
+    lookups = -1 if args.engine == "cycles" else sum(r["lookups"] for r in records)
+    method = ",".join(dict.fromkeys(r["method"] for r in records))
+    prefix = (lambda r: f"frame {r['frame']}: ") if animation else (lambda r: "")
+    errors = [prefix(r) + e for r in records for e in r["errors"]]
+    if args.stats:
+        d = {"engine": args.engine, "scene": str(blend), "seconds": seconds, "spp": spp, "lookups": lookups,
+             "method": method,
+             "stats": _sum_stats(r["stats"] for r in records) if animation else records[0]["stats"],
+             "plan": records[-1]["plan"],
+             "warnings": [prefix(r) + w for r in records for w in r["warnings"]],
+             "errors": errors}
+        if animation:
+            d["frames"] = records
+        Path(args.stats).write_text(json.dumps(d, indent=2))
+    tail = f" frames={args.frames[0]}-{args.frames[1]}" if animation else ""
+    print(f"nimbus: engine={args.engine} seconds={seconds:.3f} spp={spp} lookups={lookups} method={method}{tail}",
           flush=True)
     return 1 if errors else 0
 
@@ -236,6 +325,8 @@ def main(argv=None):
 if __name__ == "__main__":
     # Blender's exit can hang on worker threads in some builds; flush and leave directly.
     code = main()
+    if "nimbus.export.volumes" in sys.modules:  # os._exit skips atexit: procedural volumes' temporary VDBs
+        sys.modules["nimbus.export.volumes"].remove_temp_vdbs()
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code or 0)

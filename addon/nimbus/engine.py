@@ -7,6 +7,9 @@ import numpy as np
 from . import core
 from .export import ExportError, export_scene, render_resolution
 
+# Light passes under Cycles' names (so compositor set-ups carry over), with the core's pass keys.
+LIGHT_PASSES = (("VolumeDir", "volume_direct"), ("VolumeInd", "volume_indirect"), ("Emit", "emission"))
+
 # What the last final render did, for the command line and tests (one render at a time in a process).
 LAST_RENDER = {}
 
@@ -47,11 +50,14 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         session = getattr(self, "session", None)
         if session is not None:
             session.cancel()
+        viewport = getattr(self, "_viewport", None)
+        if viewport is not None:  # leaving Rendered shading: stop the render, free its memory
+            viewport.free()
 
     # ------------------------------------------------------------------ helpers
-    def _write_rect(self, x, y, pixels, height, lookups=None):
+    def _write_rect(self, x, y, pixels, height, lookups=None, light=None):
         """pixels: h x w x 4 rows top-down at (x, y) from the top; Blender counts rows bottom-up.
-        lookups: h x w density lookups per pixel for the Lookups pass."""
+        lookups: h x w density lookups per pixel for the Lookups pass; light: {pass name: h x w x 4}."""
         h, w = pixels.shape[:2]
         result = self.begin_result(x, height - y - h, w, h)
         passes = result.layers[0].passes
@@ -59,6 +65,9 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         passes["Combined"].rect.foreach_set(rect.ravel())
         if lookups is not None and "Lookups" in passes:
             passes["Lookups"].rect.foreach_set(np.ascontiguousarray(lookups[::-1], dtype=np.float32).ravel())
+        for name, px in (light or {}).items():
+            if name in passes:
+                passes[name].rect.foreach_set(np.ascontiguousarray(px[::-1, :, :3], dtype=np.float32).ravel())
         self.end_result(result)
         self._wrote_result = True
 
@@ -119,6 +128,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
 
         self.update_stats("Nimbus", "Loading volumes")
         self.add_pass("Lookups", 1, "X")
+        for name, _ in LIGHT_PASSES:
+            self.add_pass(name, 3, "RGB")
         try:
             session = core.Session(desc)
         except (RuntimeError, ValueError, TypeError) as e:
@@ -140,7 +151,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             if tiles:
                 lookups = session.lookups_image()
             for (x, y, w, h) in tiles:
-                self._write_rect(x, y, session.read(x, y, w, h), height, lookups[y:y + h, x:x + w])
+                self._write_rect(x, y, session.read(x, y, w, h), height, lookups[y:y + h, x:x + w],
+                                 {name: session.read(x, y, w, h, key) for name, key in LIGHT_PASSES})
                 streamed += 1
             if tiles or done:
                 st = session.stats()
@@ -157,7 +169,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         # A progressive render may have refined tiles after they were streamed, and a cancelled
         # one must still hand Blender a result (Blender 5.0.1 crashes writing an EXR without one).
         if scene.nimbus.time_limit > 0 or streamed == 0:
-            self._write_rect(0, 0, session.image(), height, session.lookups_image())
+            self._write_rect(0, 0, session.image(), height, session.lookups_image(),
+                             {name: session.image(key) for name, key in LIGHT_PASSES})
         st = session.stats()
         st["render_seconds"] = seconds
         st["build_seconds"] = plan["build_seconds"]
@@ -169,6 +182,33 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
     def update_render_passes(self, scene=None, renderlayer=None):
         self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
         self.register_pass(scene, renderlayer, "Lookups", 1, "X", "VALUE")
+        for name, _ in LIGHT_PASSES:
+            self.register_pass(scene, renderlayer, name, 3, "RGB", "COLOR")
+
+    # ------------------------------------------------------------------ viewport
+    def view_update(self, context, depsgraph):
+        """Rendered viewport shading: re-export after an edit and restart the progressive
+        render if the export changed (view_draw follows the view and the region size)."""
+        from . import viewport
+        if getattr(self, "_viewport", None) is None:
+            self._viewport = viewport.ViewportRender()
+        scene = depsgraph.scene
+        settings = render_settings(scene)
+        settings["spp"] = viewport.viewport_samples(scene.nimbus)
+        self._viewport.update_scene(depsgraph, settings)
+
+    def view_draw(self, context, depsgraph):
+        """Draw the latest progressive image into the 3D view; redraw until it converged."""
+        vp = getattr(self, "_viewport", None)
+        if vp is None:
+            return
+        try:
+            vp.draw(self, context, depsgraph)
+        except Exception as e:  # stop, rather than fail again on every redraw
+            import traceback
+            traceback.print_exc()
+            vp.free()
+            self.update_stats("Nimbus", f"Error: {type(e).__name__}: {e}")
 
 
 def register():

@@ -28,6 +28,8 @@ SHADOW_ITEMS = [
 
 class NimbusRenderSettings(bpy.types.PropertyGroup):
     samples: IntProperty(name="Samples", description="Samples per pixel", default=64, min=1, max=1 << 24)
+    preview_samples: IntProperty(name="Viewport Samples", description="Samples per pixel in the Rendered "
+                                 "viewport (0 = as Samples)", default=32, min=0, max=1 << 24)
     time_limit: FloatProperty(name="Time Limit", description="Render for this many seconds instead of a "
                               "fixed sample count (0 = use Samples)", default=0.0, min=0.0, max=7 * 24 * 3600.0,
                               unit='TIME_ABSOLUTE')

@@ -21,6 +21,7 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
         settings = context.scene.nimbus
         col = layout.column()
         col.prop(settings, "samples")
+        col.prop(settings, "preview_samples")
         col.prop(settings, "time_limit")
         col.prop(settings, "max_bounces")
         col.prop(settings, "seed")
@@ -47,7 +48,8 @@ def _compatible_panels():
         if engines is None or ENGINE in engines:
             continue
         name = panel.__name__
-        if name.startswith(("CYCLES_RENDER", "RENDER_PT_eevee", "RENDER_PT_simplify")):
+        if name.startswith(("CYCLES_RENDER", "RENDER_PT_eevee", "RENDER_PT_simplify")) or \
+                name.endswith("_PT_preview"):  # Nimbus renders no preview thumbnails: no empty boxes
             continue
         if "BLENDER_RENDER" in engines or ("CYCLES" in engines and getattr(panel, "bl_context", "") in _CONTEXTS):
             yield panel

@@ -391,6 +391,13 @@ std::shared_ptr<Scene> build_scene(const py::dict& d) {
     if (k != 4) fail("the camera frame must have four corners");
     cam.clip_start = get<float>(cd, "clip_start", cam.clip_start);
     cam.clip_end = get<float>(cd, "clip_end", cam.clip_end);
+    cam.aperture = get<float>(cd, "aperture", 0.0f);
+    cam.focus = std::max(get<float>(cd, "focus_distance", cam.focus), 1e-5f);
+    cam.blades = get<int>(cd, "blades", 0);
+    cam.rotation = get<float>(cd, "rotation", 0.0f);
+    cam.ratio = get<float>(cd, "ratio", 1.0f);
+    if (!(cam.aperture >= 0.0f && cam.aperture < 1e6f)) fail("camera aperture must be >= 0");
+    if (!(cam.ratio > 0.0f)) fail("camera aperture ratio must be positive");
     if (!(cam.clip_start >= 0.0f) || !(cam.clip_end > cam.clip_start)) fail("camera clipping: need 0 <= clip start < clip end");
     if (!cam.ortho && !(cam.frame[0].z < 0.0f)) fail("perspective camera frame must lie in front of the camera (z < 0)");
 

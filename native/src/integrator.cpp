@@ -58,7 +58,7 @@ RGB escaped_radiance(const Scene& scene, Vec3 d) {
 PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats) {
     ++stats.paths;
     float tmin, tmax;
-    Ray ray = scene.camera.generate(u, v, tmin, tmax);
+    Ray ray = scene.camera.generate(u, v, tmin, tmax, &rng);
 
     // Model no more than the scene needs: grey media track one channel that
     // stands for all three; chromatic media either track one channel per path

@@ -76,7 +76,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
             lookups_[pixel] += looks[local];
         }
     std::lock_guard<std::mutex> lock(mutex_);
-    tile_samples_[tile] = s1;
+    tile_samples_[tile] += s1 - s0;  // passes of one tile may finish out of order
 }
 
 void Session::worker(int) {

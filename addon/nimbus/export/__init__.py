@@ -12,20 +12,21 @@ from .world import export_world
 __all__ = ["ExportError", "export_scene", "render_resolution"]
 
 
-def export_scene(depsgraph, settings):
-    """Returns (scene description, [(severity, message)]). Raises ExportError."""
+def export_scene(depsgraph, settings, camera=True):
+    """Returns (scene description, [(severity, message)]). Raises ExportError.
+    camera=False leaves out the camera and resolution (the 3D viewport supplies its own)."""
     scene = depsgraph.scene
     warnings = Warnings()
-    width, height = render_resolution(scene)
     desc = {
-        "resolution": (width, height),
-        "camera": export_camera(scene, depsgraph),
         "volumes": [],
         "suns": [],
         "lights": [],
         "world": export_world(scene, warnings),
         "settings": settings,
     }
+    if camera:
+        desc["resolution"] = render_resolution(scene)
+        desc["camera"] = export_camera(scene, depsgraph)
     for inst in depsgraph.object_instances:
         ob = inst.object
         if ob.type == "VOLUME":

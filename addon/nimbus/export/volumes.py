@@ -1,69 +1,16 @@
 """Volume objects: VDB file (the frame's file for sequences), the density grid
 named by the material, the object matrix, and Principled Volume inputs."""
+import atexit
 import math
 import os
+import re
 import tempfile
+import zlib
 
 import bpy
 
-from .common import matrix_rows, rgb
-from .world import _output_node
-
-# Principled Volume defaults, which is also what Cycles uses for a volume
-# object without a material.
-DEFAULT_MATERIAL = {"density": 1.0, "color": (0.5, 0.5, 0.5), "absorption_color": (0.0, 0.0, 0.0),
-                    "anisotropy": 0.0}
-DEFAULT_GRID = "density"
-
-_SOCKETS = {"Density": "density", "Color": "color", "Absorption Color": "absorption_color",
-            "Anisotropy": "anisotropy"}
-_IGNORED_IF_ZERO = ("Emission Strength", "Blackbody Intensity")
-
-
-def _material(ob):
-    mat = ob.active_material
-    if mat is None:
-        for slot in ob.material_slots:
-            if slot.material is not None:
-                return slot.material
-    return mat
-
-
-def material_params(ob, warnings):
-    """(material dict, density grid name), or None when the material has no volume shader."""
-    mat = _material(ob)
-    if mat is None:
-        return dict(DEFAULT_MATERIAL), DEFAULT_GRID
-    tree = mat.node_tree
-    if tree is None:
-        warnings.add(f"material '{mat.name}' on '{ob.name}' has no shader nodes; the volume is not rendered")
-        return None
-    out = _output_node(tree, "ShaderNodeOutputMaterial")
-    if out is None or not out.inputs["Volume"].is_linked:
-        warnings.add(f"material '{mat.name}' on '{ob.name}' has no volume shader; the volume is not rendered")
-        return None
-    node = out.inputs["Volume"].links[0].from_node
-    if node.bl_idname != "ShaderNodeVolumePrincipled":
-        warnings.add(f"material '{mat.name}': node '{node.name}' ({node.bl_label}) is not supported yet; "
-                     "rendering it as a default Principled Volume")
-        return dict(DEFAULT_MATERIAL), DEFAULT_GRID
-    params = {}
-    for sock, key in _SOCKETS.items():
-        inp = node.inputs[sock]
-        if inp.is_linked:
-            warnings.add(f"material '{mat.name}': input '{sock}' of '{node.name}' is connected; "
-                         "Nimbus uses its unconnected value")
-        v = inp.default_value
-        params[key] = rgb(v) if key in ("color", "absorption_color") else float(v)
-    for sock in _IGNORED_IF_ZERO:
-        inp = node.inputs[sock]
-        if inp.is_linked or float(inp.default_value) != 0.0:
-            warnings.add(f"material '{mat.name}': '{sock}' (emission) is not rendered by Nimbus yet")
-    if node.inputs["Color Attribute"].default_value:
-        warnings.add(f"material '{mat.name}': 'Color Attribute' is not supported yet and is ignored")
-    grid = node.inputs["Density Attribute"].default_value or DEFAULT_GRID
-    return params, grid
-
+from .common import matrix_rows
+from .materials import volume_shader
 
 def object_density_scale(volume, matrix):
     """Cycles' object_volume_density: in Object space a volume keeps its look
@@ -76,58 +23,209 @@ def object_density_scale(volume, matrix):
     return 1.0 / n if n > 0 else 1.0
 
 
-def _volume_file(ob, volume, warnings):
-    """Path of the VDB for the current frame, or None after reporting why."""
+# Blender's VOLUME_FRAME_NONE: grids.frame of a sequence in Clip mode at a scene frame outside its range.
+VOLUME_FRAME_NONE = 2 ** 31 - 1
+
+
+def _sequence_file(filepath, frame):
+    """The file Blender looks for at `frame` (BLI_path_sequence_encode: the last run of digits
+    in the file name becomes the frame, zero-padded to the same width); for messages only."""
+    head, name = os.path.split(filepath)
+    m = re.match(r"^(.*?)(\d+)(\D*)$", name)
+    if not m:
+        return filepath
+    return os.path.join(head, f"{m.group(1)}{frame:0{len(m.group(2))}d}{m.group(3)}")
+
+
+def _sequence_file_path(ob, volume, depsgraph, warnings):
+    """The VDB of a sequence at the depsgraph's frame, exactly as Blender resolves it
+    (frame_start, frame_duration, frame_offset, sequence_mode): the evaluated volume's
+    grids.frame and grids.frame_filepath. None after reporting why."""
     grids = volume.grids
-    if volume.filepath:
-        # frame_filepath resolves sequences to the current frame; it is empty when that file is missing.
-        path = bpy.path.abspath(grids.frame_filepath or volume.filepath, library=volume.library)
-        if not os.path.isfile(path):
-            detail = f" ({grids.error_message})" if volume.is_sequence and grids.error_message else ""
-            warnings.error(f"volume '{ob.name}': VDB file not found: {path}{detail}")
-            return None
-        return path
-    # Procedural volume (Mesh to Volume, geometry nodes): write the evaluated grids out.
-    if not grids.load() or len(grids) == 0:
-        warnings.error(f"volume '{ob.name}' has no VDB file and no grids")
+    if not grids.is_loaded:
+        grids.load()
+    scene_frame = depsgraph.scene.frame_current
+    if grids.frame == VOLUME_FRAME_NONE:
+        last = volume.frame_start + volume.frame_duration - 1
+        warnings.add(f"volume '{ob.name}': frame {scene_frame} is outside its VDB sequence (frames "
+                     f"{volume.frame_start}-{last}, mode Clip), so it shows nothing in this frame, as in Blender")
         return None
-    tmp = os.path.join(tempfile.gettempdir(), f"nimbus_{os.getpid()}_{abs(hash(ob.name))}.vdb")
+    if grids.frame_filepath:
+        return bpy.path.abspath(grids.frame_filepath, library=volume.library)
+    path = bpy.path.abspath(_sequence_file(volume.filepath, grids.frame), library=volume.library)
+    warnings.error(f"volume '{ob.name}': VDB file not found: {path} (sequence file {grids.frame} for frame "
+                   f"{scene_frame})")
+    return None
+
+
+# Temporary VDBs of procedural volumes. Their names are stable (process, depsgraph mode,
+# object name, n-th volume of that name in the export), so a re-export overwrites the same
+# file (the viewport compares exports by path) and final renders never touch the viewport's
+# files. A final render's files are removed when its frame ends (render_post/render_cancel:
+# the native session has read them by then); the viewport's when Python exits.
+_RENDER_TEMP_VDBS = set()
+_ALL_TEMP_VDBS = set()
+
+
+def _remove(paths):
+    while paths:
+        path = paths.pop()
+        _ALL_TEMP_VDBS.discard(path)
+        try:
+            os.remove(path)
+        except OSError:
+            pass
+
+
+@bpy.app.handlers.persistent
+def _remove_render_temp_vdbs(*_args):
+    """Stays registered: removing itself while Blender walks the handler list would skip the next."""
+    _remove(_RENDER_TEMP_VDBS)
+
+
+atexit.register(_remove, _ALL_TEMP_VDBS)
+
+
+def remove_temp_vdbs():
+    """Remove every temporary VDB written so far (for scripts that leave with os._exit)."""
+    _remove(_ALL_TEMP_VDBS)
+    _RENDER_TEMP_VDBS.clear()
+
+
+def _watch_render_temp_vdbs():
+    for handlers in (bpy.app.handlers.render_post, bpy.app.handlers.render_cancel):
+        for h in list(handlers):  # the same handler from before an add-on reload
+            if h is not _remove_render_temp_vdbs and getattr(h, "__module__", "") == __name__ and \
+                    getattr(h, "__name__", "") == _remove_render_temp_vdbs.__name__:
+                handlers.remove(h)
+        if _remove_render_temp_vdbs not in handlers:
+            handlers.append(_remove_render_temp_vdbs)
+
+
+def _temp_vdb_path(ob, volume, depsgraph, warnings):
+    """(path, whether this export wrote it already): instances of one evaluated volume share
+    a file. The bookkeeping lives on this export's Warnings (a fresh one per export_scene)."""
+    saved = warnings.__dict__.setdefault("_nimbus_temp_vdbs", {})
+    key = volume.as_pointer()
+    if key in saved:
+        return saved[key][1], True
+    same_name = sum(1 for (name, _) in saved.values() if name == ob.name)
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", ob.name)[:40]
+    tag = f"{zlib.crc32(ob.name.encode()):08x}"
+    mode = getattr(depsgraph, "mode", "RENDER").lower()
+    path = os.path.join(tempfile.gettempdir(), f"nimbus_{os.getpid()}_{mode}_{safe}_{tag}_{same_name}.vdb")
+    saved[key] = (ob.name, path)
+    return path, False
+
+
+def _evaluated_file(ob, volume, depsgraph, warnings):
+    """Procedural volume (Mesh to Volume modifier, geometry nodes) or a VDB changed by
+    modifiers: write the evaluated grids to a temporary VDB, once per volume and export."""
+    grids = volume.grids
+    grids.load()  # its result can be a stale error: see grids_loaded
+    if len(grids) == 0:
+        if volume.filepath:
+            warnings.error(f"volume '{ob.name}': its modifiers leave no grids")
+        else:
+            warnings.error(f"volume '{ob.name}' has no VDB file and no grids")
+        return None
+    tmp, written = _temp_vdb_path(ob, volume, depsgraph, warnings)
+    if written:
+        return tmp
+    _ALL_TEMP_VDBS.add(tmp)
+    if getattr(depsgraph, "mode", "RENDER") == "RENDER":
+        _RENDER_TEMP_VDBS.add(tmp)
+        _watch_render_temp_vdbs()
     if not grids.save(tmp):
         warnings.error(f"volume '{ob.name}': could not write its grids to {tmp}")
         return None
     return tmp
 
 
+def grids_loaded(grids):
+    """grids.load(), minus a Blender 5.0 quirk: after a sequence frame whose file is missing,
+    the following frames keep that error message and load() returns False although their
+    grids are loaded (Cycles ignores the result and renders them)."""
+    return grids.load() or (grids.is_loaded and len(grids) > 0)
+
+
+def _volume_file(ob, volume, depsgraph, warnings):
+    """Path of the VDB for the depsgraph's frame, or None after reporting why (a Clip
+    sequence outside its frame range is a warning: Blender shows nothing there either)."""
+    if not volume.filepath:
+        return _evaluated_file(ob, volume, depsgraph, warnings)
+    if volume.is_sequence:
+        path = _sequence_file_path(ob, volume, depsgraph, warnings)
+    else:
+        path = bpy.path.abspath(volume.grids.frame_filepath or volume.filepath, library=volume.library)
+        if not os.path.isfile(path):
+            warnings.error(f"volume '{ob.name}': VDB file not found: {path}")
+            path = None
+    render = getattr(depsgraph, "mode", "RENDER") == "RENDER"
+    if path is not None and any(m.show_render if render else m.show_viewport for m in ob.modifiers):
+        # Volume Displace, geometry nodes...: the evaluated grids render, not the file's.
+        return _evaluated_file(ob, volume, depsgraph, warnings)
+    return path
+
+
+def _resolve_grids(ob, closures, requested, float_grids, path, warnings):
+    """Point the closures at grids that exist (Cycles: a missing attribute reads as 1, a constant
+    over the volume's box); returns the requested grids that exist, which make that box."""
+    domain = [g for g in requested if g in float_grids]
+    for c in closures:
+        for key in ("grid", "temperature_grid"):
+            g = c.get(key)
+            if not g or g in float_grids:
+                continue
+            if domain and (key == "grid" or c.get("blackbody_intensity", 0.0) > 0.0):
+                what = "density" if key == "grid" else "temperature"
+                warnings.add(f"volume '{ob.name}': {what} grid '{g}' is not in {os.path.basename(path)} (grids "
+                             f"there: {', '.join(sorted(float_grids))}); as in Cycles, it reads as 1 throughout "
+                             "the volume's box")
+            c[key] = ""
+    return domain
+
+
 def export_volumes(inst, depsgraph, warnings):
     ob = inst.object
     volume = ob.data
-    mat = material_params(ob, warnings)
-    if mat is None:
+    shader = volume_shader(ob, warnings)
+    if shader is None:
         return []
-    params, grid = mat
-    path = _volume_file(ob, volume, warnings)
+    closures, requested = shader
+    path = _volume_file(ob, volume, depsgraph, warnings)
     if path is None:
         return []
     grids = volume.grids
-    if grids.load():
-        names = [g.name for g in grids]
-        if grid not in names:
-            warnings.error(f"volume '{ob.name}': grid '{grid}' (the material's Density Attribute) is not in "
-                           f"{os.path.basename(path)}; grids there: {', '.join(names) or 'none'}")
-            return []
-        kind = next(g.data_type for g in grids if g.name == grid)
-        if kind not in ("FLOAT", "DOUBLE"):
-            warnings.error(f"volume '{ob.name}': grid '{grid}' holds {kind.lower()} values; density needs a "
-                           "float grid")
-            return []
+    if grids_loaded(grids):
+        float_grids = {g.name for g in grids if g.data_type in ("FLOAT", "DOUBLE")}
+        others = {g.name: g.data_type for g in grids if g.data_type not in ("FLOAT", "DOUBLE")}
     elif grids.error_message:
         warnings.error(f"volume '{ob.name}': cannot read {path}: {grids.error_message}")
+        return []
+    else:
+        float_grids, others = set(), {}
+    for g in requested:
+        if g in others:
+            warnings.error(f"volume '{ob.name}': grid '{g}' holds {others[g].lower()} values; density and "
+                           "temperature need a float grid")
+    domain = _resolve_grids(ob, closures, requested, float_grids, path, warnings)
+    if not domain:
+        # Cycles loads only the grids a shader requests and shades only where they are: nothing.
+        asked = ", ".join(f"'{g}'" for g in requested) or "none"
+        warnings.error(f"volume '{ob.name}': the material reads grid(s) {asked}, which are not float grids in "
+                       f"{os.path.basename(path)} (grids there: {', '.join(sorted(float_grids)) or 'none'}); "
+                       "the volume renders nothing, as in Cycles")
+        return []
+    if not closures:
         return []
     return [{
         "name": ob.name,
         "filepath": path,
-        "grid": grid,
+        "grid": domain[0],
+        "domain_grids": domain,
         "matrix": matrix_rows(inst.matrix_world),
         "density_scale": object_density_scale(volume, inst.matrix_world),
-        "material": params,
+        "clipping": float(getattr(volume.render, "clipping", 0.001)),
+        "shader": closures,
     }]
