@@ -9,6 +9,8 @@ Scenes:
   chromatic_small  the same cloud with non-grey Color and Absorption Color, orthographic camera
   chromatic_cloud  the default cloud with a chromatic material (benchmark)
   fog              sparse fog around a dense core (benchmark)
+  fire             an emissive plume: smoke whose blackbody emission comes from a temperature grid
+                   (benchmark)
   plume_sequence   animation: a rising plume as a 4-frame VDB sequence (plume_0001.vdb ...) and a
                    keyframed camera, frames 1-4 (try `--frames 1-4`)
 """
@@ -20,7 +22,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "generated"
 sys.path.insert(0, str(HERE.parent / "addon"))
-VERSION = "9"  # bump when the scenes change
+VERSION = "10"  # bump when the scenes change
 
 
 # ---------------------------------------------------------------- procedural density
@@ -84,13 +86,23 @@ def fog_with_core(shape, seed):
     return dens.astype(np.float32)
 
 
-def write_vdb(path, dens, voxel):
+def write_vdb(path, dens, voxel, **more_grids):
     from nimbus import core
     n = np.array(dens.shape, float)
     m = np.eye(4)
     m[:3, :3] *= voxel
     m[:3, 3] = -0.5 * (n - 1) * voxel  # centred on the object origin
-    core.native.write_vdb(str(path), {"density": dens}, m.tolist())
+    core.native.write_vdb(str(path), {"density": dens, **more_grids}, m.tolist())
+
+
+def fire(shape, seed):
+    """Density and temperature of a fire plume: the last frame of the smoke plume,
+    hot (temperature near 1) in its core and low down, cooling as it rises."""
+    dens = plume(shape, 3, 4, seed)
+    Z = np.linspace(0, 1, shape[2])[None, None, :]
+    core = np.clip((dens - 0.3) / 0.7, 0, 1)
+    temp = np.clip(core * (1.15 - 0.9 * Z), 0, 1).astype(np.float32)
+    return dens, temp
 
 
 def write_cloud_vdb(path, shape, voxel, seed, blobs):
@@ -181,6 +193,8 @@ def build_blend(path, vdb_name, material, camera, res, sun, world, samples, boun
     pv.inputs["Color"].default_value = (*material["color"], 1.0)
     pv.inputs["Absorption Color"].default_value = (*material["absorption_color"], 1.0)
     pv.inputs["Anisotropy"].default_value = material["anisotropy"]
+    for sock, value in material.get("inputs", {}).items():  # any other Principled Volume input
+        pv.inputs[sock].default_value = value
     vol.materials.append(mat)
 
     cam_data = bpy.data.cameras.new("Camera")
@@ -256,6 +270,15 @@ def build_all():
                 {"density": 4.0, "color": (0.9, 0.9, 0.9), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.2},
                 {"location": (0.0, -7.0, 0.3), "rotation": (np.radians(88), 0, 0), "data": {"lens": 40}},
                 (320, 180), SUN, SKY, samples=64, bounces=8)
+    dens, temp = fire((48, 48, 72), seed=9)
+    write_vdb(OUT / "fire.vdb", dens, 0.04, temperature=temp)
+    build_blend(OUT / "fire.blend", "fire.vdb",
+                {"density": 8.0, "color": (0.5, 0.5, 0.5), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.3,
+                 "inputs": {"Blackbody Intensity": 1.0, "Temperature": 3200.0}},
+                {"location": (0.0, -4.6, 0.0), "rotation": (np.radians(90), 0, 0), "data": {"lens": 50}},
+                (180, 240), {"strength": 0.5, "color": (0.8, 0.85, 1.0), "angle": np.radians(2.0),
+                             "rotation": (0.9, 0.3, 0.7)},
+                {"color": (0.05, 0.07, 0.12), "strength": 1.0}, samples=64, bounces=8)
     build_plume_sequence()
     (OUT / "VERSION").write_text(VERSION)
 
@@ -267,7 +290,7 @@ def is_stale():
     newest = Path(__file__).stat().st_mtime
     return any(not (OUT / f).is_file() or (OUT / f).stat().st_mtime < newest
                for f in ("cloud.blend", "grey_small.blend", "chromatic_small.blend", "chromatic_cloud.blend",
-                         "fog.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb", "plume_sequence.blend",
+                         "fog.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb", "plume_sequence.blend", "fire.blend", "fire.vdb",
                          "plume_0001.vdb"))
 
 

@@ -24,6 +24,7 @@ SCENES = {
     "cloud": "grey cloud under sun and sky",
     "chromatic_cloud": "chromatic cloud (non-grey Color and Absorption Color)",
     "fog": "sparse fog with a dense core",
+    "fire": "emissive plume (blackbody emission from a temperature grid)",
 }
 METHODS = [
     ("delta", {"method": "delta"}),
@@ -77,7 +78,11 @@ class Bench:
         import bpy
         bpy.ops.wm.open_mainfile(filepath=str(GENERATED / f"{scene}.blend"))
         s = bpy.context.scene
-        s.render.resolution_x, s.render.resolution_y = self.p["res"]
+        # The profile's pixel count at the scene's own aspect ratio (a portrait plume stays portrait).
+        w, h = self.p["res"]
+        aspect = s.render.resolution_x / s.render.resolution_y
+        s.render.resolution_x = max(8, round((w * h * aspect) ** 0.5))
+        s.render.resolution_y = max(8, round((w * h / aspect) ** 0.5))
         s.render.resolution_percentage = 100
         return s
 
@@ -197,7 +202,7 @@ def throughput(b, desc, costs):
         out[threads] = (st, plan)
     st, plan = out[2]
     w, h = b.p["res"]
-    image_bytes = w * h * 4 * 4 * 2
+    image_bytes = w * h * (4 * 3 * 4 + 4)  # the session: four RGB light passes and the lookups, float
     return {
         "samples_per_s": st["paths"] / st["render_seconds"],
         "samples_per_s_1_thread": out[1][0]["paths"] / out[1][0]["render_seconds"],

@@ -411,6 +411,27 @@ std::shared_ptr<Scene> build_scene(const py::dict& d) {
     if (d.contains("world")) {
         py::dict w = d["world"].cast<py::dict>();
         scene->world = rgb(w, "color", RGB(0.0f));
+        if (w.contains("environment") && !w["environment"].is_none()) {
+            auto arr = py::array_t<float, py::array::c_style | py::array::forcecast>::ensure(w["environment"]);
+            if (!arr || arr.ndim() != 3 || arr.shape(2) < 3 || arr.shape(0) < 1 || arr.shape(1) < 1)
+                fail("the world's environment must be a height x width x 3 (or 4) array, bottom row first");
+            const int h = int(arr.shape(0)), wd = int(arr.shape(1)), ch = int(arr.shape(2));
+            const float strength = get<float>(w, "strength", 1.0f);
+            std::vector<float> px(size_t(h) * wd * 3);
+            size_t bad = 0;
+            for (size_t i = 0; i < size_t(h) * wd; ++i)
+                for (int k = 0; k < 3; ++k) {
+                    float v = arr.data()[i * ch + k] * strength;
+                    if (!std::isfinite(v)) {
+                        v = 0.0f;
+                        ++bad;
+                    }
+                    px[i * 3 + k] = v;
+                }
+            if (bad) scene->warnings.push_back("the environment map has " + std::to_string(bad) +
+                                               " NaN/Inf values; they were set to 0");
+            scene->environment = EnvironmentMap(wd, h, std::move(px));
+        }
     }
     if (d.contains("suns"))
         for (auto item : d["suns"]) {

@@ -16,7 +16,10 @@ void DenseGrid::assign(const int lo[3], const int n[3], const float* values, siz
                     ++nonfinite_replaced;
                     v = 0.0f;
                 } else if (v < 0.0f) {
-                    ++negative_voxels;  // kept: Cycles clamps after interpolation
+                    // Cycles reads grids with one-tap stochastic trilinear lookups and
+                    // clamps each value: in expectation, the voxels are clamped.
+                    ++negative_voxels;
+                    v = 0.0f;
                 }
                 data[index(i + 1, j + 1, k + 1)] = v;
             }

@@ -17,7 +17,7 @@ struct DenseGrid {
     int dims[3] = {0, 0, 0};
     std::vector<float> data;
     uint64_t nonfinite_replaced = 0;  // NaN/Inf voxels found on load and set to 0
-    uint64_t negative_voxels = 0;     // negative voxels (density is clamped after interpolation)
+    uint64_t negative_voxels = 0;     // negative voxels, set to 0 (as Cycles' lookups clamp them)
     size_t vdb_bytes = 0;             // in-core size of the grid as OpenVDB held it (0 for arrays)
 
     size_t index(int i, int j, int k) const {

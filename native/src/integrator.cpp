@@ -39,7 +39,22 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
                                     dist, c, rng, stats) *
              hg_eval(dot(wi, wl), g);
     }
-    if (!scene.world.is_zero()) {
+    if (!scene.environment.empty()) {
+        // One-sample MIS of the map's importance sampling and the phase function.
+        const bool use_map = rng.uniform() < 0.5f;
+        const float u1 = rng.uniform(), u2 = rng.uniform();
+        Vec3 wl;
+        float p_map = 0.0f;
+        if (use_map) {
+            if (!scene.environment.sample(u1, u2, wl, p_map)) wl = hg_sample(wi, g, u1, u2);
+        } else {
+            wl = hg_sample(wi, g, u1, u2);
+        }
+        p_map = scene.environment.pdf(wl);
+        const float phase = hg_eval(dot(wi, wl), g);
+        const RGB Le = scene.environment.eval(wl);
+        if (!Le.is_zero()) L += Le * shadow(scene, Ray{x, wl}, c, rng, stats) * (phase / (0.5f * p_map + 0.5f * phase));
+    } else if (!scene.world.is_zero()) {
         Vec3 wl = hg_sample(wi, g, rng.uniform(), rng.uniform());
         L += scene.world * shadow(scene, Ray{x, wl}, c, rng, stats);
     }
@@ -47,7 +62,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
 }
 
 RGB escaped_radiance(const Scene& scene, Vec3 d) {
-    RGB L = scene.world;
+    RGB L = scene.environment.empty() ? scene.world : scene.environment.eval(d);
     for (const SunLight& sun : scene.suns)
         if (sun.cos_half < 1.0f && dot(d, sun.to_light) >= sun.cos_half) L += sun.radiance;
     return L;

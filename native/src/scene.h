@@ -5,6 +5,7 @@
 #include <vector>
 #include "camera.h"
 #include "lights.h"
+#include "world.h"
 #include "tracking.h"
 #include "volume.h"
 
@@ -63,7 +64,8 @@ struct Scene {
     std::vector<Volume> volumes;
     std::vector<SunLight> suns;
     std::vector<LocalLight> lights;  // point, spot, area
-    RGB world{0.0f};
+    RGB world{0.0f};             // constant background radiance
+    EnvironmentMap environment;  // replaces `world` when given
     Settings settings;
     Plan plan;
     std::vector<std::string> warnings;

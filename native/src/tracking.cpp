@@ -104,7 +104,10 @@ FreePath march_free_path(const std::vector<Volume>& vols, const FreePathConfig& 
             for (int i = 0; i < seg.n; ++i) {
                 mix.vol[i] = seg.part[i].vol;
                 mix.index[i] = seg.part[i].index;
-                mix.x[i] = seg.part[i].vol->value(seg.part[i].ray->at(tm));
+                const Volume& v = *seg.part[i].vol;
+                const Vec3 pa = seg.part[i].ray->at(tm);
+                mix.x[i] = v.emits() ? 0.0f : v.density(pa);
+                if (v.emits()) mix.em[i] = v.emission(pa);
                 ++stats.lookups;
             }
             const RGB mu_t = mix.mu_t();

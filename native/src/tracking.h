@@ -84,10 +84,11 @@ struct Mix {
         return r;
     }
     RGB mu_s_of(int i) const { return vol[i]->coeff.sigma_s * x[i]; }
+    RGB em[kMaxOverlap];  // emitters' emission at the point
     RGB emission() const {
         RGB r(0.0f);
         for (int i = 0; i < n; ++i)
-            if (vol[i]->emits()) r += vol[i]->emitter.at(x[i]);
+            if (vol[i]->emits()) r += em[i];
         return r;
     }
 };
@@ -128,7 +129,8 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             control.index[i] = residual.index[i] = p.index;
             if (p.vol->emits()) {
                 emit_rate = std::max(emit_rate, p.vol->emitter.rate);
-                control.x[i] = 0.0f;
+                control.x[i] = residual.x[i] = 0.0f;  // emitters add no extinction
+                control.em[i] = RGB(0.0f);
                 continue;
             }
             const float base = use_control ? p.b.dmin : 0.0f;
@@ -150,10 +152,13 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                     const Segment::Part& p = seg.part[i];
                     const float base = use_control && !p.vol->emits() ? p.b.dmin : 0.0f;
                     if (p.b.dmax > p.b.dmin) {
-                        residual.x[i] = p.vol->value(p.ray->at(tr)) - base;
+                        const Vec3 pa = p.ray->at(tr);
+                        if (p.vol->emits()) residual.em[i] = p.vol->emission(pa);
+                        else residual.x[i] = p.vol->density(pa) - base;
                         ++stats.lookups;
-                    } else {
-                        residual.x[i] = p.b.dmax - base;  // constant here: no lookup needed
+                    } else {  // constant here: no lookup needed
+                        if (p.vol->emits()) residual.em[i] = p.vol->emitter.at(p.b.dmax);
+                        else residual.x[i] = p.b.dmax - base;
                     }
                 }
                 if (!collide(tr, residual, mu_r)) return false;

@@ -65,6 +65,30 @@ RGB blackbody_emission(float T, float intensity, const RGB& tint) {
     return scale > 0.0f ? tint * blackbody_rec709(T) * scale : RGB(0.0f);
 }
 
+void Volume::bake_emission() {
+    emission_rgb.assign(grid.data.size() * 3, 0.0f);
+    for (size_t i = 0; i < grid.data.size(); ++i) {
+        const RGB e = emitter.at(grid.data[i]);
+        for (int c = 0; c < 3; ++c) emission_rgb[i * 3 + c] = e[c];
+    }
+}
+
+RGB Volume::trilinear_rgb(Vec3 p) const {
+    const DenseGrid& g = grid;
+    if (!(p.x >= 0.0f && p.y >= 0.0f && p.z >= 0.0f)) return RGB(0.0f);
+    const int i = int(p.x), j = int(p.y), k = int(p.z);
+    if (i >= g.dims[0] - 1 || j >= g.dims[1] - 1 || k >= g.dims[2] - 1) return RGB(0.0f);
+    const float fx = p.x - i, fy = p.y - j, fz = p.z - k;
+    RGB r(0.0f);
+    for (int c = 0; c < 8; ++c) {
+        const int dx = c & 1, dy = (c >> 1) & 1, dz = c >> 2;
+        const float w = (dx ? fx : 1.0f - fx) * (dy ? fy : 1.0f - fy) * (dz ? fz : 1.0f - fz);
+        const float* e = &emission_rgb[g.index(i + dx, j + dy, k + dz) * 3];
+        r += RGB(e[0], e[1], e[2]) * w;
+    }
+    return r;
+}
+
 void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost) {
     // array coordinate a = index - origin  =>  index = a + origin
     Affine shift;
@@ -76,6 +100,7 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, 
     v.world_to_array = v.array_to_world.inverse();
     v.voxel_length = float(std::cbrt(std::abs(det)));
     if (v.emits()) v.emitter.rate /= v.voxel_length;  // given per voxel, kept per world unit
+    if (v.emitter.kind == Emitter::Temperature) v.bake_emission();
     OctreeParams p;
     p.max_depth = octree_depth;
     p.visit_cost = visit_cost;

@@ -50,6 +50,7 @@ struct Emitter {
     float weight = 1.0f;  // Cycles' object density factor, which scales emission too
     float rate = 1.0f;    // tentative collisions, at least, where it may emit: per voxel until
                           // finalize_volume, per world unit after
+    // Emission where the mask or every voxel around has this value.
     RGB at(float value) const {
         if (kind == Domain) return value > 0.5f ? radiance : RGB(0.0f);
         const float T = temperature * std::max(value, 0.0f);
@@ -69,14 +70,19 @@ struct Volume {
     float voxel_length = 1.0f;  // world length of one voxel (geometric mean over axes)
     double build_seconds = 0.0;
 
-    // Density at array coordinates (clamped at zero after interpolation, as Cycles).
-    float density(Vec3 pa) const { return nearest ? grid.cell(pa) : std::max(grid.trilinear(pa), 0.0f); }
+    // Density at array coordinates (voxels are clamped to >= 0 on load, as Cycles' lookups clamp them).
+    float density(Vec3 pa) const { return nearest ? grid.cell(pa) : grid.trilinear(pa); }
     bool emits() const { return emitter.kind != Emitter::None; }
-    // What a tentative collision reads: density, a domain mask or temperature.
-    float value(Vec3 pa) const {
-        if (emitter.kind == Emitter::Temperature) return grid.trilinear(pa);
-        return density(pa);
+    // Cycles reads attributes with one-tap stochastic trilinear lookups, so in
+    // expectation it interpolates the emission of the voxels, not the
+    // temperature (T^4 is far from linear): the per-voxel emission is baked.
+    std::vector<float> emission_rgb;  // Temperature emitters: emission per voxel, RGB, grid layout
+    void bake_emission();
+    RGB emission(Vec3 pa) const {
+        if (emitter.kind == Emitter::Domain) return emitter.at(grid.cell(pa));
+        return trilinear_rgb(pa);
     }
+    RGB trilinear_rgb(Vec3 p) const;
 };
 
 // Build the derived data (hierarchy, inverse transform) once the grid, its

@@ -65,8 +65,9 @@ def test_emission_scales_with_object_density_factor(core):
 def test_blackbody_temperature_grid_quadrature(core):
     # A temperature ramp along the ray, no extinction: the pixel is the integral
     # of the blackbody emission along it (emission is not scaled by density).
+    # A steep ramp, so that interpolating temperatures instead would fail.
     n, voxel = 16, 0.1
-    temp = np.repeat(np.linspace(0.5, 2.0, n)[None, :, None], n, axis=0).repeat(n, axis=2).astype(np.float32)
+    temp = np.repeat(np.linspace(0.2, 2.5, n)[None, :, None], n, axis=0).repeat(n, axis=2).astype(np.float32)
     vol = grid_volume(np.zeros((n, n, n), np.float32), voxel=voxel)
     vol["grids"] = {"temperature": temp}
     vol["material"] = {"density": 0.0, "blackbody_intensity": 1.0, "temperature": 1500.0,
@@ -74,12 +75,14 @@ def test_blackbody_temperature_grid_quadrature(core):
     sc = scene([vol], res=(8, 8), spp=64, camera=camera_looking_along_y(half=0.3))
     img, _ = core.render(sc)
     mean, se = centre_mean(img)
-    # Reference: trilinear temperature along y (constant in x, z), clamped to zero outside.
+    # Reference: as Cycles' one-tap lookups in expectation, the emission of the voxels
+    # (not of the interpolated temperature) interpolated linearly along y, zero outside.
     centres = (np.arange(n) - 0.5 * (n - 1)) * voxel
-    ys = np.linspace(centres[0] - voxel, centres[-1] + voxel, 20001)
-    tvals = np.interp(ys, np.r_[centres[0] - voxel, centres, centres[-1] + voxel], np.r_[0, temp[0, :, 0], 0])
-    em = np.array([core.native.blackbody_emission(1500.0 * t, 1.0, (1.0, 0.9, 0.8)) if t > 0 else (0, 0, 0)
-                   for t in tvals])
+    knots = np.r_[centres[0] - voxel, centres, centres[-1] + voxel]
+    em_vox = np.array([core.native.blackbody_emission(1500.0 * t, 1.0, (1.0, 0.9, 0.8)) if t > 0 else (0, 0, 0)
+                       for t in np.r_[0, temp[0, :, 0], 0]])
+    ys = np.linspace(knots[0], knots[-1], 20001)
+    em = np.stack([np.interp(ys, knots, em_vox[:, k]) for k in range(3)], axis=1)
     expect = np.trapz(em, ys, axis=0)
     assert np.all(np.abs(mean - expect) <= 4 * se + 1e-4 * np.abs(expect)), (mean, expect, se)
 

@@ -10,7 +10,7 @@ SPP = 1024
 def test_blackbody_from_temperature_grid(tmp_path):
     blend = make_blend(tmp_path, """
         dens = blob(32)
-        temp = blob(32, radius=0.6, soft=0.5)      # hot core, cooler rim
+        temp = blob(32, radius=0.6, soft=0.15)     # hot core, steep rim (T^4 is far from linear there)
         write_vdb("fire.vdb", {"density": dens, "temperature": temp}, 0.05)
         mat, tree, out = material("Fire")
         pv = tree.nodes.new("ShaderNodeVolumePrincipled")
