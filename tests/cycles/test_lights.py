@@ -38,3 +38,37 @@ def test_light_matches_cycles(tmp_path, kind):
     assert "ignored" not in proc.stdout, proc.stdout
     assert cyc.mean() > 0.02  # the light reaches the volume
     compare(nim, cyc)
+
+
+def test_environment_texture_matches_cycles(tmp_path):
+    # An HDRI with a bright sun-like patch and a sky gradient, importance-sampled by Nimbus.
+    blend = make_blend(tmp_path, """
+        write_vdb("blob.vdb", {"density": blob(32)}, 0.05)
+        mat, tree, out = material("Grey")
+        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+        pv.inputs["Density"].default_value = 5.0
+        pv.inputs["Color"].default_value = (0.85, 0.85, 0.85, 1)
+        pv.inputs["Anisotropy"].default_value = 0.3
+        volume_object("Blob", "//blob.vdb", mat)
+        camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
+        h, w = 32, 64
+        img = bpy.data.images.new("sky", w, h, float_buffer=True)
+        px = np.zeros((h, w, 4), np.float32)
+        v = (np.arange(h)[:, None] + 0.5) / h
+        px[..., 0], px[..., 1], px[..., 2], px[..., 3] = 0.1 + 0.2 * v, 0.15 + 0.3 * v, 0.3 + 0.5 * v, 1
+        px[24:27, 10:13, :3] = (300.0, 250.0, 200.0)   # a small, bright sun high in the sky
+        img.pixels.foreach_set(px.ravel())
+        img.pack()
+        w_ = world()
+        env = w_.node_tree.nodes.new("ShaderNodeTexEnvironment")
+        env.image = img
+        w_.node_tree.links.new(env.outputs["Color"], w_.node_tree.nodes["Background"].inputs["Color"])
+        w_.node_tree.nodes["Background"].inputs["Strength"].default_value = 0.8
+    """)
+    cyc, _ = render(blend, "cycles", SPP, tmp_path)
+    nim, proc = render(blend, "nimbus", SPP, tmp_path)
+    assert "not evaluate" not in proc.stdout and "black" not in proc.stdout, proc.stdout
+    # The patch lights the blob from one side: left and right halves differ.
+    assert abs(cyc[:, :16].mean() / cyc[:, 16:].mean() - 1) > 0.1
+    compare(nim, cyc)

@@ -1,4 +1,7 @@
-"""World: a constant background (Background node colour x strength)."""
+"""World: a constant background (Background node colour x strength), or an
+equirectangular Environment Texture feeding the Background colour."""
+import numpy as np
+
 from .common import rgb
 
 
@@ -25,10 +28,52 @@ def export_world(scene, warnings):
         warnings.add(f"world '{world.name}': node '{node.name}' ({node.bl_label}) is not supported; "
                      "the world is rendered black")
         return {"color": (0.0, 0.0, 0.0)}
-    for sock in ("Color", "Strength"):
-        if node.inputs[sock].is_linked:
-            warnings.add(f"world '{world.name}': input '{sock}' of '{node.name}' is connected; "
-                         "Nimbus uses its unconnected value")
-    color = rgb(node.inputs["Color"].default_value)
     strength = float(node.inputs["Strength"].default_value)
+    if node.inputs["Strength"].is_linked:
+        warnings.add(f"world '{world.name}': input 'Strength' of '{node.name}' is connected; "
+                      "Nimbus uses its unconnected value")
+    color_in = node.inputs["Color"]
+    if color_in.is_linked:
+        src = color_in.links[0].from_node
+        if src.bl_idname == "ShaderNodeTexEnvironment":
+            env = _environment(world, src, warnings)
+            if env is not None:
+                return {"color": (0.0, 0.0, 0.0), "environment": env, "strength": strength}
+            return {"color": (0.0, 0.0, 0.0)}
+        warnings.add(f"world '{world.name}': the Background colour comes from '{src.name}' ({src.bl_label}), "
+                     "which Nimbus does not evaluate; it uses the unconnected colour")
+    color = rgb(color_in.default_value)
     return {"color": tuple(c * strength for c in color)}
+
+
+def _srgb_to_linear(c):
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _environment(world, node, warnings):
+    """The image as a height x width x 3 float array, bottom row first (Blender's order), in
+    scene linear; None (with a warning) when it cannot be used."""
+    image = node.image
+    name = f"world '{world.name}': Environment Texture '{node.name}'"
+    if image is None:
+        warnings.add(f"{name} has no image; the world is rendered black")
+        return None
+    if node.projection != "EQUIRECTANGULAR":
+        warnings.add(f"{name} uses {node.projection.lower().replace('_', ' ')} projection; Nimbus reads it as "
+                     "equirectangular")
+    if node.inputs["Vector"].is_linked:
+        warnings.add(f"{name}: its Vector input is connected (a mapping); Nimbus uses the view direction")
+    w, h = image.size
+    if w == 0 or h == 0 or not image.has_data and not image.pixels:
+        warnings.error(f"{name}: image '{image.name}' cannot be read ({image.filepath or 'no file'})")
+        return None
+    px = np.empty(w * h * image.channels, np.float32)
+    image.pixels.foreach_get(px)
+    px = px.reshape(h, w, image.channels)
+    rgb_px = px[..., :3] if image.channels >= 3 else np.repeat(px[..., :1], 3, axis=2)
+    space = image.colorspace_settings.name
+    if not image.is_float and space == "sRGB":
+        rgb_px = _srgb_to_linear(rgb_px)  # byte images are stored display-encoded
+    elif space not in ("Linear Rec.709", "Non-Color", "sRGB", "Linear", "Raw"):
+        warnings.add(f"{name}: image colour space '{space}' is read as linear Rec.709")
+    return np.ascontiguousarray(rgb_px, dtype=np.float32)

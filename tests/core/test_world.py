@@ -1,0 +1,55 @@
+"""The world: equirectangular environment maps (Cycles' mapping) and their importance sampling."""
+import numpy as np
+from scenes import grid_volume, scene
+from test_render import blob
+
+
+def camera_along_x():
+    """Orthographic camera at x = -5 looking along +x (camera -Z = world +X, camera Y = world Z)."""
+    m = [[0, 0, 1, -5], [-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]]
+    frame = [(0.01, 0.01, -1), (0.01, -0.01, -1), (-0.01, -0.01, -1), (-0.01, 0.01, -1)]
+    return {"type": "ORTHO", "matrix": m, "frame": frame, "clip_start": 0.01, "clip_end": 100.0}
+
+
+def test_mapping_matches_cycles_convention(core):
+    # +X looks at u = 0.5, v = 0.5: the bilinear mean of the four texels around the map's centre.
+    h, w = 4, 8
+    env = np.zeros((h, w, 3), np.float32)
+    env[..., 0] = np.arange(w)[None, :]
+    env[..., 1] = np.arange(h)[:, None]
+    sc = scene([], camera=camera_along_x(), res=(2, 2), spp=1)
+    sc["world"] = {"environment": env, "strength": 2.0}
+    img, _ = core.render(sc)
+    np.testing.assert_allclose(img[0, 0, :3], [2 * 3.5, 2 * 1.5, 0.0], rtol=1e-4)
+
+
+def test_constant_map_equals_constant_world(core):
+    # Importance sampling a uniform map must give the constant world's expectation.
+    vol = grid_volume(blob(), voxel=0.08, material={"density": 10.0, "color": (0.9, 0.9, 0.9), "anisotropy": 0.5})
+    base = dict(res=(24, 24), spp=32, max_bounces=6)
+    a, _ = core.render(scene([vol], world=(0.4, 0.5, 0.6), **base))
+    sc = scene([vol], **base)
+    sc["world"] = {"environment": np.tile(np.array([0.4, 0.5, 0.6], np.float32), (16, 32, 1))}
+    b, _ = core.render(sc)
+    d = (a - b)[..., :3].reshape(-1, 3)
+    se = d.std(0, ddof=1) / np.sqrt(len(d))
+    assert np.all(np.abs(d.mean(0)) <= 4 * se + 1e-6), (d.mean(0), se)
+    assert not np.array_equal(a, b)  # different estimators, same mean
+
+
+def test_bright_spot_is_found_by_importance_sampling(core):
+    # A small, bright patch in a dark map: importance sampling must lower the noise
+    # well below what phase-function sampling of the same map would give.
+    h, w = 64, 128
+    env = np.full((h, w, 3), 0.01, np.float32)
+    env[40:44, 60:64] = 400.0
+    vol = grid_volume(blob(), voxel=0.08, material={"density": 6.0, "color": (0.8, 0.8, 0.8)})
+    sc = scene([vol], res=(16, 16), spp=16, max_bounces=0)
+    sc["world"] = {"environment": env}
+    img, s = core.render(sc)
+    assert np.isfinite(img).all() and s.stats()["nonfinite"] == 0
+    inside = img[4:12, 4:12, 0].ravel()
+    # Phase sampling alone would hit the patch (solid angle ~ 4e-3 sr) on ~0.03 % of samples:
+    # most pixels would see nothing of it. With importance sampling nearly every pixel does
+    # (a few paths leave the blob unscattered or are shadowed).
+    assert (inside > 0.05).mean() > 0.6, inside
