@@ -339,6 +339,8 @@ LocalLight parse_light(const py::dict& d) {
     else fail(what + ": unknown light type '" + type + "' (POINT, SPOT, AREA; suns go in 'suns')");
     l.power = rgb(d, "power", RGB(10.0f));
     l.normalized = get<bool>(d, "normalize", true);
+    l.visible_camera = get<bool>(d, "visible_camera", false);
+    l.visible_volume = get<bool>(d, "visible_volume", true);
     l.pos = vec3(d["position"], what + " position");
     l.radius = std::max(get<float>(d, "radius", 0.0f), 0.0f);
     l.sphere = !get<bool>(d, "soft_falloff", true);
@@ -443,6 +445,8 @@ std::shared_ptr<Scene> build_scene(const py::dict& d) {
             sun.irradiance = rgb(s, "irradiance", RGB(1.0f));
             sun.angle = std::min(std::max(get<float>(s, "angle", 0.0f), 0.0f), kPi);
             sun.normalize = get<bool>(s, "normalize", true);
+            sun.visible_camera = get<bool>(s, "visible_camera", true);
+            sun.visible_volume = get<bool>(s, "visible_volume", true);
             sun.finalize();
             scene->suns.push_back(sun);
         }

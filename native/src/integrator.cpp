@@ -16,7 +16,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
     RGB L(0.0f);
     const float g = vol.coeff.g;
     for (const SunLight& sun : scene.suns) {
-        if (sun.radiance.is_zero()) continue;
+        if (sun.radiance.is_zero() || !sun.visible_volume) continue;
         Vec3 wl;
         float weight;  // phase / pdf
         if (sun.cos_half < 1.0f) {
@@ -30,6 +30,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
         L += sun.radiance * shadow(scene, Ray{x, wl}, c, rng, stats) * weight;
     }
     for (const LocalLight& light : scene.lights) {
+        if (!light.visible_volume) continue;
         Vec3 wl;
         float dist;
         RGB weight;
@@ -64,7 +65,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
 RGB escaped_radiance(const Scene& scene, Vec3 d) {
     RGB L = scene.environment.empty() ? scene.world : scene.environment.eval(d);
     for (const SunLight& sun : scene.suns)
-        if (sun.cos_half < 1.0f && dot(d, sun.to_light) >= sun.cos_half) L += sun.radiance;
+        if (sun.visible_camera && sun.cos_half < 1.0f && dot(d, sun.to_light) >= sun.cos_half) L += sun.radiance;
     return L;
 }
 
@@ -93,6 +94,17 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
     PathSample out;
     RGB* const L = out.L;
     const bool emission = scene.emissive;
+    // Lights in view, seen through the medium (their own pass: Emission, as in Cycles).
+    for (const LocalLight& light : scene.lights) {
+        float t;
+        RGB Le;
+        if (!light.visible_camera || !light.intersect(ray.o, ray.d, tmax, t, Le) || t < tmin) continue;
+        const Settings& st = scene.settings;
+        const RGB seen = w * Le *
+                         transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, tmin, t, c, rng, stats);
+        L[kEmission] += seen;
+        L[kCombined] += seen;
+    }
     for (int vertex = 1;; ++vertex) {
         RGB emitted(0.0f);
         FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats,

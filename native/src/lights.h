@@ -15,6 +15,7 @@ struct LocalLight {
     enum Type { Point, Spot, Area } type = Point;
     RGB power{0.0f};  // colour x energy x 2^exposure (x temperature colour, x volume factor)
     bool normalized = true;  // Blender's Normalize: power spread over the light's area
+    bool visible_camera = false, visible_volume = true;  // Cycles' ray visibility
     Vec3 pos;           // centre
     float radius = 0.0f;
     bool sphere = false;  // point/spot: a sphere (soft falloff off) rather than a facing disk
@@ -119,6 +120,44 @@ struct LocalLight {
         wl = d * (1.0f / dist);
         const float cos_l = dot(axis, wl);
         weight = radiance * (att * cos_l * kPi * radius * radius / d2);
+        return true;
+    }
+
+    // Where a camera ray sees the light (Cycles shows lights to the camera): the
+    // distance and the radiance towards the ray's origin; false if missed.
+    bool intersect(Vec3 o, Vec3 d, float tmax, float& t, RGB& Le) const {
+        if (type == Area) {
+            const float dn = dot(d, normal);
+            if (!(dn < 0.0f)) return false;  // seen from behind: it emits towards its normal only
+            t = dot(pos - o, normal) / dn;
+            if (!(t > 0.0f && t < tmax)) return false;
+            const Vec3 q = o + d * t - pos;
+            const float a = dot(q, u) / dot(u, u), b = dot(q, v) / dot(v, v);
+            if (ellipse ? a * a + b * b > 1.0f : (std::abs(a) > 1.0f || std::abs(b) > 1.0f)) return false;
+            Le = radiance * spread_factor(-dn);
+            return true;
+        }
+        if (!(radius > 0.0f)) return false;  // a point has no area to see
+        const Vec3 oc = pos - o;
+        const float b = dot(oc, d), c2 = dot(oc, oc);
+        if (sphere) {
+            const float disc = b * b - (c2 - radius * radius);
+            if (disc < 0.0f) return false;
+            t = b - std::sqrt(disc);
+        } else {  // the disk facing the viewer
+            const float dist = std::sqrt(c2);
+            if (!(dist > 0.0f)) return false;
+            const Vec3 n = oc * (1.0f / dist);
+            const float dn = dot(d, n);
+            if (!(dn > 0.0f)) return false;
+            t = dist / dn;
+            const Vec3 q = o + d * t - pos;
+            if (dot(q, q) > radius * radius) return false;
+        }
+        if (!(t > 0.0f && t < tmax)) return false;
+        const float att = spot_attenuation(o);
+        if (!(att > 0.0f)) return false;
+        Le = radiance * att;
         return true;
     }
 

@@ -72,3 +72,28 @@ def test_environment_texture_matches_cycles(tmp_path):
     # The patch lights the blob from one side: left and right halves differ.
     assert abs(cyc[:, :16].mean() / cyc[:, 16:].mean() - 1) > 0.1
     compare(nim, cyc)
+
+
+def test_lights_in_view_match_cycles(tmp_path):
+    # Lights the camera sees (Cycles shows them): an area light behind the blob facing the
+    # camera, half covered by it, and a spherical point light in front of it.
+    blend = make_blend(tmp_path, """
+        write_vdb("blob.vdb", {"density": blob(32)}, 0.05)
+        mat, tree, out = material("Grey")
+        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+        pv.inputs["Density"].default_value = 2.0
+        volume_object("Blob", "//blob.vdb", mat)
+        camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
+        world((0, 0, 0))
+        area = light("AREA", location=(0.35, 1.5, 0.2), rotation=(-math.pi / 2, 0, 0), energy=8.0,
+                     shape="RECTANGLE", size=0.9, size_y=0.5)
+        point = light("POINT", location=(-0.5, -1.2, -0.4), energy=4.0, shadow_soft_size=0.12,
+                      use_soft_falloff=False)
+        for ob in (area, point):
+            ob.visible_camera = True  # off by default for lights in Blender 5.0
+    """)
+    cyc, _ = render(blend, "cycles", SPP, tmp_path)
+    nim, _ = render(blend, "nimbus", SPP, tmp_path)
+    assert cyc.max() > 2.0  # the lights themselves are in the image
+    compare(nim, cyc, min_blocks=4)

@@ -30,7 +30,11 @@ def export_lights(inst, warnings):
     ob = inst.object
     light = ob.data
     m = inst.matrix_world
-    common = {"name": ob.name, "normalize": bool(getattr(light, "normalize", True))}
+    if not getattr(ob, "visible_volume_scatter", True) and not getattr(ob, "visible_camera", False):
+        return []  # Cycles' ray visibility: neither volumes nor the camera see it
+    common = {"name": ob.name, "normalize": bool(getattr(light, "normalize", True)),
+              "visible_camera": bool(getattr(ob, "visible_camera", False)),
+              "visible_volume": bool(getattr(ob, "visible_volume_scatter", True))}
     if light.type == "SUN":
         # A sun shines along its local -Z axis; the core wants the direction towards it.
         to_light = _column(m, 2)
