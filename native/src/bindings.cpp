@@ -4,6 +4,7 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 #include <algorithm>
+#include <array>
 #include <chrono>
 #include <map>
 #include <sstream>
@@ -112,6 +113,10 @@ Settings parse_settings(const py::dict& d) {
 struct MediumSpec {
     std::string grid;  // "" = constant over the domain
     Coefficients coeff;
+    // Principled Volume with a Color Attribute: colour c, absorption factor k, density d.
+    std::string colour_grid;
+    RGB c, k;
+    float d = 0.0f;
 };
 struct BlackbodySpec {
     std::string grid;
@@ -169,7 +174,20 @@ ShaderSpec parse_shader(const py::dict& d, const std::string& what, const std::s
             p.absorption_color = rgb(c, "absorption_color", p.absorption_color);
             p.anisotropy = get<float>(c, "anisotropy", p.anisotropy);
             Coefficients co = principled_coefficients(p);
-            add_medium(sh, grid, co.sigma_s, co.sigma_t - co.sigma_s, co.g);
+            const std::string cgrid = get<std::string>(c, "color_grid", "");
+            if (cgrid.empty()) {
+                add_medium(sh, grid, co.sigma_s, co.sigma_t - co.sigma_s, co.g);
+            } else if (p.density > 0.0f) {
+                MediumSpec m;
+                m.grid = grid;
+                m.coeff.g = co.g;
+                m.colour_grid = cgrid;
+                m.c = p.color;
+                for (int i = 0; i < 3; ++i)
+                    m.k[i] = std::max(1.0f - std::sqrt(std::max(p.absorption_color[i], 0.0f)), 0.0f);
+                m.d = p.density;
+                sh.media.push_back(m);
+            }
             const float strength = get<float>(c, "emission_strength", 0.0f);
             if (strength > 0.0f) sh.domain_emission += rgb(c, "emission_color", RGB(1.0f)) * (strength * w);
             const float bb = get<float>(c, "blackbody_intensity", 0.0f);
@@ -204,6 +222,7 @@ struct VolumeDesc {
     std::string name, filepath;
     ShaderSpec shader;
     std::vector<std::string> grid_names;  // every grid the shader reads
+    std::vector<std::string> colour_grids;  // colour (vector) grids, read per component
     std::map<std::string, DenseGrid> arrays;  // for array volumes
     Affine object_to_world, index_to_world;
     bool from_file = false;
@@ -237,11 +256,19 @@ VolumeDesc parse_volume(const py::dict& d, size_t i) {
             v.grid_names.push_back(g);
     };
     for (const MediumSpec& m : v.shader.media) need(m.grid);
-    for (const BlackbodySpec& b : v.shader.blackbody) need(b.grid);
+    std::vector<std::string> colour_grids;
+    for (const MediumSpec& m : v.shader.media)
+        if (!m.colour_grid.empty() && std::find(colour_grids.begin(), colour_grids.end(), m.colour_grid) == colour_grids.end())
+            colour_grids.push_back(m.colour_grid);
+    v.colour_grids = colour_grids;
     // Cycles shades the box of every grid the shader requests (even one it does
     // not read with these settings); the add-on names them.
     if (d.contains("domain_grids"))
-        for (auto g : d["domain_grids"]) need(g.cast<std::string>());
+        for (auto g : d["domain_grids"]) {
+            const std::string name = g.cast<std::string>();
+            if (std::find(colour_grids.begin(), colour_grids.end(), name) == colour_grids.end()) need(name);
+        }
+    for (const BlackbodySpec& b : v.shader.blackbody) need(b.grid);
     if (v.grid_names.empty()) need(density_grid);  // the domain still comes from the grids
     if (d.contains("filepath")) {
         v.from_file = true;
@@ -268,16 +295,52 @@ VolumeDesc parse_volume(const py::dict& d, size_t i) {
     return v;
 }
 
+// Bakes a Color Attribute medium's per-voxel S = c a and G = k - k max(1 - c a, 0)
+// (see Volume::colour) and the upper bounds the majorants use.
+void set_colour(Volume& vol, const std::array<DenseGrid, 3>& a, const MediumSpec& m) {
+    vol.colour.assign(6, DenseGrid());
+    RGB smax(0.0f), kmax(0.0f);
+    for (int c = 0; c < 3; ++c) {
+        DenseGrid& S = vol.colour[c];
+        DenseGrid& G = vol.colour[3 + c];
+        S = G = a[c];
+        for (size_t i = 0; i < a[c].data.size(); ++i) {
+            const float ca = m.c[c] * a[c].data[i];
+            S.data[i] = ca;
+            G.data[i] = m.k[c] - m.k[c] * std::max(1.0f - ca, 0.0f);
+            smax[c] = std::max(smax[c], ca);
+            kmax[c] = std::max(kmax[c], m.k[c] * std::max(1.0f - ca, 0.0f));
+        }
+        kmax[c] = std::max(kmax[c], m.k[c]);  // outside the colour grid
+    }
+    for (int i = 0; i < 3; ++i)
+        vol.colour_shift[i] = float(vol.grid.origin[i] - a[0].origin[i]);
+    vol.colour_scale = m.d;
+    vol.colour_k = m.k;
+    vol.coeff.sigma_s = smax * m.d;
+    vol.coeff.sigma_t = (smax + kmax) * m.d;  // S + K <= max S + max K
+}
+
 // Loads the grids (no GIL) and turns one volume object into tracker volumes:
 // one per medium, plus emitters.
 void build_volumes(VolumeDesc& v, Scene& scene) {
     std::map<std::string, DenseGrid> grids = std::move(v.arrays);
     Affine index_to_world = v.index_to_world;
+    std::map<std::string, std::array<DenseGrid, 3>> colours;
     if (v.from_file) {
         for (const std::string& g : v.grid_names) {
             Affine index_to_file;
             grids[g] = load_vdb_grid(v.filepath, g, index_to_file);
             index_to_world = v.object_to_world * index_to_file;
+        }
+        for (const std::string& g : v.colour_grids) {
+            Affine unused;
+            for (int c = 0; c < 3; ++c) colours[g][c] = load_vdb_grid(v.filepath, g, unused, c);
+        }
+    } else {
+        for (const std::string& g : v.colour_grids) {
+            if (!grids.count(g)) throw std::runtime_error("volume '" + v.name + "': colour grid '" + g + "' was not given");
+            for (int c = 0; c < 3; ++c) colours[g][c] = grids.at(g);  // a scalar array: grey colour
         }
     }
     for (auto& [name, g] : grids)
@@ -297,6 +360,8 @@ void build_volumes(VolumeDesc& v, Scene& scene) {
     if (need_domain) {
         std::vector<const DenseGrid*> all;
         for (auto& [name, g] : grids) all.push_back(&g);
+        for (auto& [name, comps] : colours)
+            for (const DenseGrid& g : comps) all.push_back(&g);
         mask = domain_mask(all, v.clipping, v.padding);
     }
     for (size_t i = 0; i < sh.media.size(); ++i) {
@@ -306,6 +371,7 @@ void build_volumes(VolumeDesc& v, Scene& scene) {
         vol.grid = m.grid.empty() ? mask : grids.at(m.grid);
         vol.nearest = m.grid.empty();
         vol.coeff = m.coeff;
+        if (!m.colour_grid.empty()) set_colour(vol, colours.at(m.colour_grid), m);
         add(std::move(vol));
     }
     if (!sh.domain_emission.is_zero()) {
@@ -726,9 +792,13 @@ PYBIND11_MODULE(_nimbus_core, m) {
             std::vector<py::array_t<float, py::array::c_style | py::array::forcecast>> keep;
             std::vector<const float*> ptrs;
             int dims[3] = {0, 0, 0};
+            std::vector<int> comps;
             for (auto item : grids) {
                 auto arr = py::array_t<float, py::array::c_style | py::array::forcecast>::ensure(item.second);
-                if (!arr || arr.ndim() != 3) fail("write_vdb: every grid must be a 3D array indexed [x][y][z]");
+                const bool vec = arr && arr.ndim() == 4 && arr.shape(3) == 3;
+                if (!arr || (arr.ndim() != 3 && !vec))
+                    fail("write_vdb: every grid must be a 3D array indexed [x][y][z] (or [x][y][z][3] for a vector grid)");
+                comps.push_back(vec ? 3 : 1);
                 int n[3] = {int(arr.shape(0)), int(arr.shape(1)), int(arr.shape(2))};
                 if (!names.empty() && (n[0] != dims[0] || n[1] != dims[1] || n[2] != dims[2]))
                     fail("write_vdb: all grids must have the same shape");
@@ -739,7 +809,7 @@ PYBIND11_MODULE(_nimbus_core, m) {
             }
             Affine xf = matrix(index_to_world, "index_to_world");
             py::gil_scoped_release nogil;
-            write_vdb(path, names, ptrs, dims, xf, tolerance);
+            write_vdb(path, names, ptrs, dims, xf, tolerance, comps);
         },
         py::arg("path"), py::arg("grids"), py::arg("index_to_world"), py::arg("tolerance") = 0.0f);
 

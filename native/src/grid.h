@@ -72,10 +72,13 @@ struct GridInfo {
 
 // VDB I/O (vdb_io.cpp). Errors are std::runtime_error with a message for the user.
 // `index_to_file` receives the grid's index->file-space transform.
-DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, Affine& index_to_file);
+// component >= 0 reads that component of a vector grid (a float grid serves every component).
+DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, Affine& index_to_file,
+                        int component = -1);
 std::vector<GridInfo> list_vdb_grids(const std::string& path);
+// components[g] == 3: arrays[g] is [x][y][z][3], written as a vector grid.
 void write_vdb(const std::string& path, const std::vector<std::string>& names,
                const std::vector<const float*>& arrays, const int dims[3],
-               const Affine& index_to_world, float tolerance);
+               const Affine& index_to_world, float tolerance, const std::vector<int>& components = {});
 
 }  // namespace nimbus

@@ -106,7 +106,7 @@ FreePath march_free_path(const std::vector<Volume>& vols, const FreePathConfig& 
                 mix.index[i] = seg.part[i].index;
                 const Volume& v = *seg.part[i].vol;
                 const Vec3 pa = seg.part[i].ray->at(tm);
-                mix.x[i] = v.emits() ? 0.0f : v.density(pa);
+                mix.x[i] = v.emits() ? 0.0f : mix.read(i, pa);
                 if (v.emits()) mix.em[i] = v.emission(pa);
                 ++stats.lookups;
             }
@@ -254,8 +254,11 @@ RGB march_transmittance(const std::vector<Volume>& vols, float step, const Ray& 
             const float b = std::min(a + h, seg.t1);
             const float tm = a + jitter * (b - a);
             for (int i = 0; i < seg.n; ++i) {
-                tau += seg.part[i].vol->coeff.sigma_t *
-                       (seg.part[i].vol->density(seg.part[i].ray->at(tm)) * (b - a));
+                const Volume& v = *seg.part[i].vol;
+                const Vec3 pa = seg.part[i].ray->at(tm);
+                RGB st = v.coeff.sigma_t, ss;
+                if (v.colored()) v.colour_at(pa, st, ss);
+                tau += st * (v.density(pa) * (b - a));
                 ++stats.lookups;
             }
         }

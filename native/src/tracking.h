@@ -73,17 +73,25 @@ struct Mix {
     const Volume* vol[kMaxOverlap];
     int index[kMaxOverlap];
     float x[kMaxOverlap];
+    RGB ct[kMaxOverlap], cs[kMaxOverlap];  // coefficients at the point, for volumes with a colour grid
+    RGB sig_t(int i) const { return vol[i]->colored() ? ct[i] : vol[i]->coeff.sigma_t; }
+    RGB sig_s(int i) const { return vol[i]->colored() ? cs[i] : vol[i]->coeff.sigma_s; }
     RGB mu_t() const {
         RGB r(0.0f);
-        for (int i = 0; i < n; ++i) r += vol[i]->coeff.sigma_t * x[i];
+        for (int i = 0; i < n; ++i) r += sig_t(i) * x[i];
         return r;
     }
     RGB mu_s() const {
         RGB r(0.0f);
-        for (int i = 0; i < n; ++i) r += vol[i]->coeff.sigma_s * x[i];
+        for (int i = 0; i < n; ++i) r += sig_s(i) * x[i];
         return r;
     }
-    RGB mu_s_of(int i) const { return vol[i]->coeff.sigma_s * x[i]; }
+    RGB mu_s_of(int i) const { return sig_s(i) * x[i]; }
+    // Reads part i at pa: its coefficients there if they vary, and returns the density.
+    float read(int i, Vec3 pa) {
+        if (vol[i]->colored()) vol[i]->colour_at(pa, ct[i], cs[i]);
+        return vol[i]->density(pa);
+    }
     RGB em[kMaxOverlap];  // emitters' emission at the point
     RGB emission() const {
         RGB r(0.0f);
@@ -133,7 +141,8 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                 control.em[i] = RGB(0.0f);
                 continue;
             }
-            const float base = use_control ? p.b.dmin : 0.0f;
+            // A control needs coefficients known without lookups: none where a colour grid varies them.
+            const float base = use_control && !p.vol->colored() ? p.b.dmin : 0.0f;
             bound += p.vol->coeff.sigma_t * (p.b.dmax - base);
             ctl += p.vol->coeff.sigma_t * base;
             control.x[i] = base;
@@ -150,11 +159,11 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                 if (!(tr < seg.t1)) break;
                 for (int i = 0; i < seg.n; ++i) {
                     const Segment::Part& p = seg.part[i];
-                    const float base = use_control && !p.vol->emits() ? p.b.dmin : 0.0f;
-                    if (p.b.dmax > p.b.dmin) {
+                    const float base = use_control && !p.vol->emits() && !p.vol->colored() ? p.b.dmin : 0.0f;
+                    if (p.b.dmax > p.b.dmin || p.vol->colored()) {
                         const Vec3 pa = p.ray->at(tr);
                         if (p.vol->emits()) residual.em[i] = p.vol->emission(pa);
-                        else residual.x[i] = p.vol->density(pa) - base;
+                        else residual.x[i] = residual.read(i, pa) - base;
                         ++stats.lookups;
                     } else {  // constant here: no lookup needed
                         if (p.vol->emits()) residual.em[i] = p.vol->emitter.at(p.b.dmax);

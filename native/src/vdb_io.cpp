@@ -52,7 +52,8 @@ std::vector<GridInfo> list_vdb_grids(const std::string& path) {
     return out;
 }
 
-DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, Affine& index_to_file) {
+DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, Affine& index_to_file,
+                        int component) {
     init_openvdb();
     openvdb::io::File file = open_file(path);
     openvdb::GridBase::Ptr base;
@@ -73,19 +74,31 @@ DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, A
     file.close();
 
     openvdb::FloatGrid::Ptr grid;
-    if (auto fg = openvdb::gridPtrCast<openvdb::FloatGrid>(base)) {
-        grid = fg;
-    } else if (auto dg = openvdb::gridPtrCast<openvdb::DoubleGrid>(base)) {
-        grid = openvdb::FloatGrid::create(float(dg->background()));
-        grid->setTransform(dg->transform().copy());
-        for (auto it = dg->cbeginValueOn(); it; ++it) {
+    // Copies the active values (voxels and tiles) of another grid type, as floats.
+    auto convert = [&](const auto& src, auto value) {
+        grid = openvdb::FloatGrid::create(0.0f);
+        grid->setTransform(src->transform().copy());
+        for (auto it = src->cbeginValueOn(); it; ++it) {
             openvdb::CoordBBox box;
             it.getBoundingBox(box);
-            grid->fill(box, float(*it), true);
+            grid->fill(box, value(*it), true);
         }
+    };
+    auto vec3 = openvdb::gridPtrCast<openvdb::Vec3SGrid>(base);
+    if (component >= 0) {
+        if (vec3) convert(vec3, [&](const openvdb::Vec3s& v) { return v[component]; });
+        else if (auto v3d = openvdb::gridPtrCast<openvdb::Vec3DGrid>(base))
+            convert(v3d, [&](const openvdb::Vec3d& v) { return float(v[component]); });
+    }
+    if (grid) {
+    } else if (auto fg = openvdb::gridPtrCast<openvdb::FloatGrid>(base)) {
+        grid = fg;
+    } else if (auto dg = openvdb::gridPtrCast<openvdb::DoubleGrid>(base)) {
+        convert(dg, [](double v) { return float(v); });
     } else {
         throw std::runtime_error("grid '" + grid_name + "' in " + path + " holds " + base->valueType() +
-                                 " values; Nimbus needs a scalar float grid for density");
+                                 (component >= 0 ? " values; a colour needs a vector or float grid"
+                                                 : " values; Nimbus needs a scalar float grid for density"));
     }
 
     const openvdb::math::Transform& xf = grid->transform();
@@ -127,7 +140,7 @@ DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, A
 
 void write_vdb(const std::string& path, const std::vector<std::string>& names,
                const std::vector<const float*>& arrays, const int dims[3],
-               const Affine& index_to_world, float tolerance) {
+               const Affine& index_to_world, float tolerance, const std::vector<int>& components) {
     init_openvdb();
     openvdb::Mat4d m(openvdb::Mat4d::identity());
     for (int i = 0; i < 3; ++i) {
@@ -138,6 +151,22 @@ void write_vdb(const std::string& path, const std::vector<std::string>& names,
     openvdb::GridPtrVec grids;
     openvdb::CoordBBox box(openvdb::Coord(0, 0, 0), openvdb::Coord(dims[0] - 1, dims[1] - 1, dims[2] - 1));
     for (size_t g = 0; g < names.size(); ++g) {
+        if (g < components.size() && components[g] == 3) {  // a vector grid, [x][y][z][3]
+            auto grid = openvdb::Vec3SGrid::create(openvdb::Vec3s(0.0f));
+            auto acc = grid->getAccessor();
+            size_t n = 0;
+            for (int x = 0; x < dims[0]; ++x)
+                for (int y = 0; y < dims[1]; ++y)
+                    for (int z = 0; z < dims[2]; ++z, n += 3) {
+                        const float* v = arrays[g] + n;
+                        if (std::abs(v[0]) > tolerance || std::abs(v[1]) > tolerance || std::abs(v[2]) > tolerance)
+                            acc.setValueOn(openvdb::Coord(x, y, z), openvdb::Vec3s(v[0], v[1], v[2]));
+                    }
+            grid->setTransform(xf);
+            grid->setName(names[g]);
+            grids.push_back(grid);
+            continue;
+        }
         // Arrays arrive C-ordered as [x][y][z]: z fastest, which OpenVDB calls LayoutZYX.
         openvdb::tools::Dense<const float, openvdb::tools::LayoutZYX> dense(box, arrays[g]);
         auto grid = openvdb::FloatGrid::create(0.0f);

@@ -73,6 +73,27 @@ struct Volume {
     // Density at array coordinates (voxels are clamped to >= 0 on load, as Cycles' lookups clamp them).
     float density(Vec3 pa) const { return nearest ? grid.cell(pa) : grid.trilinear(pa); }
     bool emits() const { return emitter.kind != Emitter::None; }
+    // Principled Volume's Color Attribute: scattering and absorption per unit
+    // density vary with a colour grid a. In expectation over Cycles' one-tap
+    // lookups (independent for density and colour): sigma_s = d rho S, sigma_a =
+    // d rho (k - G), with S = c a and G = k - k max(1 - c a, 0) interpolated per
+    // channel (G is zero where the colour grid is, so outside it the absorption is
+    // d rho k, as Cycles reads a = 0 there). `coeff` then holds upper bounds.
+    std::vector<DenseGrid> colour;  // S r,g,b then G r,g,b (empty: constant coefficients)
+    Vec3 colour_shift;              // array coordinates of the density grid -> colour grids
+    float colour_scale = 1.0f;      // d
+    RGB colour_k{0.0f};
+    bool colored() const { return !colour.empty(); }
+    void colour_at(Vec3 pa, RGB& st, RGB& ss) const {
+        const Vec3 q = pa + colour_shift;
+        RGB S, K;
+        for (int c = 0; c < 3; ++c) {
+            S[c] = colour[c].trilinear(q);
+            K[c] = colour_k[c] - colour[3 + c].trilinear(q);
+        }
+        ss = S * colour_scale;
+        st = (S + K) * colour_scale;
+    }
     // Cycles reads attributes with one-tap stochastic trilinear lookups, so in
     // expectation it interpolates the emission of the voxels, not the
     // temperature (T^4 is far from linear): the per-voxel emission is baked.

@@ -69,3 +69,32 @@ def test_node_graph_emission_scatter_absorption(tmp_path):
     corner = cyc[3:5, 3:5].mean(axis=(0, 1))
     assert corner[2] > 0.02, corner
     compare(nim, cyc)
+
+
+def test_color_attribute_matches_cycles(tmp_path):
+    # Principled Volume's Color Attribute from a vector grid: the albedo varies across the blob.
+    blend = make_blend(tmp_path, """
+        n = 32
+        x = np.linspace(-1, 1, n)
+        X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+        col = np.stack([0.5 + 0.5 * X, 0.6 + 0.3 * Z, 1.0 - 0.6 * np.abs(X)], axis=-1).clip(0, 1).astype(np.float32)
+        write_vdb("col.vdb", {"density": blob(n), "color": col}, 0.05)
+        mat, tree, out = material("Coloured")
+        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+        pv.inputs["Density"].default_value = 5.0
+        pv.inputs["Color"].default_value = (0.95, 0.9, 0.85, 1)
+        pv.inputs["Absorption Color"].default_value = (0.2, 0.1, 0.05, 1)
+        pv.inputs["Color Attribute"].default_value = "color"
+        volume_object("Blob", "//col.vdb", mat)
+        camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
+        light("SUN", rotation=(0.6, 0.2, 0.8), energy=3.0)
+        world((0.3, 0.35, 0.4))
+    """)
+    cyc, _ = render(blend, "cycles", SPP, tmp_path)
+    nim, proc = render(blend, "nimbus", SPP, tmp_path)
+    assert "Color Attribute" not in proc.stdout, proc.stdout
+    # The colour grid shows: left (X < 0) and right halves have different hues.
+    left, right = cyc[:, :14].mean(axis=(0, 1)), cyc[:, 18:].mean(axis=(0, 1))
+    assert abs(left[0] / left[2] - right[0] / right[2]) > 0.05, (left, right)
+    compare(nim, cyc)

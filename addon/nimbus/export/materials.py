@@ -151,8 +151,8 @@ class _Graph:
                           "Density Attribute (density squared in Cycles); Nimbus uses the grid once. Clear the "
                           "Density Attribute to avoid this")
             grid = d_grid
-        if node.inputs["Color Attribute"].default_value:
-            self.warn(f"'{node.name}': 'Color Attribute' is not supported yet and is ignored")
+        color_attr = node.inputs["Color Attribute"].default_value
+        self.request(color_attr)
         strength, s_grid = self.scalar(node, "Emission Strength")
         if s_grid:
             self.warn(f"'{node.name}': Emission Strength from grid '{s_grid}' is not supported; Nimbus uses "
@@ -169,7 +169,7 @@ class _Graph:
                 "color": self.color(node, "Color"), "absorption_color": self.color(node, "Absorption Color"),
                 "anisotropy": g, "emission_strength": strength, "emission_color": self.color(node, "Emission Color"),
                 "blackbody_intensity": blackbody, "blackbody_tint": self.color(node, "Blackbody Tint"),
-                "temperature": temperature, "temperature_grid": t_attr or ""}
+                "temperature": temperature, "temperature_grid": t_attr or "", "color_grid": color_attr or ""}
 
 
 def volume_shader(ob, warnings):

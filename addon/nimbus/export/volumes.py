@@ -168,11 +168,14 @@ def _volume_file(ob, volume, depsgraph, warnings):
     return path
 
 
-def _resolve_grids(ob, closures, requested, float_grids, path, warnings):
+def _resolve_grids(ob, closures, requested, float_grids, vector_grids, path, warnings):
     """Point the closures at grids that exist (Cycles: a missing attribute reads as 1, a constant
     over the volume's box); returns the requested grids that exist, which make that box."""
-    domain = [g for g in requested if g in float_grids]
+    domain = [g for g in requested if g in float_grids or g in vector_grids]
     for c in closures:
+        g = c.get("color_grid")
+        if g and g not in float_grids and g not in vector_grids:
+            c["color_grid"] = ""  # Cycles: a missing colour attribute leaves the colour as it is
         for key in ("grid", "temperature_grid"):
             g = c.get(key)
             if not g or g in float_grids:
@@ -206,10 +209,11 @@ def export_volumes(inst, depsgraph, warnings):
     else:
         float_grids, others = set(), {}
     for g in requested:
-        if g in others:
+        if g in others and others[g] not in ("VECTOR_FLOAT", "VECTOR_DOUBLE"):
             warnings.error(f"volume '{ob.name}': grid '{g}' holds {others[g].lower()} values; density and "
-                           "temperature need a float grid")
-    domain = _resolve_grids(ob, closures, requested, float_grids, path, warnings)
+                           "temperature need a float grid, colour a vector or float grid")
+    vector_grids = {g for g, kind in others.items() if kind in ("VECTOR_FLOAT", "VECTOR_DOUBLE")}
+    domain = _resolve_grids(ob, closures, requested, float_grids, vector_grids, path, warnings)
     if not domain:
         # Cycles loads only the grids a shader requests and shades only where they are: nothing.
         asked = ", ".join(f"'{g}'" for g in requested) or "none"
