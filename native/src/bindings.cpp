@@ -407,6 +407,7 @@ LocalLight parse_light(const py::dict& d) {
     l.normalized = get<bool>(d, "normalize", true);
     l.visible_camera = get<bool>(d, "visible_camera", false);
     l.visible_volume = get<bool>(d, "visible_volume", true);
+    l.volume_factor = std::max(get<float>(d, "volume_factor", 1.0f), 0.0f);
     l.pos = vec3(d["position"], what + " position");
     l.radius = std::max(get<float>(d, "radius", 0.0f), 0.0f);
     l.sphere = !get<bool>(d, "soft_falloff", true);
@@ -513,6 +514,7 @@ std::shared_ptr<Scene> build_scene(const py::dict& d) {
             sun.normalize = get<bool>(s, "normalize", true);
             sun.visible_camera = get<bool>(s, "visible_camera", true);
             sun.visible_volume = get<bool>(s, "visible_volume", true);
+            sun.volume_factor = std::max(get<float>(s, "volume_factor", 1.0f), 0.0f);
             sun.finalize();
             scene->suns.push_back(sun);
         }

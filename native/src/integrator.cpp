@@ -27,7 +27,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
             wl = sun.to_light;
             weight = hg_eval(dot(wi, wl), g);
         }
-        L += sun.radiance * shadow(scene, Ray{x, wl}, c, rng, stats) * weight;
+        L += sun.radiance * shadow(scene, Ray{x, wl}, c, rng, stats) * (weight * sun.volume_factor);
     }
     for (const LocalLight& light : scene.lights) {
         if (!light.visible_volume) continue;
@@ -38,7 +38,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
         const Settings& st = scene.settings;
         L += weight * transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, Ray{x, wl}, 0.0f,
                                     dist, c, rng, stats) *
-             hg_eval(dot(wi, wl), g);
+             (hg_eval(dot(wi, wl), g) * light.volume_factor);
     }
     if (!scene.environment.empty()) {
         // One-sample MIS of the map's importance sampling and the phase function.

@@ -16,6 +16,7 @@ struct LocalLight {
     RGB power{0.0f};  // colour x energy x 2^exposure (x temperature colour, x volume factor)
     bool normalized = true;  // Blender's Normalize: power spread over the light's area
     bool visible_camera = false, visible_volume = true;  // Cycles' ray visibility
+    float volume_factor = 1.0f;  // scales what volumes receive (not what the camera sees)
     Vec3 pos;           // centre
     float radius = 0.0f;
     bool sphere = false;  // point/spot: a sphere (soft falloff off) rather than a facing disk

@@ -19,6 +19,7 @@ struct SunLight {
     float angle = 0.0f;
     bool normalize = true;  // off: the disk's radiance is the strength itself
     bool visible_camera = false, visible_volume = true;  // Cycles' ray visibility
+    float volume_factor = 1.0f;  // scales what volumes receive
     // Derived: cone cosine and the disk's radiance.
     float cos_half = 1.0f;
     RGB radiance;

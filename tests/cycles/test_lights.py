@@ -15,6 +15,8 @@ LIGHTS = {
                  'shape="RECTANGLE", size=0.8, size_y=0.3, exposure=0.5)',
     "area_disk": 'light("AREA", location=(-0.6, -0.5, 1.4), rotation=(0.35, -0.3, 0.0), energy=30.0, '
                  'shape="DISK", size=0.6)',
+    "area_ellipse_unnormalized": 'light("AREA", location=(-0.6, -0.5, 1.4), rotation=(0.35, -0.3, 0.0), '
+                                 'energy=10.0, shape="ELLIPSE", size=0.8, size_y=0.4, normalize=False)',
 }
 
 

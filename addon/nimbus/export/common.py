@@ -7,7 +7,12 @@ class ExportError(Exception):
 
 class Warnings(list):
     """Messages for the user, as (severity, text); errors do not stop the render
-    (the rest of the scene is still rendered) but are reported as errors."""
+    (the rest of the scene is still rendered) but are reported as errors. One per
+    export, so it also carries the export's temporary VDB files ({volume: (name, path)})."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.temp_vdbs = {}
 
     def add(self, msg, severity="WARNING"):
         if (severity, msg) not in self:

@@ -1,6 +1,6 @@
 """Lights with Cycles' conventions: emitted power = colour x energy x 2^exposure
-(x the blackbody colour when Use Temperature is on, x the light's Volume
-factor); a sun's strength is irradiance and its angle the angular diameter;
+(x the blackbody colour when Use Temperature is on; the light's Volume factor
+scales only what volumes receive); a sun's strength is irradiance and its angle the angular diameter;
 point and spot lights are disks (soft falloff) or spheres of radius
 shadow_soft_size; area lights emit from their -Z face."""
 import math
@@ -10,7 +10,6 @@ from .common import matrix_rows
 
 def _power(light):
     scale = float(light.energy) * 2.0 ** float(getattr(light, "exposure", 0.0))
-    scale *= float(getattr(light, "volume_factor", 1.0))
     color = [float(c) for c in light.color]
     if getattr(light, "use_temperature", False):
         color = [c * float(t) for c, t in zip(color, light.temperature_color)]
@@ -34,7 +33,8 @@ def export_lights(inst, warnings):
         return []  # Cycles' ray visibility: neither volumes nor the camera see it
     common = {"name": ob.name, "normalize": bool(getattr(light, "normalize", True)),
               "visible_camera": bool(getattr(ob, "visible_camera", False)),
-              "visible_volume": bool(getattr(ob, "visible_volume_scatter", True))}
+              "visible_volume": bool(getattr(ob, "visible_volume_scatter", True)),
+              "volume_factor": float(getattr(light, "volume_factor", 1.0))}
     if light.type == "SUN":
         # A sun shines along its local -Z axis; the core wants the direction towards it.
         to_light = _column(m, 2)

@@ -1,5 +1,6 @@
-"""Volume objects: VDB file (the frame's file for sequences), the density grid
-named by the material, the object matrix, and Principled Volume inputs."""
+"""Volume objects: the VDB file (the frame's file for sequences, a temporary file for
+procedural volumes), the grids the material reads, the instance matrix, and the
+material's closures (export/materials.py)."""
 import atexit
 import math
 import os
@@ -11,6 +12,7 @@ import bpy
 
 from .common import matrix_rows
 from .materials import volume_shader
+
 
 def object_density_scale(volume, matrix):
     """Cycles' object_volume_density: in Object space a volume keeps its look
@@ -105,7 +107,7 @@ def _watch_render_temp_vdbs():
 def _temp_vdb_path(ob, volume, depsgraph, warnings):
     """(path, whether this export wrote it already): instances of one evaluated volume share
     a file. The bookkeeping lives on this export's Warnings (a fresh one per export_scene)."""
-    saved = warnings.__dict__.setdefault("_nimbus_temp_vdbs", {})
+    saved = warnings.temp_vdbs
     key = volume.as_pointer()
     if key in saved:
         return saved[key][1], True
