@@ -3,6 +3,7 @@ import json
 import os
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,22 @@ def run_python(code_or_args, timeout=300, check=True, cwd=ROOT):
         raise AssertionError(f"exit {proc.returncode}\n--- stdout\n{proc.stdout[-4000:]}\n--- stderr\n"
                              f"{proc.stderr[-4000:]}")
     return proc
+
+
+# The start of a bpy test script: Nimbus registered, `result(...)` prints the RESULT line.
+BPY_PRELUDE = textwrap.dedent("""
+    import json, bpy
+    import nimbus
+    nimbus.register()
+    from nimbus import engine as nimbus_engine
+    def result(**kw):
+        print("RESULT " + json.dumps(kw), flush=True)
+""")
+
+
+def bpy_script(body, prelude=""):
+    """BPY_PRELUDE, then `prelude` and `body` (both dedented)."""
+    return BPY_PRELUDE + textwrap.dedent(prelude) + textwrap.dedent(body)
 
 
 def run_bpy_json(code, timeout=300):

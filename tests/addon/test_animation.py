@@ -9,17 +9,13 @@ import textwrap
 
 import numpy as np
 import pytest
+import conftest
 from conftest import SCENES, read_exr, render_cli, run_bpy_json, summary
 
 PRELUDE = textwrap.dedent("""
-    import json, os, bpy
+    import os
     import numpy as np
-    import nimbus
-    nimbus.register()
-    from nimbus import engine as nimbus_engine
     from nimbus import core
-    def result(**kw):
-        print("RESULT " + json.dumps(kw), flush=True)
     def capture_exports():
         # Record what the engine exports per render: frame, volume files (and whether they
         # exist while the session loads them), camera position, messages.
@@ -39,7 +35,7 @@ PRELUDE = textwrap.dedent("""
 
 
 def bpy_script(body):
-    return PRELUDE + textwrap.dedent(body)
+    return conftest.bpy_script(body, PRELUDE)
 
 
 def blender_sequence_frame(scene_frame, start, duration, offset, mode):

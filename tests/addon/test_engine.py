@@ -4,20 +4,7 @@ import textwrap
 
 import numpy as np
 import pytest
-from conftest import ROOT, SCENES, read_exr, render_cli, run_bpy_json, run_python, summary
-
-PRELUDE = textwrap.dedent("""
-    import json, bpy
-    import nimbus
-    nimbus.register()
-    from nimbus import engine as nimbus_engine
-    def result(**kw):
-        print("RESULT " + json.dumps(kw), flush=True)
-""")
-
-
-def bpy_script(body):
-    return PRELUDE + textwrap.dedent(body)
+from conftest import ROOT, SCENES, bpy_script, read_exr, render_cli, run_bpy_json, run_python, summary
 
 
 def render_script(setup, result_expr, out, samples=2, blend="grey_small.blend"):

@@ -9,22 +9,9 @@ import weakref
 
 import numpy as np
 import pytest
-from conftest import SCENES, run_bpy_json, run_python
+from conftest import SCENES, bpy_script, run_bpy_json, run_python
 
 from nimbus import viewport
-
-PRELUDE = textwrap.dedent("""
-    import json, bpy
-    import nimbus
-    nimbus.register()
-    from nimbus import engine as nimbus_engine
-    def result(**kw):
-        print("RESULT " + json.dumps(kw), flush=True)
-""")
-
-
-def bpy_script(body):
-    return PRELUDE + textwrap.dedent(body)
 
 
 # ---------------------------------------------------------------------------- statistics

@@ -24,7 +24,7 @@ def test_quick_benchmark(tmp_path):
     results = json.loads((out / "results.json").read_text())
     assert report.startswith("# Nimbus benchmark (quick)")
     assert "python3 build.py bench --quick" in report
-    assert set(results["scenes"]) == {"cloud", "chromatic_cloud", "fog"}
+    assert set(results["scenes"]) == {"cloud", "chromatic_cloud", "fog", "fire"}
     for png in ["equal_time.png", "stability.png"] + [f"convergence_{s}.png" for s in results["scenes"]]:
         assert (out / png).stat().st_size > 1000, png
         assert f"({png})" in report

@@ -41,6 +41,17 @@ def material(name):
     out = tree.nodes.new("ShaderNodeOutputMaterial")
     return mat, tree, out
 
+def principled(name, **inputs):
+    """A material with one Principled Volume; inputs by socket name with _ for spaces
+    (colours as RGB tuples)."""
+    mat, tree, out = material(name)
+    pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+    tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+    for key, value in inputs.items():
+        sock = pv.inputs[key.replace("_", " ")]
+        sock.default_value = (*value, 1.0) if isinstance(value, tuple) and len(value) == 3 else value
+    return mat
+
 def camera(location=(0, -4, 0), rotation=(math.radians(90), 0, 0), **data):
     cd = bpy.data.cameras.new("Camera")
     for k, v in data.items():

@@ -4,26 +4,10 @@ wherever the block mean exceeds 0.02 (Cycles at 2048 spp, same bounces)."""
 import numpy as np
 import pytest
 from conftest import read_exr, render_cli, summary
+from helpers import compare
 
 SPP = 2048
 BOUNCES = 4
-
-
-def block_means(img, b=8):
-    h, w = (img.shape[0] // b) * b, (img.shape[1] // b) * b
-    return img[:h, :w].reshape(h // b, b, w // b, b, 3).mean(axis=(1, 3))
-
-
-def compare(nimbus, cycles):
-    assert nimbus.shape == cycles.shape
-    assert np.isfinite(nimbus).all()
-    mn, mc = nimbus.mean(axis=(0, 1)), cycles.mean(axis=(0, 1))
-    np.testing.assert_allclose(mn, mc, rtol=0.02, err_msg="per-channel image means")
-    bn, bc = block_means(nimbus), block_means(cycles)
-    mask = bc > 0.02
-    assert mask.sum() >= 10
-    rel = np.abs(bn[mask] / bc[mask] - 1)
-    assert rel.max() <= 0.05, f"worst 8x8 block differs by {rel.max():.3%}"
 
 
 @pytest.fixture(scope="module")

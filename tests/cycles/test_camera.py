@@ -11,11 +11,7 @@ SPP = 1024
 def test_depth_of_field_matches_cycles(tmp_path, blades):
     body = """
         write_vdb("blob.vdb", {"density": blob(24, radius=0.7, soft=0.1)}, 0.03)
-        mat, tree, out = material("Grey")
-        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
-        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-        pv.inputs["Density"].default_value = 30.0
-        pv.inputs["Color"].default_value = (0.9, 0.9, 0.9, 1)
+        mat = principled("Grey", Density=30.0, Color=(0.9, 0.9, 0.9))
         near = volume_object("Near", "//blob.vdb", mat)
         near.location = (-0.25, -1.0, 0.0)
         far = volume_object("Far", "//blob.vdb", mat)

@@ -16,7 +16,7 @@ LIGHTS = {
     "area_disk": 'light("AREA", location=(-0.6, -0.5, 1.4), rotation=(0.35, -0.3, 0.0), energy=30.0, '
                  'shape="DISK", size=0.6)',
     "area_ellipse_unnormalized": 'light("AREA", location=(-0.6, -0.5, 1.4), rotation=(0.35, -0.3, 0.0), '
-                                 'energy=10.0, shape="ELLIPSE", size=0.8, size_y=0.4, normalize=False)',
+                                 'energy=100.0, shape="ELLIPSE", size=0.8, size_y=0.4, normalize=False)',
 }
 
 
@@ -24,12 +24,7 @@ LIGHTS = {
 def test_light_matches_cycles(tmp_path, kind):
     blend = make_blend(tmp_path, f"""
         write_vdb("blob.vdb", {{"density": blob(32)}}, 0.05)
-        mat, tree, out = material("Grey")
-        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
-        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-        pv.inputs["Density"].default_value = 4.0
-        pv.inputs["Color"].default_value = (0.8, 0.8, 0.8, 1)
-        pv.inputs["Anisotropy"].default_value = 0.2
+        mat = principled("Grey", Density=4.0, Color=(0.8, 0.8, 0.8), Anisotropy=0.2)
         volume_object("Blob", "//blob.vdb", mat)
         camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
         world((0, 0, 0))
@@ -46,12 +41,7 @@ def test_environment_texture_matches_cycles(tmp_path):
     # An HDRI with a bright sun-like patch and a sky gradient, importance-sampled by Nimbus.
     blend = make_blend(tmp_path, """
         write_vdb("blob.vdb", {"density": blob(32)}, 0.05)
-        mat, tree, out = material("Grey")
-        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
-        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-        pv.inputs["Density"].default_value = 5.0
-        pv.inputs["Color"].default_value = (0.85, 0.85, 0.85, 1)
-        pv.inputs["Anisotropy"].default_value = 0.3
+        mat = principled("Grey", Density=5.0, Color=(0.85, 0.85, 0.85), Anisotropy=0.3)
         volume_object("Blob", "//blob.vdb", mat)
         camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
         h, w = 32, 64
@@ -81,10 +71,7 @@ def test_lights_in_view_match_cycles(tmp_path):
     # camera, half covered by it, and a spherical point light in front of it.
     blend = make_blend(tmp_path, """
         write_vdb("blob.vdb", {"density": blob(32)}, 0.05)
-        mat, tree, out = material("Grey")
-        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
-        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-        pv.inputs["Density"].default_value = 2.0
+        mat = principled("Grey", Density=2.0)
         volume_object("Blob", "//blob.vdb", mat)
         camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
         world((0, 0, 0))

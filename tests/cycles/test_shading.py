@@ -12,14 +12,8 @@ def test_blackbody_from_temperature_grid(tmp_path):
         dens = blob(32)
         temp = blob(32, radius=0.6, soft=0.15)     # hot core, steep rim (T^4 is far from linear there)
         write_vdb("fire.vdb", {"density": dens, "temperature": temp}, 0.05)
-        mat, tree, out = material("Fire")
-        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
-        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-        pv.inputs["Density"].default_value = 3.0
-        pv.inputs["Color"].default_value = (0.6, 0.6, 0.6, 1)
-        pv.inputs["Blackbody Intensity"].default_value = 1.0
-        pv.inputs["Blackbody Tint"].default_value = (1.0, 0.9, 0.8, 1)
-        pv.inputs["Temperature"].default_value = 3500.0
+        mat = principled("Fire", Density=3.0, Color=(0.6, 0.6, 0.6), Blackbody_Intensity=1.0,
+                         Blackbody_Tint=(1.0, 0.9, 0.8), Temperature=3500.0)
         volume_object("Fire", "//fire.vdb", mat)
         camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
         light("SUN", rotation=(0.6, 0.2, 0.8), energy=1.0)
@@ -79,13 +73,8 @@ def test_color_attribute_matches_cycles(tmp_path):
         X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
         col = np.stack([0.5 + 0.5 * X, 0.6 + 0.3 * Z, 1.0 - 0.6 * np.abs(X)], axis=-1).clip(0, 1).astype(np.float32)
         write_vdb("col.vdb", {"density": blob(n), "color": col}, 0.05)
-        mat, tree, out = material("Coloured")
-        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
-        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-        pv.inputs["Density"].default_value = 5.0
-        pv.inputs["Color"].default_value = (0.95, 0.9, 0.85, 1)
-        pv.inputs["Absorption Color"].default_value = (0.2, 0.1, 0.05, 1)
-        pv.inputs["Color Attribute"].default_value = "color"
+        mat = principled("Coloured", Density=5.0, Color=(0.95, 0.9, 0.85), Absorption_Color=(0.2, 0.1, 0.05),
+                         Color_Attribute="color")
         volume_object("Blob", "//col.vdb", mat)
         camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
         light("SUN", rotation=(0.6, 0.2, 0.8), energy=3.0)
