@@ -10,8 +10,9 @@ RGB shadow(const Scene& scene, const Ray& ray, int c, Rng& rng, Stats& stats) {
 }
 
 // Light arriving at x from the suns, the local lights and the world, seen through the medium,
-// weighted by the phase function (next-event estimation). The world is
-// sampled with the phase function itself, so its weight is just L * T.
+// weighted by the phase function (next-event estimation). A constant world is
+// sampled with the phase function itself (its weight is just L * T); an
+// environment map by one-sample MIS of its own importance sampling and the phase.
 RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, Rng& rng, Stats& stats) {
     RGB L(0.0f);
     const float g = vol.coeff.g;

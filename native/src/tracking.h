@@ -135,6 +135,9 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             const Segment::Part& p = seg.part[i];
             control.vol[i] = residual.vol[i] = p.vol;
             control.index[i] = residual.index[i] = p.index;
+            // Defined coefficients for colour-grid parts at control collisions (x = 0 there).
+            control.ct[i] = p.vol->coeff.sigma_t;
+            control.cs[i] = p.vol->coeff.sigma_s;
             if (p.vol->emits()) {
                 emit_rate = std::max(emit_rate, p.vol->emitter.rate);
                 control.x[i] = residual.x[i] = 0.0f;  // emitters add no extinction
