@@ -46,6 +46,7 @@ PY_REQUIREMENTS = [
     "pybind11==3.1.0",
     "pytest==9.2.0",
     "matplotlib==3.11.2",
+    "hypothesis==6.173.2",
 ]
 CXXFLAGS = ["-std=c++17", "-O3", "-fPIC", "-Wall", "-Wno-deprecated-declarations",
             "-fno-math-errno", "-DNDEBUG", "-pthread"]
