@@ -32,6 +32,8 @@ DEFAULT_SCENE = "cloud"
 def resolve_scene(name):
     p = Path(name)
     if p.suffix == ".blend":
+        if p.is_dir():
+            raise SystemExit(f"nimbus: error: scene {p} is a directory, not a .blend file")
         if not p.is_file():
             raise SystemExit(f"nimbus: error: scene file not found: {p}")
         return p.resolve()
@@ -43,31 +45,54 @@ def resolve_scene(name):
                      "run `python3 build.py setup` to generate them)")
 
 
+def _core():
+    from nimbus import core
+    return core
+
+
 def parse_res(text):
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"resolution must look like 640x360, got '{text}'")
-    if not (1 <= w <= 65536 and 1 <= h <= 65536):
-        raise argparse.ArgumentTypeError(f"resolution {text} is out of range")
+    why = _core().resolution_error(w, h)  # the core's own limit, checked before Blender allocates anything
+    if why:
+        raise argparse.ArgumentTypeError(why)
     return w, h
 
 
-def positive_int(text):
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
-    return v
+def blender_resolution(w, h):
+    """(resolution_x, resolution_y, resolution_percentage) that make Blender render exactly w x h:
+    Blender's sides are at least 4 pixels, so a smaller image is a larger one at a percentage
+    that divides it exactly (1x1 = 4x4 at 25 %). None when Blender cannot make that size."""
+    for k in (1, 2, 4, 5, 10, 20, 25, 50, 100):  # 100 / k is a whole percentage
+        if min(w, h) * k >= 4 and max(w, h) * k <= 65536:
+            return w * k, h * k, 100 // k
+    return None
 
 
-def non_negative_int(text):
-    v = int(text)
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {v}")
-    return v
+def ranged(kind, lo, hi, unit="", lo_open=False):
+    """An argparse type for a number in [lo, hi] ((lo, hi] with lo_open); the message names the range
+    (argparse adds the flag's name)."""
+    what = "an integer" if kind is int else "a number"
+    fmt = str if kind is int else (lambda v: f"{v:g}")
+    rng = f"more than {fmt(lo)} and at most {fmt(hi)}" if lo_open else f"between {fmt(lo)} and {fmt(hi)}"
+    unit = f" {unit}" if unit else ""
+
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what} {rng}{unit}, got '{text}'")
+        if not ((v > lo) if lo_open else (v >= lo)) or not v <= hi:  # NaN fails both
+            raise argparse.ArgumentTypeError(f"must be {rng}{unit}, got {text}")
+        return v
+    return parse
 
 
 MAX_FRAME = 1048574  # Blender's MAXFRAME
+MAX_SEED = 2 ** 31 - 1  # scene.nimbus.seed is a Blender int
+MAX_THREADS = 1024  # Blender's render.threads
 
 
 def parse_frames(text):
@@ -83,35 +108,31 @@ def parse_frames(text):
     return first, last
 
 
-def positive_float(text):
-    v = float(text)
-    if not (v > 0 and v < 7 * 24 * 3600):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
-    return v
-
-
 def build_parser():
+    LIMITS = _core().LIMITS
     p = argparse.ArgumentParser(prog="build.py render", description="Render a Blender volume scene.")
     p.add_argument("scene", nargs="?", default=DEFAULT_SCENE, help="a .blend path or a shipped scene name")
     p.add_argument("--engine", choices=("nimbus", "cycles"), default="nimbus")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--spp", type=positive_int, help="samples per pixel")
-    g.add_argument("--time-limit", type=positive_float, help="render for this many seconds")
-    p.add_argument("--max-bounces", type=non_negative_int, help="volume bounces (Cycles' meaning)")
+    g.add_argument("--spp", type=ranged(int, *LIMITS["spp"]), help="samples per pixel")
+    g.add_argument("--time-limit", type=ranged(float, *LIMITS["time_limit"], "seconds", lo_open=True),
+                   help="render for this many seconds")
+    p.add_argument("--max-bounces", type=ranged(int, *LIMITS["max_bounces"]), help="volume bounces (Cycles' meaning)")
     p.add_argument("--res", type=parse_res, help="resolution WxH")
-    p.add_argument("--seed", type=non_negative_int,
+    p.add_argument("--seed", type=ranged(int, 0, MAX_SEED),
                    help="sampling seed of either engine (default: the scene's Nimbus seed; 0 for Cycles)")
-    p.add_argument("--threads", type=non_negative_int, help="render threads (0 = all cores)")
+    p.add_argument("--threads", type=ranged(int, 0, MAX_THREADS), help="render threads (0 = all cores)")
     p.add_argument("--method", help="Nimbus free-path method (auto, delta, decomposition, spectral, "
                    "spectral-decomposition, weighted-delta, ray-marching)")
     p.add_argument("--spectral-scheme", choices=("max", "average", "history"))
     p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio"))
     p.add_argument("--octree-depth", type=int, choices=range(1, 17), metavar="1..16")
-    p.add_argument("--octree-visit-cost", type=positive_float,
+    p.add_argument("--octree-visit-cost", type=ranged(float, *LIMITS["octree_visit_cost"], "lookups"),
                    help="cost of an octree node visit in lookups for the octree's split decisions (default: "
                         "the measured 4; smaller builds finer trees)")
-    p.add_argument("--majorant-scale", type=positive_float, help="multiply majorants (< 1: non-bounding)")
-    p.add_argument("--step", type=positive_float, help="ray marching step in voxels")
+    p.add_argument("--majorant-scale", type=ranged(float, *LIMITS["majorant_scale"]),
+                   help="multiply majorants (< 1: non-bounding)")
+    p.add_argument("--step", type=ranged(float, *LIMITS["step"], "voxels"), help="ray marching step in voxels")
     p.add_argument("--frames", type=parse_frames, metavar="A-B",
                    help="render frames A to B (or one frame N) of the animation, one image per frame "
                         "(default: the scene's current frame)")
@@ -161,32 +182,81 @@ def write_png_preview(exr_path, png_path):
     Image.fromarray((np.clip(srgb, 0, 1) * 255 + 0.5).astype(np.uint8)).save(png_path)
 
 
+def output_path(args, blend):
+    """The --out file (or the default), its folder made; SystemExit with a message when it cannot be."""
+    out = (Path(args.out) if args.out else REPO / "out" / f"{blend.stem}_{args.engine}.exr").resolve()
+    if out.is_dir():
+        raise SystemExit(f"nimbus: error: --out {out} is a directory; give a file name such as {out / 'render.exr'}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a file where a folder should be, no permission...
+        raise SystemExit(f"nimbus: error: --out {out}: cannot create the folder {out.parent}: "
+                         f"{e.strerror or e}")
+    return out
+
+
+def _set(owner, name, value, flag):
+    """Set a Blender property; Blender clamps to the property's range without a word, so a value it
+    changed is refused with the range it takes (the flags' own checks should already have)."""
+    setattr(owner, name, value)
+    got = getattr(owner, name)
+    if got != value and not (isinstance(value, float) and abs(got - value) <= 1e-6 * abs(value)):
+        prop = owner.bl_rna.properties[name]
+        raise SystemExit(f"nimbus: error: {flag} must be between {prop.hard_min:g} and {prop.hard_max:g}, "
+                         f"got {value:g}")
+
+
+def _on_sigint(signum, frame):
+    """Ctrl-C: the render stops as if cancelled and keeps what it rendered; a second Ctrl-C leaves at once."""
+    from nimbus import engine as nimbus_engine
+    if nimbus_engine.INTERRUPT.is_set():
+        print("nimbus: interrupted again; leaving without finishing", file=sys.stderr, flush=True)
+        os._exit(130)
+    nimbus_engine.INTERRUPT.set()
+    print("nimbus: interrupted (Ctrl-C); stopping the render (Ctrl-C again to leave at once)",
+          file=sys.stderr, flush=True)
+
+
 def render(args):
+    import signal
+
     import bpy
 
     import nimbus
+    from nimbus import engine as nimbus_engine
 
     blend = resolve_scene(args.scene)
-    bpy.ops.wm.open_mainfile(filepath=str(blend))
-    nimbus.register()
-    scene = bpy.context.scene
+    out = output_path(args, blend)
+    res = None
     if args.res:
-        scene.render.resolution_x, scene.render.resolution_y = args.res
-        scene.render.resolution_percentage = 100
+        res = blender_resolution(*args.res)
+        if res is None:
+            raise SystemExit(f"nimbus: error: Blender cannot render {args.res[0]}x{args.res[1]} (sides of fewer "
+                             "than 4 pixels need the other side at most 16384)")
+    nimbus_engine.INTERRUPT.clear()
+    signal.signal(signal.SIGINT, _on_sigint)
+    # Registered before the file opens: its scene names the NIMBUS engine, which Blender
+    # otherwise reports as not available.
+    nimbus.register()
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    scene = bpy.context.scene
+    if res:
+        for name, value in zip(("resolution_x", "resolution_y", "resolution_percentage"), res):
+            _set(scene.render, name, value, "--res")
     if args.threads is not None:
         scene.render.threads_mode = "FIXED" if args.threads > 0 else "AUTO"
         if args.threads > 0:
-            scene.render.threads = args.threads
+            _set(scene.render, "threads", args.threads, "--threads")
     ns = scene.nimbus
     if args.spp:
-        ns.samples = args.spp
+        _set(ns, "samples", args.spp, "--spp")
         ns.time_limit = 0.0
     if args.time_limit:
-        ns.time_limit = args.time_limit
+        _set(ns, "time_limit", args.time_limit, "--time-limit")
     if args.max_bounces is not None:
-        ns.max_bounces = args.max_bounces
+        _set(ns, "max_bounces", args.max_bounces, "--max-bounces")
     if args.seed is not None:
-        ns.seed = args.seed
+        _set(ns, "seed", args.seed, "--seed")
     if args.method:
         from nimbus import core
         if args.method not in core.METHODS:
@@ -194,16 +264,13 @@ def render(args):
         ns.method = args.method
     for opt in ("spectral_scheme", "shadow", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
         if getattr(args, opt) is not None:
-            setattr(ns, opt, getattr(args, opt))
+            _set(ns, opt, getattr(args, opt), "--" + opt.replace("_", "-"))
 
     if args.engine == "cycles":
         configure_cycles(scene, ns.samples, args.time_limit, ns.max_bounces, args.threads or 0, args.seed or 0)
     else:
         scene.render.engine = "NIMBUS"
 
-    out = Path(args.out) if args.out else REPO / "out" / f"{blend.stem}_{args.engine}.exr"
-    out = out.resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
     im = scene.render.image_settings
     im.file_format = "OPEN_EXR"
     im.color_depth = "32"
@@ -223,6 +290,8 @@ def render(args):
         print(f"frame {frame}: seconds={rec['seconds']:.3f} spp={rec['spp']} lookups={rec['lookups']} "
               f"method={rec['method']}", flush=True)
         records.append(rec)
+        if rec["interrupted"]:
+            break
     return report(records, args, blend)
 
 
@@ -243,11 +312,16 @@ def render_frame(args, scene, ns, out, frame=None):
 
     from nimbus import engine as nimbus_engine
 
-    scene.render.filepath = str(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.exists():
-        out.unlink()
     where = f"frame {frame}: " if frame is not None else ""
+    if nimbus_engine.INTERRUPT.is_set():  # Ctrl-C before this frame began (while the file opened)
+        raise SystemExit(130)
+    scene.render.filepath = str(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.exists():
+            out.unlink()
+    except OSError as e:
+        raise SystemExit(f"nimbus: error: {where}cannot write {out}: {e.strerror or e}")
     t0 = time.perf_counter()
     try:
         bpy.ops.render.render(write_still=True)
@@ -269,10 +343,13 @@ def render_frame(args, scene, ns, out, frame=None):
         method = "null-scattering"
     print(f"wrote {out}")
     print(f"wrote {png}")
-    errors = ([info["error"]] if info.get("error") else []) + info.get("errors", [])
-    for e in errors:
-        print(f"nimbus: error: {where}{e}", file=sys.stderr)
-    return {"frame": frame if frame is not None else scene.frame_current, "file": str(out), "seconds": seconds,
+    # The engine printed its errors already (once each, on stderr); a fatal one is among them.
+    errors = list(dict.fromkeys(info.get("errors", [])))
+    interrupted = bool(info.get("interrupted")) or nimbus_engine.INTERRUPT.is_set()
+    if interrupted:
+        print(f"nimbus: interrupted (Ctrl-C): {where}{out} holds what was rendered ({spp} samples per pixel)",
+              file=sys.stderr, flush=True)
+    return {"interrupted": interrupted, "frame": frame if frame is not None else scene.frame_current, "file": str(out), "seconds": seconds,
             "spp": spp, "lookups": lookups, "method": method, "stats": info.get("stats", {}),
             "plan": info.get("plan", {}), "warnings": info.get("warnings", []), "errors": errors}
 
@@ -306,10 +383,16 @@ def report(records, args, blend):
              "errors": errors}
         if animation:
             d["frames"] = records
-        Path(args.stats).write_text(json.dumps(d, indent=2))
+        try:
+            Path(args.stats).write_text(json.dumps(d, indent=2))
+        except OSError as e:
+            print(f"nimbus: error: --stats {args.stats}: {e.strerror or e}", file=sys.stderr)
+            errors.append(f"--stats {args.stats}: {e.strerror or e}")
     tail = f" frames={args.frames[0]}-{args.frames[1]}" if animation else ""
     print(f"nimbus: engine={args.engine} seconds={seconds:.3f} spp={spp} lookups={lookups} method={method}{tail}",
           flush=True)
+    if any(r["interrupted"] for r in records):
+        return 130  # the shell's status for Ctrl-C
     return 1 if errors else 0
 
 

@@ -1,4 +1,6 @@
 """The Nimbus render engine: export, run the native session, stream tiles."""
+import sys
+import threading
 import time
 
 import bpy
@@ -9,6 +11,12 @@ from .export import ExportError, export_scene, render_resolution
 
 # Light passes under Cycles' names (so compositor set-ups carry over), with the core's pass keys.
 LIGHT_PASSES = (("VolumeDir", "volume_direct"), ("VolumeInd", "volume_indirect"), ("Emit", "emission"))
+
+# Set by the command line's Ctrl-C (SIGINT) handler: the render in progress stops as if cancelled.
+INTERRUPT = threading.Event()
+
+# Whole-frame results are written in strips of at most this many pixels.
+STRIP_PIXELS = 1 << 20
 
 # What the last final render did, for the command line and tests (one render at a time in a process).
 LAST_RENDER = {}
@@ -71,6 +79,29 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         self.end_result(result)
         self._wrote_result = True
 
+    def _write_strips(self, width, height, read):
+        """Write a whole-frame result in strips of at most STRIP_PIXELS pixels, so that no
+        full-frame array is made here (a frame too large for memory fails in Blender, not in
+        one numpy allocation). read(y, h) -> (pixels, lookups, light) of rows y..y+h."""
+        rows = max(1, min(height, STRIP_PIXELS // max(1, width)))
+        for y in range(0, height, rows):
+            h = min(rows, height - y)
+            pixels, lookups, light = read(y, h)
+            self._write_rect(0, y, pixels, height, lookups, light)
+
+    def _write_empty(self, width, height):
+        """A transparent result (Blender 5.0.1 crashes writing an EXR without one)."""
+        rows = max(1, min(height, STRIP_PIXELS // max(1, width)))
+        zeros = np.zeros((rows, width, 4), np.float32)
+        self._write_strips(width, height, lambda y, h: (zeros[:h], None, None))
+
+    def _write_session(self, session, width, height):
+        """Everything the session rendered so far, every pass."""
+        lookups = session.lookups_image()
+        self._write_strips(width, height, lambda y, h: (
+            session.read(0, y, width, h), lookups[y:y + h],
+            {name: session.read(0, y, width, h, key) for name, key in LIGHT_PASSES}))
+
     def _report(self, severity, msg):
         """The one place messages reach the user: Blender's report (status bar,
         Info editor) and the console, for headless renders."""
@@ -81,42 +112,85 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             self.report({"WARNING"}, f"Nimbus error: {msg}")
         else:
             self.report({severity}, f"Nimbus: {msg}")
-        print(f"Nimbus {severity.lower()}: {msg}", flush=True)
+        print(f"Nimbus {severity.lower()}: {msg}", file=sys.stderr if severity == "ERROR" else sys.stdout,
+              flush=True)
         LAST_RENDER.setdefault("errors" if severity == "ERROR" else "warnings", []).append(msg)
 
     def _user_cancelled(self):
-        """Blender's test_break (Esc in the UI, or the job being stopped); a
-        separate method so headless tests can stand in for the user."""
-        return self.test_break()
+        """Blender's test_break (Esc in the UI, or the job being stopped) or Ctrl-C on the
+        command line; a separate method so headless tests can stand in for the user."""
+        return self.test_break() or INTERRUPT.is_set()
 
     def _fail(self, msg, width, height):
-        """Report an error and still write a result (Blender 5.0.1 crashes writing an EXR without one)."""
-        self._report("ERROR", msg)
+        """Report an error and still write a result (Blender 5.0.1 crashes writing an EXR without one),
+        except for a frame the core cannot render at all: there an ERROR report makes Blender
+        drop the image, so it never allocates one that size."""
         LAST_RENDER.update(error=msg)
-        if not getattr(self, "_wrote_result", False):
-            self._write_rect(0, 0, np.zeros((height, width, 4), np.float32), height)
+        if core.resolution_error(width, height) is None and not getattr(self, "_wrote_result", False):
+            try:
+                self._write_empty(width, height)
+            except MemoryError:
+                self._wrote_result = False
+        if getattr(self, "_wrote_result", False):
+            self._report("ERROR", msg)
+        else:
+            self.report({"ERROR"}, f"Nimbus: {msg}")
+            print(f"Nimbus error: {msg}", file=sys.stderr, flush=True)
+            LAST_RENDER.setdefault("errors", []).append(msg)
 
     # ------------------------------------------------------------------ render
     def render(self, depsgraph):
-        self._wrote_result = False
+        """Never lets an exception (Ctrl-C's KeyboardInterrupt included) reach Blender: one
+        escaping a render callback leaves the job without a result and Blender crashes."""
+        self._wrote_result = self._wrote_full = False
         try:
             self._render(depsgraph)
-        except Exception as e:  # never leave Blender without a result: it crashes writing the file
+        except KeyboardInterrupt:  # Ctrl-C where no handler turns it into a cancel (a script's render)
+            self._stop_after(depsgraph, None)
+        except Exception as e:
             import traceback
             traceback.print_exc()
-            if self.session is not None:
-                self.session.cancel()
-                self.session = None
+            self._stop_after(depsgraph, f"internal error: {type(e).__name__}: {e}")
+
+    def _stop_after(self, depsgraph, error):
+        """After an interrupt (error None) or an internal error: cancel the session, keep what it
+        rendered, say what happened. A second Ctrl-C here only skips the image."""
+        session, self.session = self.session, None
+        try:
             width, height = render_resolution(depsgraph.scene)
-            self._fail(f"internal error: {type(e).__name__}: {e}", width, height)
+            if session is not None:
+                session.cancel()
+                session.wait()
+                LAST_RENDER.update(spp=session.samples, cancelled=True)
+                if error is None and not self._wrote_full:
+                    try:
+                        self._write_session(session, width, height)
+                    except Exception:
+                        pass  # a broken tile write: the fallback below still writes a result
+            if error is None:
+                LAST_RENDER.update(interrupted=True, cancelled=True)
+                samples = f" after {session.samples} samples per pixel" if session is not None else ""
+                self._report("WARNING", f"render interrupted (Ctrl-C){samples}; the image holds what was "
+                             "rendered so far")
+                if not self._wrote_result:
+                    self._write_empty(width, height)
+            else:
+                self._fail(error, width, height)
+        except BaseException as e:  # the last line of defence: Blender must keep running
+            print(f"Nimbus error: could not finish the render after a failure ({type(e).__name__}: {e})",
+                  flush=True)
 
     def _render(self, depsgraph):
         scene = depsgraph.scene
         width, height = render_resolution(scene)
         LAST_RENDER.clear()
         LAST_RENDER.update(method=scene.nimbus.method, error=None, warnings=[], errors=[])
+        too_large = core.resolution_error(width, height)
+        if too_large:
+            self._fail(too_large, width, height)
+            return
         if self.is_preview:
-            self._write_rect(0, 0, np.zeros((height, width, 4), np.float32), height)
+            self._write_empty(width, height)
             return
         try:
             desc, messages = export_scene(depsgraph, render_settings(scene))
@@ -130,13 +204,25 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         self.add_pass("Lookups", 1, "X")
         for name, _ in LIGHT_PASSES:
             self.add_pass(name, 3, "RGB")
+
+        def loading(fraction, stage):
+            self.update_progress(fraction)
+            self.update_stats("Nimbus", f"Loading | {stage}")
         try:
-            session = core.Session(desc)
+            session = core.load_scene(desc, loading, self._user_cancelled)
+        except core.Cancelled:
+            LAST_RENDER.update(cancelled=True, interrupted=INTERRUPT.is_set(), spp=0)
+            self._report("WARNING", "render cancelled while loading the scene")
+            self._write_empty(width, height)
+            return
         except (RuntimeError, ValueError, TypeError) as e:
             self._fail(str(e), width, height)
             return
         for msg in session.warnings:
             self._report("WARNING", msg)
+        # A volume the core dropped (with its reason): an error, but the rest of the frame renders.
+        for msg in getattr(session, "errors", []):
+            self._report("ERROR", msg)
         plan = session.plan
         for model in plan["volumes"]:
             print(f"Nimbus: {model}; shadow rays: {plan['shadow']}", flush=True)
@@ -144,6 +230,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         self.session = session
         t0 = time.perf_counter()
         session.start()
+        print(f"Nimbus: rendering {width}x{height}", flush=True)
         streamed = 0
         while True:
             done = session.done  # read first: every tile finished before `done` is then drained below
@@ -169,14 +256,17 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         # A progressive render may have refined tiles after they were streamed, and a cancelled
         # one must still hand Blender a result (Blender 5.0.1 crashes writing an EXR without one).
         if scene.nimbus.time_limit > 0 or streamed == 0:
-            self._write_rect(0, 0, session.image(), height, session.lookups_image(),
-                             {name: session.image(key) for name, key in LIGHT_PASSES})
+            self._write_session(session, width, height)
+        self._wrote_full = True
         st = session.stats()
         st["render_seconds"] = seconds
         st["build_seconds"] = plan["build_seconds"]
         LAST_RENDER.update(seconds=seconds, spp=session.samples, lookups=st["lookups"], method=session.method,
                            stats=st, plan=plan, cancelled=session.cancelled, tiles_streamed=streamed,
-                           threads=session.threads)
+                           threads=session.threads, interrupted=session.cancelled and INTERRUPT.is_set())
+        if session.cancelled and INTERRUPT.is_set():
+            self._report("WARNING", f"render interrupted (Ctrl-C) after {session.samples} samples per pixel; "
+                         "the image holds what was rendered so far")
         self.session = None
 
     def update_render_passes(self, scene=None, renderlayer=None):

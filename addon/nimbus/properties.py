@@ -2,6 +2,8 @@
 import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty
 
+from .core import LIMITS
+
 METHOD_ITEMS = [
     ("auto", "Automatic", "The simplest exact tracker the scene needs: decomposition (or delta) tracking for "
      "grey media, spectral decomposition tracking for chromatic media"),
@@ -27,31 +29,37 @@ SHADOW_ITEMS = [
 
 
 class NimbusRenderSettings(bpy.types.PropertyGroup):
-    samples: IntProperty(name="Samples", description="Samples per pixel", default=64, min=1, max=1 << 24)
+    samples: IntProperty(name="Samples", description="Samples per pixel", default=64, min=LIMITS["spp"][0],
+                          max=LIMITS["spp"][1])
     preview_samples: IntProperty(name="Viewport Samples", description="Samples per pixel in the Rendered "
-                                 "viewport (0 = as Samples)", default=32, min=0, max=1 << 24)
+                                 "viewport (0 = as Samples)", default=32, min=0, max=LIMITS["spp"][1])
     time_limit: FloatProperty(name="Time Limit", description="Render for this many seconds instead of a "
-                              "fixed sample count (0 = use Samples)", default=0.0, min=0.0, max=7 * 24 * 3600.0,
-                              unit='TIME_ABSOLUTE')
+                              "fixed sample count (0 = use Samples)", default=0.0, min=LIMITS["time_limit"][0],
+                              max=LIMITS["time_limit"][1], unit='TIME_ABSOLUTE')
     max_bounces: IntProperty(name="Max Bounces", description="Volume scattering bounces, as Cycles' Volume "
-                             "Bounces (0 = single scattering)", default=8, min=0, max=100000)
-    seed: IntProperty(name="Seed", description="Random seed", default=0, min=0)
+                             "Bounces (0 = single scattering)", default=8, min=LIMITS["max_bounces"][0],
+                             max=LIMITS["max_bounces"][1])
+    seed: IntProperty(name="Seed", description="Random seed", default=0, min=0, max=2 ** 31 - 1)
     method: EnumProperty(name="Method", description="Free-path sampling method", items=METHOD_ITEMS,
                          default="auto")
-    tile_size: IntProperty(name="Tile Size", description="Tile edge in pixels", default=64, min=8, max=4096)
+    tile_size: IntProperty(name="Tile Size", description="Tile edge in pixels", default=64,
+                          min=LIMITS["tile_size"][0], max=LIMITS["tile_size"][1])
     spectral_scheme: EnumProperty(name="Spectral Scheme", items=SCHEME_ITEMS, default="history",
                                   description="How spectral tracking picks event probabilities")
     shadow: EnumProperty(name="Shadow Rays", items=SHADOW_ITEMS, default="auto",
                          description="Transmittance estimator for shadow rays")
     octree_depth: IntProperty(name="Octree Depth", description="Largest depth of the adaptive majorant octree "
-                              "(1 = one node per volume)", default=12, min=1, max=16)
+                              "(1 = one node per volume)", default=12, min=LIMITS["octree_depth"][0],
+                              max=LIMITS["octree_depth"][1])
     octree_visit_cost: FloatProperty(name="Octree Visit Cost", description="Cost of a node visit in density "
                                      "lookups for the octree's split decisions (smaller: finer trees)",
-                                     default=4.0, min=0.01, max=1000.0)
+                                     default=4.0, min=LIMITS["octree_visit_cost"][0],
+                                     max=LIMITS["octree_visit_cost"][1])
     majorant_scale: FloatProperty(name="Majorant Scale", description="Multiplies every majorant; below 1 they "
-                                  "no longer bound the medium (for stability studies)", default=1.0, min=0.01,
-                                  max=100.0)
-    step: FloatProperty(name="Step", description="Ray marching step in voxels", default=1.0, min=0.01, max=1000.0)
+                                  "no longer bound the medium (for stability studies)", default=1.0,
+                                  min=LIMITS["majorant_scale"][0], max=LIMITS["majorant_scale"][1])
+    step: FloatProperty(name="Step", description="Ray marching step in voxels", default=1.0, min=LIMITS["step"][0],
+                         max=LIMITS["step"][1])
 
 
 def register():
