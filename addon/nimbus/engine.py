@@ -104,14 +104,14 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
 
     def _report(self, severity, msg):
         """The one place messages reach the user: Blender's report (status bar,
-        Info editor) and the console, for headless renders."""
+        Info editor) and the console, once each (errors on stderr)."""
         if severity == "ERROR":
             # An ERROR report makes Blender drop the image (write_still saves nothing);
             # error_set shows the error in the render window and keeps the image.
             self.error_set(f"Nimbus: {msg}")
-            self.report({"WARNING"}, f"Nimbus error: {msg}")
-        else:
-            self.report({severity}, f"Nimbus: {msg}")
+        if not bpy.app.background:  # in the background Blender prints every report: it would come twice
+            self.report({"WARNING" if severity == "ERROR" else severity},
+                        f"Nimbus error: {msg}" if severity == "ERROR" else f"Nimbus: {msg}")
         print(f"Nimbus {severity.lower()}: {msg}", file=sys.stderr if severity == "ERROR" else sys.stdout,
               flush=True)
         LAST_RENDER.setdefault("errors" if severity == "ERROR" else "warnings", []).append(msg)
@@ -120,6 +120,11 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         """Blender's test_break (Esc in the UI, or the job being stopped) or Ctrl-C on the
         command line; a separate method so headless tests can stand in for the user."""
         return self.test_break() or INTERRUPT.is_set()
+
+    def _show_loading(self, fraction, stage):
+        """While the scene loads: its stage in the status line, the fraction loaded as progress."""
+        self.update_progress(fraction)
+        self.update_stats("Nimbus", f"Loading | {stage}")
 
     def _fail(self, msg, width, height):
         """Report an error and still write a result (Blender 5.0.1 crashes writing an EXR without one),
@@ -135,7 +140,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             self._report("ERROR", msg)
         else:
             self.report({"ERROR"}, f"Nimbus: {msg}")
-            print(f"Nimbus error: {msg}", file=sys.stderr, flush=True)
+            if not bpy.app.background:  # Blender prints it there
+                print(f"Nimbus error: {msg}", file=sys.stderr, flush=True)
             LAST_RENDER.setdefault("errors", []).append(msg)
 
     # ------------------------------------------------------------------ render
@@ -204,12 +210,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         self.add_pass("Lookups", 1, "X")
         for name, _ in LIGHT_PASSES:
             self.add_pass(name, 3, "RGB")
-
-        def loading(fraction, stage):
-            self.update_progress(fraction)
-            self.update_stats("Nimbus", f"Loading | {stage}")
         try:
-            session = core.load_scene(desc, loading, self._user_cancelled)
+            session = core.load_scene(desc, self._show_loading, lambda: self._user_cancelled())
         except core.Cancelled:
             LAST_RENDER.update(cancelled=True, interrupted=INTERRUPT.is_set(), spp=0)
             self._report("WARNING", "render cancelled while loading the scene")
@@ -279,13 +281,16 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
     def view_update(self, context, depsgraph):
         """Rendered viewport shading: re-export after an edit and restart the progressive
         render if the export changed (view_draw follows the view and the region size)."""
-        from . import viewport
-        if getattr(self, "_viewport", None) is None:
-            self._viewport = viewport.ViewportRender()
-        scene = depsgraph.scene
-        settings = render_settings(scene)
-        settings["spp"] = viewport.viewport_samples(scene.nimbus)
-        self._viewport.update_scene(depsgraph, settings)
+        try:
+            from . import viewport
+            if getattr(self, "_viewport", None) is None:
+                self._viewport = viewport.ViewportRender()
+            scene = depsgraph.scene
+            settings = render_settings(scene)
+            settings["spp"] = viewport.viewport_samples(scene.nimbus)
+            self._viewport.update_scene(depsgraph, settings)
+        except BaseException as e:  # Ctrl-C included: nothing may escape into Blender's draw loop
+            self._viewport_failed(e)
 
     def view_draw(self, context, depsgraph):
         """Draw the latest progressive image into the 3D view; redraw until it converged."""
@@ -294,11 +299,25 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             return
         try:
             vp.draw(self, context, depsgraph)
-        except Exception as e:  # stop, rather than fail again on every redraw
+        except BaseException as e:
+            self._viewport_failed(e)
+
+    def _viewport_failed(self, e):
+        """Stop the viewport render (rather than fail again on every redraw) and say why."""
+        if isinstance(e, KeyboardInterrupt):
+            msg = "viewport render interrupted (Ctrl-C)"
+        else:
             import traceback
             traceback.print_exc()
-            vp.free()
-            self.update_stats("Nimbus", f"Error: {type(e).__name__}: {e}")
+            msg = f"viewport error: {type(e).__name__}: {e}"
+        print(f"Nimbus {msg}", file=sys.stderr, flush=True)
+        try:
+            vp = getattr(self, "_viewport", None)
+            if vp is not None:
+                vp.free()
+            self.update_stats("Nimbus", msg[0].upper() + msg[1:])
+        except BaseException:
+            pass
 
 
 def register():

@@ -110,12 +110,18 @@ class ProgressiveSession:
     image where the new render has not reached yet (no flashing to black on edits).
     stop() cancels and releases everything.
 
-    `factory` makes the native session (core.Session; tests pass a stand-in).
+    The scene loads on the core's thread (core.SceneLoader): start() returns at once, and
+    update() starts the render once the scene is loaded; status() shows the loading stage.
+
+    `factory` makes the native session from the loaded scene (core.Session; tests pass a
+    stand-in, which then gets the description itself); `loader` loads it (core.SceneLoader).
     """
 
-    def __init__(self, factory=None):
+    def __init__(self, factory=None, loader=None):
         self._factory = factory or core.Session
+        self._loader_factory = loader or (_Loaded if factory is not None else core.SceneLoader)
         self._lock = threading.RLock()
+        self._loader = None    # the scene loader while the scene loads
         self._session = None   # the native session while it renders
         self._image = None     # H x W x 4 float32, rows top-down
         self._shared = False   # image() handed the array out: copy before writing to it
@@ -135,7 +141,12 @@ class ProgressiveSession:
 
     @property
     def running(self):
-        return self._session is not None
+        """Loading or rendering."""
+        return self._session is not None or self._loader is not None
+
+    @property
+    def loading(self):
+        return self._loader is not None
 
     @property
     def converged(self):
@@ -154,7 +165,7 @@ class ProgressiveSession:
     @property
     def needs_redraw(self):
         """Whether the image may still change (the caller should keep redrawing)."""
-        return self._session is not None
+        return self._session is not None or self._loader is not None
 
     # -- control
     def start(self, desc):
@@ -182,14 +193,28 @@ class ProgressiveSession:
             self.error = None
             self.version += 1
             try:
-                session = self._factory(desc)
+                self._loader = self._loader_factory(desc)  # checks the description at once
             except (RuntimeError, ValueError, TypeError) as e:
                 self.error = str(e)
                 return False
-            session.start()
-            self._session = session
-            self.starts += 1
-            return True
+            self._take_loaded()
+            return self.error is None
+
+    def _take_loaded(self):
+        """Once the scene is loaded: make and start the native session (or keep why it failed)."""
+        loader = self._loader
+        if loader is None or not loader.done:
+            return
+        self._loader = None
+        try:
+            session = self._factory(loader.scene())
+        except (RuntimeError, ValueError, TypeError) as e:
+            self.error = str(e)
+            self.version += 1
+            return
+        session.start()
+        self._session = session
+        self.starts += 1
 
     def restart(self, desc):
         """The scene or the view changed: drop the current render, start `desc`."""
@@ -204,6 +229,10 @@ class ProgressiveSession:
             self.version += 1
 
     def _release(self):
+        loader, self._loader = self._loader, None
+        if loader is not None:
+            loader.cancel()
+            loader.wait(5.0)  # the core stops loading within a second
         session, self._session = self._session, None
         if session is not None:
             session.cancel()
@@ -215,6 +244,11 @@ class ProgressiveSession:
         """Take in the tiles finished since the last call (waiting up to `timeout`
         seconds for one); stop and release the native session at the sample target.
         Returns True when image() changed."""
+        if self._loader is not None:
+            with self._lock:
+                self._take_loaded()
+                if self._session is None:
+                    return self.error is not None  # still loading, or it failed (status() says why)
         session = self._session
         if session is None:
             return False
@@ -260,11 +294,30 @@ class ProgressiveSession:
             return f"Error: {self.error}"
         if self._image is None:
             return ""
+        if self._loader is not None:
+            return f"Loading | {self._loader.stage} ({self._loader.progress:.0%})"
         if self._converged:  # the last passes in flight may add a sample or two past the target
             return f"Sample {min(self._samples, self._target)}/{self._target} | Done"
         if self._samples == 0:
             return f"Sample 0/{self._target} | Rendering"
         return f"Sample {self._samples}/{self._target}"
+
+
+class _Loaded:
+    """A loader for stand-in sessions: the description is the scene, loaded at once."""
+
+    def __init__(self, desc):
+        self._desc = desc
+        self.done, self.progress, self.stage = True, 1.0, ""
+
+    def cancel(self):
+        pass
+
+    def wait(self, timeout_s):
+        return True
+
+    def scene(self):
+        return self._desc
 
 
 # ---------------------------------------------------------------------------- export

@@ -27,13 +27,15 @@ def export_scene(depsgraph, settings, camera=True):
     if camera:
         desc["resolution"] = render_resolution(scene)
         desc["camera"] = export_camera(scene, depsgraph)
+    volume_objects = 0
     for inst in depsgraph.object_instances:
         ob = inst.object
         if ob.type == "VOLUME":
+            volume_objects += 1
             desc["volumes"].extend(export_volumes(inst, depsgraph, warnings))
         elif ob.type == "LIGHT":
             for kind, light in export_lights(inst, warnings):
                 desc[kind].append(light)
-    if not desc["volumes"]:
+    if not volume_objects:  # (volumes that render nothing have said why)
         warnings.add("the scene has no visible volume objects; Nimbus renders volumes only")
     return desc, list(warnings)  # [(severity, message)]

@@ -10,6 +10,7 @@ import zlib
 
 import bpy
 
+from .. import core
 from .common import matrix_rows
 from .materials import volume_shader
 
@@ -144,13 +145,6 @@ def _evaluated_file(ob, volume, depsgraph, warnings):
     return tmp
 
 
-def grids_loaded(grids):
-    """grids.load(), minus a Blender 5.0 quirk: after a sequence frame whose file is missing,
-    the following frames keep that error message and load() returns False although their
-    grids are loaded (Cycles ignores the result and renders them)."""
-    return grids.load() or (grids.is_loaded and len(grids) > 0)
-
-
 def _volume_file(ob, volume, depsgraph, warnings):
     """Path of the VDB for the depsgraph's frame, or None after reporting why (a Clip
     sequence outside its frame range is a warning: Blender shows nothing there either)."""
@@ -160,7 +154,10 @@ def _volume_file(ob, volume, depsgraph, warnings):
         path = _sequence_file_path(ob, volume, depsgraph, warnings)
     else:
         path = bpy.path.abspath(volume.grids.frame_filepath or volume.filepath, library=volume.library)
-        if not os.path.isfile(path):
+        if os.path.isdir(path):
+            warnings.error(f"volume '{ob.name}': its VDB file {path} is a directory, not a file")
+            path = None
+        elif not os.path.isfile(path):
             warnings.error(f"volume '{ob.name}': VDB file not found: {path}")
             path = None
     render = getattr(depsgraph, "mode", "RENDER") == "RENDER"
@@ -170,24 +167,60 @@ def _volume_file(ob, volume, depsgraph, warnings):
     return path
 
 
-def _resolve_grids(ob, closures, requested, float_grids, vector_grids, path, warnings):
-    """Point the closures at grids that exist (Cycles: a missing attribute reads as 1, a constant
-    over the volume's box); returns the requested grids that exist, which make that box."""
-    domain = [g for g in requested if g in float_grids or g in vector_grids]
+# OpenVDB value types: the core reads density and temperature from scalar grids, colour also from vectors.
+SCALAR_TYPES = ("float", "double")
+VECTOR_TYPES = ("vec3s", "vec3d")
+
+
+def _used_grids(closures):
+    """{grid: what it is read as} for the grids the closures read with their settings:
+    temperature only where blackbody emission is on (Cycles still shades the box of every
+    requested grid, but messages name only the grids that change the image)."""
+    used = {}
     for c in closures:
-        g = c.get("color_grid")
-        if g and g not in float_grids and g not in vector_grids:
+        if c.get("grid"):
+            used.setdefault(c["grid"], "density")
+        if c.get("temperature_grid") and c.get("blackbody_intensity", 0.0) > 0.0:
+            used.setdefault(c["temperature_grid"], "temperature")
+        if c.get("color_grid"):
+            used.setdefault(c["color_grid"], "colour")
+    return used
+
+
+def _resolve_grids(ob, closures, requested, types, path, warnings):
+    """Point the closures at grids that exist (Cycles: a missing attribute reads as 1, a constant
+    over the volume's box); returns the requested grids that exist, which make that box, or None
+    (after one error) when a grid the material reads has a type the core cannot read."""
+    name = os.path.basename(path)
+    listing = ", ".join(f"{g} ({t})" for g, t in sorted(types.items())) or "none"
+    used = _used_grids(closures)
+    for g, what in used.items():
+        ok = SCALAR_TYPES + VECTOR_TYPES if what == "colour" else SCALAR_TYPES
+        if g in types and types[g] not in ok:
+            need = "a float or vector grid" if what == "colour" else "a float grid"
+            warnings.error(f"volume '{ob.name}': the material reads grid '{g}' as {what}, but in {name} it "
+                           f"holds {types[g]} values ({what} needs {need}); the volume is not rendered")
+            return None
+    # The core reads a domain grid as a scalar unless it is a colour grid.
+    domain = [g for g in requested if types.get(g) in SCALAR_TYPES or
+              (used.get(g) == "colour" and types.get(g) in VECTOR_TYPES)]
+    for c in closures:
+        if c.get("color_grid") and c["color_grid"] not in types:
             c["color_grid"] = ""  # Cycles: a missing colour attribute leaves the colour as it is
         for key in ("grid", "temperature_grid"):
             g = c.get(key)
-            if not g or g in float_grids:
+            if not g or g in types:
                 continue
-            if domain and (key == "grid" or c.get("blackbody_intensity", 0.0) > 0.0):
-                what = "density" if key == "grid" else "temperature"
-                warnings.add(f"volume '{ob.name}': {what} grid '{g}' is not in {os.path.basename(path)} (grids "
-                             f"there: {', '.join(sorted(float_grids))}); as in Cycles, it reads as 1 throughout "
-                             "the volume's box")
+            if domain and used.get(g) in ("density", "temperature"):
+                warnings.add(f"volume '{ob.name}': {used[g]} grid '{g}' is not in {name} (grids there: "
+                             f"{listing}); as in Cycles, it reads as 1 throughout the volume's box")
             c[key] = ""
+    if not domain:
+        # Cycles loads only the grids a shader requests and shades only where they are: nothing.
+        asked = ", ".join(f"'{g}'" for g in (used or requested)) or "none"
+        warnings.error(f"volume '{ob.name}': the material reads grid(s) {asked}, which are not in {name} "
+                       f"(grids there: {listing}); the volume renders nothing, as in Cycles")
+        return None
     return domain
 
 
@@ -201,29 +234,13 @@ def export_volumes(inst, depsgraph, warnings):
     path = _volume_file(ob, volume, depsgraph, warnings)
     if path is None:
         return []
-    grids = volume.grids
-    if grids_loaded(grids):
-        float_grids = {g.name for g in grids if g.data_type in ("FLOAT", "DOUBLE")}
-        others = {g.name: g.data_type for g in grids if g.data_type not in ("FLOAT", "DOUBLE")}
-    elif grids.error_message:
-        warnings.error(f"volume '{ob.name}': cannot read {path}: {grids.error_message}")
+    try:  # the file's own listing: Blender's grids need not be loaded, and it names the value types
+        types = {g["name"]: g["type"] for g in core.native.list_grids(path)}
+    except RuntimeError as e:
+        warnings.error(f"volume '{ob.name}': {e}")
         return []
-    else:
-        float_grids, others = set(), {}
-    for g in requested:
-        if g in others and others[g] not in ("VECTOR_FLOAT", "VECTOR_DOUBLE"):
-            warnings.error(f"volume '{ob.name}': grid '{g}' holds {others[g].lower()} values; density and "
-                           "temperature need a float grid, colour a vector or float grid")
-    vector_grids = {g for g, kind in others.items() if kind in ("VECTOR_FLOAT", "VECTOR_DOUBLE")}
-    domain = _resolve_grids(ob, closures, requested, float_grids, vector_grids, path, warnings)
-    if not domain:
-        # Cycles loads only the grids a shader requests and shades only where they are: nothing.
-        asked = ", ".join(f"'{g}'" for g in requested) or "none"
-        warnings.error(f"volume '{ob.name}': the material reads grid(s) {asked}, which are not float grids in "
-                       f"{os.path.basename(path)} (grids there: {', '.join(sorted(float_grids)) or 'none'}); "
-                       "the volume renders nothing, as in Cycles")
-        return []
-    if not closures:
+    domain = _resolve_grids(ob, closures, requested, types, path, warnings)
+    if not domain or not closures:
         return []
     return [{
         "name": ob.name,

@@ -1,0 +1,131 @@
+"""Faults on the command line (issue 9): Ctrl-C, over-large resolutions, flag ranges and
+messages, bad --out paths. Each render runs in its own Blender process."""
+import os
+import resource
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+from conftest import ADDON, ROOT, SCENES, bpy_script, read_exr, render_cli, run_python
+
+# Address-space cap for renders that, before the fixes, allocated full-frame images: a regression
+# then fails with MemoryError instead of filling the shared machine's memory.
+MEMORY_CAP = 8 << 30
+
+
+def _env():
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(ADDON), os.environ.get("PYTHONPATH", "")]))
+
+
+def _cap_memory():
+    resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP, MEMORY_CAP))
+
+
+def cli_capped(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "nimbus.cli", "render", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT, env=_env(), preexec_fn=_cap_memory)
+
+
+def test_ctrl_c_cancels_the_render_and_keeps_the_image(tmp_path):
+    out = tmp_path / "int.exr"
+    proc = subprocess.Popen([sys.executable, "-m", "nimbus.cli", "render", "grey_small", "--spp", "1000000",
+                             "--threads", "2", "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT, env=_env())
+    lines, started = [], threading.Event()
+
+    def read():
+        for line in proc.stdout:
+            lines.append(line)
+            if "shadow rays:" in line:  # printed just before the session starts sampling
+                started.set()
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert started.wait(120), "".join(lines)
+        time.sleep(0.5)  # well inside the render: a million samples per pixel take hours
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=120)  # a guard against a hang only
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    reader.join(10)
+    stderr = proc.stderr.read()
+    stdout = "".join(lines)
+    assert rc not in (139, -signal.SIGSEGV), (rc, stdout, stderr)
+    assert rc == 130, (rc, stdout, stderr)
+    assert "interrupted" in stderr and "Traceback" not in stderr, stderr
+    assert stdout.strip().splitlines()[-1].startswith("nimbus: engine=nimbus"), stdout  # the summary still ends it
+    img = read_exr(out)
+    assert img.shape == (36, 48, 3) and np.isfinite(img).all()
+
+
+def test_resolution_beyond_the_core_limit_is_refused_before_blender_starts(tmp_path):
+    for res, words in (("20001x20000", ("20001x20000", "400,000,000")), ("65536x65536", ("65536x65536",))):
+        proc = cli_capped("grey_small", "--res", res, "--out", tmp_path / "r.exr")
+        text = proc.stdout + proc.stderr
+        assert proc.returncode == 2, (proc.returncode, text)  # argparse's usage error
+        assert all(w in proc.stderr for w in words) and "--res" in proc.stderr, proc.stderr
+        assert "Read blend" not in text and "Traceback" not in text, text
+    assert not (tmp_path / "r.exr").exists()
+
+
+def test_each_flag_names_itself_and_its_range(tmp_path):
+    cases = {
+        ("--majorant-scale", "0"): ("between 0.01 and 100",),
+        ("--majorant-scale", "0.001"): ("between 0.01 and 100",),  # was run at 0.01 without a word
+        ("--majorant-scale", "nan"): ("between 0.01 and 100",),
+        ("--step", "0"): ("between 0.01 and 1000 voxels",),
+        ("--octree-visit-cost", "1e9"): ("between 0.01 and 1000 lookups",),
+        ("--max-bounces", "100001"): ("between 0 and 100000",),  # was clamped by the property
+        ("--spp", "16777217"): ("between 1 and 16777216",),
+        ("--threads", "5000"): ("between 0 and 1024",),
+        ("--seed", "4294967296"): ("between 0 and 2147483647",),
+        ("--time-limit", "0"): ("more than 0 and at most 604800 seconds",),
+    }
+    for (flag, value), words in cases.items():
+        proc = render_cli("grey_small", flag, value, "--out", tmp_path / "f.exr", check=False)
+        assert proc.returncode != 0, (flag, value)
+        assert f"argument {flag}:" in proc.stderr and all(w in proc.stderr for w in words), proc.stderr
+        assert "Traceback" not in proc.stderr and "positive number of seconds" not in proc.stderr, proc.stderr
+
+
+def test_tiny_resolutions_render_exactly_and_no_engine_error_line(tmp_path):
+    """Blender's sides are at least 4 pixels (it clamped 1x1 to 4x4); the CLI renders what was asked.
+    The add-on registers before the file opens, so Blender never reports the engine missing."""
+    for w, h in ((1, 1), (3, 2), (5, 4)):
+        out = tmp_path / f"t{w}x{h}.exr"
+        proc = render_cli("grey_small", "--spp", "1", "--res", f"{w}x{h}", "--majorant-scale", "0.01",
+                          "--out", out)
+        text = proc.stdout + proc.stderr
+        assert "not available" not in text, text
+        assert read_exr(out).shape == (h, w, 3)
+
+
+def test_out_that_cannot_be_a_file_gives_a_message_not_a_traceback(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    for out, words in ((tmp_path, ("is a directory",)), (blocker / "x.exr", ("cannot create the folder",))):
+        proc = render_cli("grey_small", "--spp", "1", "--out", out, check=False)
+        assert proc.returncode != 0
+        assert "Traceback" not in proc.stderr and all(w in proc.stderr for w in words), proc.stderr
+        assert str(out) in proc.stderr
+
+
+def test_a_volume_error_is_printed_once(tmp_path):
+    """A truncated VDB: the message appeared once from the engine and twice more from the CLI."""
+    data = (SCENES / "cloud.vdb").read_bytes()
+    vdb = tmp_path / "truncated.vdb"
+    vdb.write_bytes(data[:len(data) // 2])
+    blend = tmp_path / "t.blend"
+    run_python(bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        bpy.data.volumes["Cloud"].filepath = {str(vdb)!r}
+        bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
+    """))
+    proc = render_cli(blend, "--spp", "1", "--out", tmp_path / "t.exr", check=False)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 1, text
+    assert text.count("truncated.vdb") == 1, text
