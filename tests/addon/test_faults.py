@@ -31,12 +31,6 @@ SETUP = """
         reports.append((severity, msg))
         return orig_report(self, severity, msg)
     E._report = report
-    orig_show_loading = E._show_loading  # update_stats and update_progress, which Python cannot wrap
-    def show_loading(self, fraction, stage):
-        stats.append(f"Loading | {{stage}}")
-        progress.append(fraction)
-        return orig_show_loading(self, fraction, stage)
-    E._show_loading = show_loading
     def render():
         try:
             bpy.ops.render.render(write_still=True)
@@ -206,6 +200,12 @@ FAKE_LOADER = """
                 raise core.Cancelled("cancelled")
             return self.desc
     core.SceneLoader = FakeLoader
+    orig_show_loading = E._show_loading  # update_stats and update_progress, which Python cannot wrap
+    def show_loading(self, fraction, stage):
+        stats.append(f"Loading | {stage}")
+        progress.append(fraction)
+        return orig_show_loading(self, fraction, stage)
+    E._show_loading = show_loading
 """
 
 
@@ -266,9 +266,11 @@ def test_viewport_callbacks_never_raise_into_blender(tmp_path):
         out = {}
         for exc in (KeyboardInterrupt, ValueError):
             for where in ("update", "draw"):
-                eng = types.SimpleNamespace(stats=[], freed=[])
+                # The engine's own methods on a plain object (Blender makes RenderEngines itself).
+                Eng = type("Eng", (), {k: v for k, v in E.__dict__.items() if callable(v) and k[:2] != "__"})
+                eng = Eng()
+                eng.stats, eng.freed = [], []
                 eng.update_stats = lambda a, b, eng=eng: eng.stats.append(b)
-                eng._viewport_failed = types.MethodType(E._viewport_failed, eng)
                 vp = viewport.ViewportRender()
                 def boom(*a, exc=exc, **k):
                     raise exc("simulated")
@@ -280,7 +282,7 @@ def test_viewport_callbacks_never_raise_into_blender(tmp_path):
                 eng._viewport = vp
                 dg = bpy.context.evaluated_depsgraph_get()
                 try:
-                    (E.view_update if where == "update" else E.view_draw)(eng, bpy.context, dg)
+                    (eng.view_update if where == "update" else eng.view_draw)(bpy.context, dg)
                     raised = None
                 except BaseException as e:
                     raised = type(e).__name__
