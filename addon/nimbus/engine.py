@@ -184,7 +184,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
                 self._fail(error, width, height)
         except BaseException as e:  # the last line of defence: Blender must keep running
             print(f"Nimbus error: could not finish the render after a failure ({type(e).__name__}: {e})",
-                  flush=True)
+                  file=sys.stderr, flush=True)
 
     def _render(self, depsgraph):
         scene = depsgraph.scene
