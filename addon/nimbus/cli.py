@@ -14,6 +14,9 @@ summed, the smallest spp, the methods used joined by ',') and ends with ` frames
 Output files: a '#' run in the --out file name is the frame number, zero-padded (Blender's rule:
 out_###.exr -> out_002.exr; without --frames, the scene's current frame); with --frames and no
 '#', _0002 goes before the extension (out/<scene>_<engine>_0002.exr without --out).
+Exit status: 0; 1 when the render reported an error (the image is still written where it could
+be); 2 for a bad argument (each flag's message names its range); 130 after Ctrl-C, which stops
+the render and keeps what it rendered (a second Ctrl-C leaves at once).
 """
 import argparse
 import json
@@ -349,8 +352,8 @@ def render_frame(args, scene, ns, out, frame=None):
     if interrupted:
         print(f"nimbus: interrupted (Ctrl-C): {where}{out} holds what was rendered ({spp} samples per pixel)",
               file=sys.stderr, flush=True)
-    return {"interrupted": interrupted, "frame": frame if frame is not None else scene.frame_current, "file": str(out), "seconds": seconds,
-            "spp": spp, "lookups": lookups, "method": method, "stats": info.get("stats", {}),
+    return {"frame": frame if frame is not None else scene.frame_current, "file": str(out), "seconds": seconds,
+            "interrupted": interrupted, "spp": spp, "lookups": lookups, "method": method, "stats": info.get("stats", {}),
             "plan": info.get("plan", {}), "warnings": info.get("warnings", []), "errors": errors}
 
 

@@ -1,6 +1,7 @@
 """Faults in the engine and the export (issue 9), at the level of scene -> image and messages:
 nothing takes Blender down, one bad volume does not blank the frame, messages name the thing
 and the reason once. Each test runs Blender in its own process."""
+import json
 import os
 import resource
 import subprocess
@@ -83,14 +84,14 @@ def test_oversized_resolution_in_a_blend_is_an_error_not_a_crash(tmp_path):
         scene.render.resolution_x = scene.render.resolution_y = 65536
         scene.render.resolution_percentage = 100
         raised = render()
-        result(raised=raised, errors=nimbus_engine.LAST_RENDER.get("errors"), exists=os.path.exists(scene.render.filepath))
+        result(raised=raised, errors=nimbus_engine.LAST_RENDER.get("errors"),
+               exists=os.path.exists(scene.render.filepath))
     """)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ADDON), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT,
                           env=env, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP,) * 2))
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, (proc.returncode, proc.stdout[-3000:], proc.stderr[-3000:])
-    import json
     r = json.loads(lines[-1][7:])
     assert r["errors"] and all("65536x65536" in e and "400,000,000" in e for e in r["errors"]), r
     assert len(r["errors"]) == 1 and r["raised"] and "65536x65536" in r["raised"]
