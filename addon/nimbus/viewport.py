@@ -129,7 +129,7 @@ class ProgressiveSession:
         self._target = 0
         self._converged = False
         self.version = 0       # changes whenever image() would return something new
-        self.starts = 0        # native sessions started (restarts included)
+        self.starts = 0        # renders started (restarts included), counted once their scene is accepted
         self.error = None      # why the last start failed (the user's message), or None
         self.resolution = None
 
@@ -197,6 +197,7 @@ class ProgressiveSession:
             except (RuntimeError, ValueError, TypeError) as e:
                 self.error = str(e)
                 return False
+            self.starts += 1
             self._take_loaded()
             return self.error is None
 
@@ -214,7 +215,6 @@ class ProgressiveSession:
             return
         session.start()
         self._session = session
-        self.starts += 1
 
     def restart(self, desc):
         """The scene or the view changed: drop the current render, start `desc`."""

@@ -294,3 +294,62 @@ def test_viewport_callbacks_never_raise_into_blender(tmp_path):
         assert o["raised"] is None and o["freed"], (key, o)
         word = "interrupted" if key.startswith("KeyboardInterrupt") else "ValueError: simulated"
         assert any(word in s for s in o["stats"]), (key, o)
+
+
+def test_viewport_loads_in_the_background_and_cancels_a_superseded_load():
+    """The viewport's session starts once the core's loader is done; until then the status shows
+    the stage, and an edit (restart) or stop cancels the load in flight. Plain Python, stand-ins."""
+    from nimbus import viewport
+
+    class Loader:
+        made = []
+
+        def __init__(self, desc):
+            if desc.get("fail"):
+                raise ValueError("bad scene")
+            self.desc, self.done, self.cancelled = desc, False, False
+            self.progress, self.stage = 0.5, "loading 'density'"
+            Loader.made.append(self)
+
+        def cancel(self):
+            self.cancelled = self.done = True
+
+        def wait(self, timeout_s):
+            return self.done
+
+        def scene(self):
+            return self.desc
+
+    class Session:
+        def __init__(self, desc):
+            self.desc, self.started, self.samples, self.done = desc, False, 0, False
+
+        def start(self):
+            self.started = True
+
+        def poll(self, timeout):
+            return []
+
+        def cancel(self):
+            pass
+
+        def wait(self):
+            pass
+
+    ps = viewport.ProgressiveSession(factory=Session, loader=Loader)
+    desc = {"resolution": (16, 8), "settings": {"spp": 4}}
+    assert ps.start(desc) and ps.running and ps.native is None and ps.needs_redraw
+    assert "Loading | loading 'density' (50%)" == ps.status()
+    assert not ps.update() and ps.native is None  # still loading
+    first = Loader.made[-1]
+    assert ps.restart(dict(desc, level=2)) and first.cancelled  # the superseded load is cancelled
+    second = Loader.made[-1]
+    second.done = True
+    ps.update()
+    assert ps.native is not None and ps.native.started and ps.native.desc["level"] == 2
+    assert ps.starts == 2 and "Sample 0/4" in ps.status()
+    assert not ps.restart(dict(desc, fail=True)) and ps.error == "bad scene" and not ps.running
+    assert ps.start(desc)
+    third = Loader.made[-1]
+    ps.stop()
+    assert third.cancelled and not ps.running
