@@ -270,6 +270,8 @@ def render(args):
             _set(ns, opt, getattr(args, opt), "--" + opt.replace("_", "-"))
 
     if args.engine == "cycles":
+        # Cycles renders without returning to Python, where a handler would run: Ctrl-C ends the process.
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
         configure_cycles(scene, ns.samples, args.time_limit, ns.max_bounces, args.threads or 0, args.seed or 0)
     else:
         scene.render.engine = "NIMBUS"
