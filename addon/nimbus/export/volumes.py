@@ -125,7 +125,7 @@ def _evaluated_file(ob, volume, depsgraph, warnings):
     """Procedural volume (Mesh to Volume modifier, geometry nodes) or a VDB changed by
     modifiers: write the evaluated grids to a temporary VDB, once per volume and export."""
     grids = volume.grids
-    grids.load()  # its result can be a stale error: see grids_loaded
+    grids.load()  # its result can be stale (Blender 5.0 keeps a missing sequence frame's error): count the grids
     if len(grids) == 0:
         if volume.filepath:
             warnings.error(f"volume '{ob.name}': its modifiers leave no grids")
