@@ -23,6 +23,16 @@ struct Camera {
     float aperture = 0.0f, focus = 10.0f, ratio = 1.0f, rotation = 0.0f;
     int blades = 0;
 
+    // A view frame of (nearly) zero area, e.g. orthographic scale 0: every
+    // pixel would see along one ray. Cycles shows the world there.
+    bool degenerate_frame() const {
+        const Vec3 a = frame[0] - frame[3], b = frame[2] - frame[3];
+        const float area = length(cross(a, b));
+        float size = 0.0f;
+        for (const Vec3& f : frame) size = std::max(size, length(f));
+        return !(std::isfinite(area) && area > 1e-12f * size * size);
+    }
+
     // A point on the lens in camera space (z = 0), scaled by the aperture radius.
     Vec3 lens_sample(float u1, float u2, float u3) const {
         float x, y;

@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <string>
 #include <vector>
+#include "progress.h"
 #include "vecmath.h"
 
 namespace nimbus {
@@ -57,12 +58,22 @@ struct DenseGrid {
     size_t bytes() const { return data.size() * sizeof(float); }
 };
 
+// A grid with its own index -> world map.
+struct PlacedGrid {
+    const DenseGrid* grid;
+    Affine index_to_world;
+};
+
 // The region where Cycles (null scattering) shades a volume object: one box,
-// the index bounding box [lo, hi] of the voxels where any of the object's grids
-// exceeds `clipping` in magnitude, dilated by `padding` (1 for linear
-// interpolation), as cells: [lo - padding, hi + padding + 1) in index space.
-// 1 inside, 0 outside; the grids share one transform.
-DenseGrid domain_mask(const std::vector<const DenseGrid*>& grids, float clipping, int padding);
+// the bounding box of every grid's box, where a grid's box is the index
+// bounding box [lo, hi] of its voxels exceeding `clipping` in magnitude,
+// dilated by `padding` (1 for linear interpolation), as cells: [lo - padding,
+// hi + padding + 1) in its index space. Each grid keeps its own transform: its
+// box is carried through world space into the index space of
+// `mask_index_to_world` (where the mask lives) and rounded outwards to whole
+// cells there. 1 inside, 0 outside. `progress` (optional) is checked for cancel.
+DenseGrid domain_mask(const std::vector<PlacedGrid>& grids, const Affine& mask_index_to_world, float clipping,
+                      int padding, const BuildProgress* progress = nullptr);
 
 struct GridInfo {
     std::string name, type;

@@ -71,6 +71,7 @@ struct Scene {
     Settings settings;
     Plan plan;
     std::vector<std::string> warnings;
+    std::vector<std::string> errors;  // one per volume left out (it could not be built), naming it and why
     bool chromatic = false;  // any volume with channel-dependent coefficients
     bool emissive = false;   // any emitter
     double build_seconds = 0.0;

@@ -65,9 +65,10 @@ RGB blackbody_emission(float T, float intensity, const RGB& tint) {
     return scale > 0.0f ? tint * blackbody_rec709(T) * scale : RGB(0.0f);
 }
 
-void Volume::bake_emission() {
+void Volume::bake_emission(const BuildProgress* progress) {
     emission_rgb.assign(grid.data.size() * 3, 0.0f);
     for (size_t i = 0; i < grid.data.size(); ++i) {
+        if (progress && (i & 0xfffff) == 0) progress->check();  // ~1M voxels between checks
         const RGB e = emitter.at(grid.data[i]);
         for (int c = 0; c < 3; ++c) emission_rgb[i * 3 + c] = e[c];
     }
@@ -89,7 +90,8 @@ RGB Volume::trilinear_rgb(Vec3 p) const {
     return r;
 }
 
-void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost) {
+void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost,
+                     const BuildProgress* progress) {
     // array coordinate a = index - origin  =>  index = a + origin
     Affine shift;
     for (int i = 0; i < 3; ++i) shift.m[i][3] = float(v.grid.origin[i]);
@@ -100,7 +102,7 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, 
     v.world_to_array = v.array_to_world.inverse();
     v.voxel_length = float(std::cbrt(std::abs(det)));
     if (v.emits()) v.emitter.rate /= v.voxel_length;  // given per voxel, kept per world unit
-    if (v.emitter.kind == Emitter::Temperature) v.bake_emission();
+    if (v.emitter.kind == Emitter::Temperature) v.bake_emission(progress);
     OctreeParams p;
     p.max_depth = octree_depth;
     p.visit_cost = visit_cost;

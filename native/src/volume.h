@@ -6,6 +6,7 @@
 #include <string>
 #include "grid.h"
 #include "octree.h"
+#include "progress.h"
 #include "vecmath.h"
 
 namespace nimbus {
@@ -80,12 +81,12 @@ struct Volume {
     // channel (G is zero where the colour grid is, so outside it the absorption is
     // d rho k, as Cycles reads a = 0 there). `coeff` then holds upper bounds.
     std::vector<DenseGrid> colour;  // S r,g,b then G r,g,b (empty: constant coefficients)
-    Vec3 colour_shift;              // array coordinates of the density grid -> colour grids
+    Affine colour_map;              // array coordinates of `grid` -> of the colour grids (each grid has its transform)
     float colour_scale = 1.0f;      // d
     RGB colour_k{0.0f};
     bool colored() const { return !colour.empty(); }
     void colour_at(Vec3 pa, RGB& st, RGB& ss) const {
-        const Vec3 q = pa + colour_shift;
+        const Vec3 q = colour_map.point(pa);
         RGB S, K;
         for (int c = 0; c < 3; ++c) {
             S[c] = colour[c].trilinear(q);
@@ -98,7 +99,7 @@ struct Volume {
     // expectation it interpolates the emission of the voxels, not the
     // temperature (T^4 is far from linear): the per-voxel emission is baked.
     std::vector<float> emission_rgb;  // Temperature emitters: emission per voxel, RGB, grid layout
-    void bake_emission();
+    void bake_emission(const BuildProgress* progress = nullptr);
     RGB emission(Vec3 pa) const {
         if (emitter.kind == Emitter::Domain) return emitter.at(grid.cell(pa));
         return trilinear_rgb(pa);
@@ -107,7 +108,9 @@ struct Volume {
 };
 
 // Build the derived data (hierarchy, inverse transform) once the grid, its
-// index->world map and the coefficients are set.
-void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost);
+// index->world map and the coefficients are set. `progress` (optional) is
+// checked for cancel during the long loops.
+void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost,
+                     const BuildProgress* progress = nullptr);
 
 }  // namespace nimbus

@@ -1,4 +1,6 @@
 """Reading VDB files with OpenVDB: round trips, active tiles, bad files."""
+import re
+
 import numpy as np
 import pytest
 from scenes import grid_volume, scene
@@ -70,16 +72,21 @@ def test_nan_voxels_become_zero_with_warning(core, tmp_path):
     assert np.isfinite(s.image()).all()
 
 
+def one_error(core, desc, pattern):
+    """A bad volume is left out with one message naming it (the frame still renders)."""
+    s = core.Session(desc)
+    assert len(s.errors) == 1 and re.search(pattern, s.errors[0]), s.errors
+    assert s.errors[0].startswith("volume ")
+
+
 def test_missing_file(core, tmp_path):
-    with pytest.raises(RuntimeError, match="not found"):
-        core.Session(scene([vdb_volume(tmp_path / "nope.vdb")]))
+    one_error(core, scene([vdb_volume(tmp_path / "nope.vdb")]), "not found")
 
 
 def test_corrupt_file(core, tmp_path):
     p = tmp_path / "bad.vdb"
     p.write_bytes(b"this is not a vdb file" * 50)
-    with pytest.raises(RuntimeError, match="cannot read VDB"):
-        core.Session(scene([vdb_volume(p)]))
+    one_error(core, scene([vdb_volume(p)]), "cannot read VDB")
 
 
 def test_truncated_file(core, tmp_path):
@@ -88,15 +95,13 @@ def test_truncated_file(core, tmp_path):
     core.native.write_vdb(str(p), {"density": a}, np.eye(4))
     data = p.read_bytes()
     p.write_bytes(data[: len(data) // 2])
-    with pytest.raises(RuntimeError, match="cannot read"):
-        core.Session(scene([vdb_volume(p)]))
+    one_error(core, scene([vdb_volume(p)]), "cannot read")
 
 
 def test_missing_grid_lists_available(core, tmp_path):
     p = tmp_path / "g.vdb"
     core.native.write_vdb(str(p), {"smoke": np.ones((4, 4, 4), np.float32)}, np.eye(4))
-    with pytest.raises(RuntimeError, match=r"grid 'density' not found.*smoke"):
-        core.Session(scene([vdb_volume(p)]))
+    one_error(core, scene([vdb_volume(p)]), r"grid 'density' not found.*smoke")
 
 
 def test_nan_in_array_becomes_zero_with_warning(core):

@@ -1,0 +1,632 @@
+#include "scene_desc.h"
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cmath>
+#include <map>
+#include "schema.h"
+
+namespace nimbus {
+namespace {
+
+[[noreturn]] void fail(const std::string& msg) { throw std::runtime_error(msg); }
+
+bool finite(const Affine& a) {
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 4; ++j)
+            if (!std::isfinite(a.m[i][j])) return false;
+    return true;
+}
+
+Settings parse_settings(const Obj& d) {
+    Settings s;
+    s.spp = int(d.integer("spp"));
+    s.time_limit = d.number("time_limit");
+    s.max_bounces = int(d.integer("max_bounces"));
+    s.seed = uint64_t(d.integer("seed"));
+    s.threads = int(d.integer("threads"));
+    s.tile_size = int(d.integer("tile_size"));
+    s.octree_depth = int(d.integer("octree_depth"));
+    s.octree_visit_cost = float(d.number("octree_visit_cost"));
+    s.method = parse_method(d.str("method"));
+    s.scheme = parse_scheme(d.str("spectral_scheme"));
+    s.shadow = parse_shadow(d.str("shadow"));
+    s.majorant_scale = float(d.number("majorant_scale"));
+    s.step = float(d.number("step"));
+    return s;
+}
+
+// A volume object's shader, reduced to what the tracker needs (Cycles'
+// semantics, shared/docs/cycles.md): media that scale a grid (or fill the
+// shading domain when they name no grid), and emission. Closures combine as
+// Add/Mix Shader do in Cycles: their coefficients add, weighted.
+struct MediumSpec {
+    std::string grid;  // "" = constant over the domain
+    Coefficients coeff;
+    // Principled Volume with a Color Attribute: colour c, absorption factor k, density d.
+    std::string colour_grid;
+    RGB c, k;
+    float d = 0.0f;
+};
+struct BlackbodySpec {
+    std::string grid;
+    Emitter e;
+};
+struct ShaderSpec {
+    std::vector<MediumSpec> media;
+    RGB domain_emission{0.0f};
+    std::vector<BlackbodySpec> blackbody;
+};
+
+// Adds sigma_s/sigma_a (per unit grid value) with phase g to the medium on `grid`;
+// a different g on the same grid becomes another medium (overlapping media add exactly).
+void add_medium(ShaderSpec& sh, const std::string& grid, const RGB& sigma_s, const RGB& sigma_a, float g) {
+    if (sigma_s.is_zero() && sigma_a.is_zero()) return;
+    g = std::min(std::max(g, -0.999f), 0.999f);
+    for (MediumSpec& m : sh.media)
+        if (m.grid == grid && (sigma_s.is_zero() || m.coeff.sigma_s.is_zero() || m.coeff.g == g)) {
+            if (m.coeff.sigma_s.is_zero()) m.coeff.g = g;
+            m.coeff.sigma_s += sigma_s;
+            m.coeff.sigma_t += sigma_s + sigma_a;
+            return;
+        }
+    MediumSpec m;
+    m.grid = grid;
+    m.coeff.sigma_s = sigma_s;
+    m.coeff.sigma_t = sigma_s + sigma_a;
+    m.coeff.g = g;
+    sh.media.push_back(m);
+}
+
+RGB clamp0(const RGB& c) { return RGB(std::max(c[0], 0.0f), std::max(c[1], 0.0f), std::max(c[2], 0.0f)); }
+
+bool finite(const RGB& c) { return std::isfinite(c[0]) && std::isfinite(c[1]) && std::isfinite(c[2]); }
+
+ShaderSpec parse_shader(const Obj& d, const std::string& density_grid, float k) {
+    ShaderSpec sh;
+    std::vector<Obj> closures;
+    if (d.has("shader")) closures = d.children("shader");
+    else closures.push_back(d.child("material"));
+    const bool material = !d.has("shader");
+    for (const Obj& c : closures) {
+        const std::string type = c.kind().name;
+        const float w = float(c.number("weight")) * k;  // mix weight x object density factor
+        if (!(w > 0.0f)) continue;
+        if (type == "principled") {
+            const std::string grid = material && !c.has("grid") ? density_grid : c.str("grid");
+            PrincipledVolume p;
+            p.density = float(c.number("density")) * w;
+            p.color = c.rgb("color");
+            p.absorption_color = c.rgb("absorption_color");
+            p.anisotropy = float(c.number("anisotropy"));
+            Coefficients co = principled_coefficients(p);
+            const std::string cgrid = c.str("color_grid");
+            if (cgrid.empty()) {
+                add_medium(sh, grid, co.sigma_s, co.sigma_t - co.sigma_s, co.g);
+            } else if (p.density > 0.0f) {
+                MediumSpec m;
+                m.grid = grid;
+                m.coeff.g = co.g;
+                m.colour_grid = cgrid;
+                m.c = p.color;
+                for (int i = 0; i < 3; ++i)
+                    m.k[i] = std::max(1.0f - std::sqrt(std::max(p.absorption_color[i], 0.0f)), 0.0f);
+                m.d = p.density;
+                sh.media.push_back(m);
+            }
+            const float strength = float(c.number("emission_strength"));
+            if (strength > 0.0f) sh.domain_emission += c.rgb("emission_color") * (strength * w);
+            const float bb = float(c.number("blackbody_intensity"));
+            if (bb > 0.0f) {
+                Emitter e;
+                e.kind = Emitter::Temperature;
+                e.temperature = std::max(float(c.number("temperature")), 0.0f);
+                e.intensity = bb;
+                e.tint = c.rgb("blackbody_tint");
+                e.weight = w;
+                const std::string tgrid = c.str("temperature_grid");
+                if (!tgrid.empty()) sh.blackbody.push_back({tgrid, e});
+                else sh.domain_emission += e.at(1.0f);  // constant temperature: uniform in the domain
+            }
+        } else if (type == "scatter") {
+            const float dens = std::max(float(c.number("density")), 0.0f) * w;
+            add_medium(sh, c.str("grid"), clamp0(c.rgb("color")) * dens, RGB(0.0f), float(c.number("anisotropy")));
+        } else if (type == "absorption") {
+            const float dens = std::max(float(c.number("density")), 0.0f) * w;
+            add_medium(sh, c.str("grid"), RGB(0.0f), clamp0(RGB(1.0f) - c.rgb("color")) * dens, 0.0f);
+        } else if (type == "emission") {
+            sh.domain_emission += clamp0(c.rgb("color")) * (std::max(float(c.number("strength")), 0.0f) * w);
+        }
+    }
+    return sh;
+}
+
+// One volume object as described, before anything is loaded.
+struct VolumeDesc {
+    std::string name, filepath;
+    ShaderSpec shader;
+    std::vector<std::string> grid_names;    // every grid the shader reads
+    std::vector<std::string> domain_only;   // grids that only make the domain (loaded only if it is needed)
+    std::vector<std::string> colour_grids;  // colour (vector) grids, read per component
+    std::vector<std::pair<std::string, ArrayView>> arrays;  // for array volumes
+    int index_min[3] = {0, 0, 0};
+    Affine object_to_world, index_to_world;
+    bool from_file = false;
+    float clipping = 0.001f;
+    int padding = 1;
+    float emission_rate = 1.0f;  // tentative collisions per voxel where it emits
+    bool needs_domain() const {
+        return !shader.domain_emission.is_zero() ||
+               std::any_of(shader.media.begin(), shader.media.end(), [](const MediumSpec& m) { return m.grid.empty(); });
+    }
+};
+
+void push_unique(std::vector<std::string>& v, const std::string& s) {
+    if (!s.empty() && std::find(v.begin(), v.end(), s) == v.end()) v.push_back(s);
+}
+
+VolumeDesc parse_volume(const Obj& d, size_t i) {
+    VolumeDesc v;
+    v.name = d.has("name") ? d.str("name") : "volume " + std::to_string(i);
+    const std::string density_grid = d.str("grid");
+    v.shader = parse_shader(d, density_grid, float(d.number("density_scale")));
+    v.clipping = float(d.number("clipping"));
+    v.padding = int(d.integer("padding"));
+    v.emission_rate = float(d.number("emission_rate"));
+    for (const MediumSpec& m : v.shader.media) push_unique(v.grid_names, m.grid);
+    for (const MediumSpec& m : v.shader.media) push_unique(v.colour_grids, m.colour_grid);
+    for (const BlackbodySpec& b : v.shader.blackbody) push_unique(v.grid_names, b.grid);
+    // Cycles shades the box of every grid the shader requests (even one it does
+    // not read with these settings); the add-on names them. They matter only
+    // where a closure fills the domain, so only then are they loaded: a grid the
+    // material does not use never causes an error.
+    for (const std::string& g : d.strings("domain_grids"))
+        if (std::find(v.grid_names.begin(), v.grid_names.end(), g) == v.grid_names.end() &&
+            std::find(v.colour_grids.begin(), v.colour_grids.end(), g) == v.colour_grids.end())
+            push_unique(v.domain_only, g);
+    // With no grid read, the domain still comes from the volume's grid.
+    if (v.grid_names.empty() && v.colour_grids.empty() && v.domain_only.empty()) v.domain_only.push_back(density_grid);
+    if (d.has("filepath")) {
+        v.from_file = true;
+        v.filepath = d.str("filepath");
+        v.object_to_world = d.matrix("matrix");
+    } else if (d.has("density_array")) {
+        d.index3("index_min", v.index_min);
+        v.arrays.emplace_back(density_grid, d.array("density_array"));
+        for (auto& [name, a] : d.array_map("grids")) {
+            bool dup = false;
+            for (auto& x : v.arrays) dup = dup || x.first == name;
+            if (dup) throw SchemaError(d.at("grids") + ": grid '" + name + "' is also the density_array's name");
+            v.arrays.emplace_back(name, a);
+        }
+        v.index_to_world = d.matrix("index_to_world");
+    } else {
+        throw SchemaError(d.path() + ": volume '" + v.name + "' needs a 'filepath' or a 'density_array'");
+    }
+    return v;
+}
+
+// A grid with its own index -> world map (each grid of a VDB has its transform).
+struct PlacedDense {
+    DenseGrid grid;
+    Affine index_to_world;
+};
+
+// array coordinates of `g` -> world
+Affine array_to_world(const PlacedDense& g) {
+    Affine shift;
+    for (int i = 0; i < 3; ++i) shift.m[i][3] = float(g.grid.origin[i]);
+    return g.index_to_world * shift;
+}
+
+// Bakes a Color Attribute medium's per-voxel S = c a and G = k - k max(1 - c a, 0)
+// (see Volume::colour) and the upper bounds the majorants use. `density_to_world`
+// maps the medium's array coordinates to the world; the colour grid has its own map.
+void set_colour(Volume& vol, const Affine& density_to_world, const std::array<PlacedDense, 3>& a, const MediumSpec& m,
+                BuildProgress& progress) {
+    vol.colour.assign(6, DenseGrid());
+    RGB smax(0.0f), kmax(0.0f);
+    for (int c = 0; c < 3; ++c) {
+        progress.check();
+        DenseGrid& S = vol.colour[c];
+        DenseGrid& G = vol.colour[3 + c];
+        S = G = a[c].grid;
+        for (size_t i = 0; i < a[c].grid.data.size(); ++i) {
+            const float ca = m.c[c] * a[c].grid.data[i];
+            S.data[i] = ca;
+            G.data[i] = m.k[c] - m.k[c] * std::max(1.0f - ca, 0.0f);
+            smax[c] = std::max(smax[c], ca);
+            kmax[c] = std::max(kmax[c], m.k[c] * std::max(1.0f - ca, 0.0f));
+        }
+        kmax[c] = std::max(kmax[c], m.k[c]);  // outside the colour grid
+    }
+    const Affine colour_to_world = array_to_world(a[0]);
+    if (!(std::abs(colour_to_world.det3()) > 1e-30) || !finite(colour_to_world))
+        fail("colour grid '" + m.colour_grid + "' has a degenerate (zero-scale) transform");
+    vol.colour_map = colour_to_world.inverse() * density_to_world;
+    vol.colour_scale = m.d;
+    vol.colour_k = m.k;
+    vol.coeff.sigma_s = smax * m.d;
+    vol.coeff.sigma_t = (smax + kmax) * m.d;
+}
+
+std::string quoted_list(const std::vector<std::string>& v) {
+    std::string s;
+    for (const auto& x : v) s += (s.empty() ? "'" : ", '") + x + "'";
+    return s;
+}
+
+// Loads the grids and turns one volume object into tracker volumes: one per
+// medium, plus emitters. Throws (with a message naming the reason) when the
+// volume cannot be built; warnings go to `warnings`.
+std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector<std::string>& warnings,
+                                  BuildProgress& progress, double f0, double f1) {
+    const std::string what = "volume '" + v.name + "'";
+    std::map<std::string, PlacedDense> grids;
+    std::map<std::string, std::array<PlacedDense, 3>> colours;
+    const bool need_domain = v.needs_domain();
+    std::vector<std::string> domain_only;
+    if (need_domain) domain_only = v.domain_only;
+    const size_t steps = v.grid_names.size() + 3 * v.colour_grids.size() + domain_only.size() + 1;
+    size_t step = 0;
+    auto stage = [&](const std::string& s) {
+        progress.check();
+        progress.set(f0 + (f1 - f0) * double(step++) / double(steps), s);
+    };
+    std::vector<std::string> vector_domain;  // domain grids that hold vectors: their components make the box
+    if (v.from_file) {
+        if (!finite(v.object_to_world)) fail("its object matrix is not finite");
+        for (const std::string& g : v.grid_names) {
+            stage("loading '" + v.name + "' (grid '" + g + "')");
+            Affine index_to_file;
+            DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file);
+            grids[g] = {std::move(dg), v.object_to_world * index_to_file};
+        }
+        for (const std::string& g : v.colour_grids)
+            for (int c = 0; c < 3; ++c) {
+                stage("loading '" + v.name + "' (colour grid '" + g + "')");
+                Affine index_to_file;
+                DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, c);
+                colours[g][c] = {std::move(dg), v.object_to_world * index_to_file};
+            }
+        for (const std::string& g : domain_only) {
+            stage("loading '" + v.name + "' (grid '" + g + "' for the domain)");
+            Affine index_to_file;
+            try {
+                DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file);
+                grids[g] = {std::move(dg), v.object_to_world * index_to_file};
+            } catch (const Cancelled&) {
+                throw;
+            } catch (const std::exception&) {
+                // Cycles' domain counts vector grids too: their components' boxes.
+                for (int c = 0; c < 3; ++c) {
+                    DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, c);
+                    std::string key = g + "#" + std::to_string(c);
+                    grids[key] = {std::move(dg), v.object_to_world * index_to_file};
+                    vector_domain.push_back(key);
+                }
+            }
+        }
+    } else {
+        if (!finite(v.index_to_world)) fail("its index_to_world matrix is not finite");
+        stage("reading '" + v.name + "' (arrays)");
+        std::map<std::string, const ArrayView*> given;
+        for (auto& [name, a] : v.arrays) given[name] = &a;
+        auto grid_of = [&](const std::string& g, const char* role) -> PlacedDense {
+            auto it = given.find(g);
+            if (it == given.end()) {
+                std::vector<std::string> names;
+                for (auto& [n, a] : v.arrays) names.push_back(n);
+                fail(std::string("the shader reads ") + role + " '" + g + "', which was not given (grids: " +
+                     quoted_list(names) + ")");
+            }
+            const ArrayView& a = *it->second;
+            const int n[3] = {int(a.shape[0]), int(a.shape[1]), int(a.shape[2])};
+            if (double(n[0]) * n[1] * n[2] > 2.0e9) fail("grid '" + g + "' is too large to hold densely");
+            PlacedDense p;
+            p.grid.assign(v.index_min, n, a.data, size_t(n[1]) * n[2], size_t(n[2]), 1);
+            p.index_to_world = v.index_to_world;
+            return p;
+        };
+        for (const std::string& g : v.grid_names) grids[g] = grid_of(g, "grid");
+        for (const std::string& g : domain_only) grids[g] = grid_of(g, "grid");
+        for (const std::string& g : v.colour_grids) {
+            PlacedDense p = grid_of(g, "colour grid");
+            for (int c = 0; c < 3; ++c) colours[g][c] = p;  // a scalar array: grey colour
+        }
+    }
+    for (auto& [name, g] : grids) {
+        const std::string shown = name.find('#') == std::string::npos ? name : name.substr(0, name.find('#'));
+        if (name.find('#') != std::string::npos && name.back() != '0') continue;  // one message per vector grid
+        if (g.grid.nonfinite_replaced > 0)
+            warnings.push_back(what + ": " + std::to_string(g.grid.nonfinite_replaced) + " NaN/Inf voxels in grid '" +
+                               shown + "' were set to 0");
+        if (g.grid.negative_voxels > 0 && name.find('#') == std::string::npos)
+            warnings.push_back(what + ": " + std::to_string(g.grid.negative_voxels) + " negative voxels in grid '" +
+                               shown + "' read as 0 (as in Cycles)");
+        if (std::none_of(g.grid.data.begin(), g.grid.data.end(), [](float x) { return x != 0.0f; }))
+            warnings.push_back(what + ": grid '" + shown + "' is empty (no non-zero voxels)" +
+                               (std::count(domain_only.begin(), domain_only.end(), shown) ? "" : "; it adds nothing"));
+    }
+    for (auto& [name, comps] : colours) {
+        uint64_t bad = 0;
+        for (const PlacedDense& p : comps) bad += p.grid.nonfinite_replaced;
+        if (bad > 0)
+            warnings.push_back(what + ": " + std::to_string(bad) + " NaN/Inf values in colour grid '" + name +
+                               "' were set to 0");
+    }
+
+    std::vector<Volume> out;
+    auto add = [&](Volume&& vol, const Affine& index_to_world) {
+        stage("building '" + vol.name + "'");
+        if (!finite(vol.coeff.sigma_t) || !finite(vol.coeff.sigma_s) || vol.coeff.sigma_t.max() > 1e30f)
+            fail("its extinction overflows (density x density scale is too large)");
+        if (vol.emits() && !(vol.emitter.radiance.max() < 1e30f && finite(vol.emitter.radiance)))
+            fail("its emission overflows");
+        finalize_volume(vol, index_to_world, st.octree_depth, st.octree_visit_cost, &progress);
+        out.push_back(std::move(vol));
+    };
+    const ShaderSpec& sh = v.shader;
+    PlacedDense mask;
+    if (need_domain) {
+        std::vector<PlacedGrid> all;
+        for (auto& [name, g] : grids) all.push_back({&g.grid, g.index_to_world});
+        for (auto& [name, comps] : colours)
+            for (const PlacedDense& g : comps) all.push_back({&g.grid, g.index_to_world});
+        // The mask lives in the index space of the first grid the shader names (any would do).
+        const std::string ref = !v.grid_names.empty() ? v.grid_names[0]
+                                : !domain_only.empty()
+                                    ? (grids.count(domain_only[0]) ? domain_only[0] : vector_domain.at(0))
+                                    : std::string();
+        mask.index_to_world = !ref.empty() ? grids.at(ref).index_to_world : colours.begin()->second[0].index_to_world;
+        stage("building the domain of '" + v.name + "'");
+        mask.grid = domain_mask(all, mask.index_to_world, v.clipping, v.padding, &progress);
+    }
+    for (size_t i = 0; i < sh.media.size(); ++i) {
+        const MediumSpec& m = sh.media[i];
+        const PlacedDense& src = m.grid.empty() ? mask : grids.at(m.grid);
+        Volume vol;
+        vol.name = sh.media.size() > 1 ? v.name + " [" + std::to_string(i + 1) + "]" : v.name;
+        vol.grid = src.grid;
+        vol.nearest = m.grid.empty();
+        vol.coeff = m.coeff;
+        if (!m.colour_grid.empty()) set_colour(vol, array_to_world(src), colours.at(m.colour_grid), m, progress);
+        add(std::move(vol), src.index_to_world);
+    }
+    if (!sh.domain_emission.is_zero()) {
+        Volume vol;
+        vol.name = v.name + " (emission)";
+        vol.grid = mask.grid;
+        vol.emitter.kind = Emitter::Domain;
+        vol.emitter.radiance = sh.domain_emission;
+        vol.nearest = true;
+        vol.emitter.rate = v.emission_rate;
+        add(std::move(vol), mask.index_to_world);
+    }
+    for (const BlackbodySpec& b : sh.blackbody) {
+        const PlacedDense& src = grids.at(b.grid);
+        Volume vol;
+        vol.name = v.name + " (blackbody '" + b.grid + "')";
+        vol.grid = src.grid;
+        vol.emitter = b.e;
+        vol.emitter.rate = v.emission_rate;
+        add(std::move(vol), src.index_to_world);
+    }
+    return out;
+}
+
+// A point, spot or area light (Cycles' conventions; the add-on resolves Blender's settings).
+LocalLight parse_light(const Obj& d) {
+    LocalLight l;
+    const std::string type = d.str("type");
+    const std::string what = d.path() + " (light '" + (d.has("name") ? d.str("name") : type) + "')";
+    if (type == "POINT") l.type = LocalLight::Point;
+    else if (type == "SPOT") l.type = LocalLight::Spot;
+    else l.type = LocalLight::Area;
+    l.power = d.rgb("power");
+    l.normalized = d.flag("normalize");
+    l.visible_camera = d.flag("visible_camera");
+    l.visible_volume = d.flag("visible_volume");
+    l.volume_factor = std::max(float(d.number("volume_factor")), 0.0f);
+    l.pos = d.vec3("position");
+    l.radius = std::max(float(d.number("radius")), 0.0f);
+    l.sphere = !d.flag("soft_falloff");
+    if (l.type == LocalLight::Spot) {
+        Affine m = d.matrix("matrix");
+        if (!finite(m) || !(std::abs(m.det3()) > 1e-30)) throw SchemaError(what + ": the matrix is zero-scale or not finite");
+        l.world_to_light = m.inverse();
+        const float size = std::min(std::max(float(d.number("spot_size")), 0.0f), kPi);
+        const float blend = std::min(std::max(float(d.number("spot_blend")), 0.0f), 1.0f);
+        l.cos_half = std::cos(0.5f * size);
+        l.spot_smooth = blend > 0.0f ? 1.0f / ((1.0f - l.cos_half) * blend) : kInf;
+    }
+    if (l.type == LocalLight::Area) {
+        for (const char* k : {"u", "v", "normal"})
+            if (!d.has(k)) throw SchemaError(what + ": an area light needs '" + k + "'");
+        l.u = d.vec3("u");
+        l.v = d.vec3("v");
+        Vec3 n = d.vec3("normal");
+        if (!(length(n) > 0.0f)) throw SchemaError(what + " has a zero normal");
+        l.normal = normalize(n);
+        l.ellipse = d.flag("ellipse");
+        l.spread = std::min(std::max(float(d.number("spread")), 0.0f), kPi);
+    }
+    l.finalize();
+    return l;
+}
+
+void parse_camera(const Obj& cd, Camera& cam) {
+    cam.ortho = cd.str("type") == "ORTHO";
+    cam.to_world = cd.matrix("matrix");
+    if (!finite(cam.to_world)) throw SchemaError("camera.matrix: not finite");
+    // Blender ignores camera scale: keep only rotation and translation.
+    for (int j = 0; j < 3; ++j) {
+        Vec3 col = cam.to_world.column(j);
+        float len = length(col);
+        if (!(len > 0.0f) || !std::isfinite(len)) throw SchemaError("camera.matrix: the camera matrix is degenerate");
+        for (int i = 0; i < 3; ++i) cam.to_world.m[i][j] /= len;
+    }
+    ArrayView frame = cd.array("frame");
+    for (int k = 0; k < 4; ++k) cam.frame[k] = Vec3(frame.data[k * 3], frame.data[k * 3 + 1], frame.data[k * 3 + 2]);
+    cam.clip_start = float(cd.number("clip_start"));
+    cam.clip_end = float(cd.number("clip_end"));
+    cam.aperture = float(cd.number("aperture"));
+    cam.focus = std::max(float(cd.number("focus_distance")), 1e-5f);
+    cam.blades = int(cd.integer("blades"));
+    cam.rotation = float(cd.number("rotation"));
+    cam.ratio = float(cd.number("ratio"));
+    if (!(cam.clip_end > cam.clip_start))
+        throw SchemaError("camera: camera clipping: need 0 <= clip start < clip end, got " +
+                          std::to_string(cam.clip_start) + " and " + std::to_string(cam.clip_end));
+    if (!cam.ortho && !(cam.frame[0].z < 0.0f))
+        throw SchemaError("camera.frame: perspective camera frame must lie in front of the camera (z < 0)");
+}
+
+void parse_world(const Obj& w, Scene& scene) {
+    scene.world = w.rgb("color");
+    if (!w.has("environment")) return;
+    ArrayView arr = w.array("environment");
+    const int h = int(arr.shape[0]), wd = int(arr.shape[1]), ch = int(arr.shape[2]);
+    if (double(h) * wd > 1.0e9) throw SchemaError(w.at("environment") + ": the environment map is too large");
+    const float strength = float(w.number("strength"));
+    std::vector<float> px(size_t(h) * wd * 3);
+    size_t bad = 0;
+    for (size_t i = 0; i < size_t(h) * wd; ++i)
+        for (int k = 0; k < 3; ++k) {
+            float v = arr.data[i * ch + k] * strength;
+            if (!std::isfinite(v)) {
+                v = 0.0f;
+                ++bad;
+            }
+            px[i * 3 + k] = v;
+        }
+    if (bad) scene.warnings.push_back("the environment map has " + std::to_string(bad) +
+                                      " NaN/Inf values; they were set to 0");
+    scene.environment = EnvironmentMap(wd, h, std::move(px));
+}
+
+}  // namespace
+
+std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress_in) {
+    validate_scene(desc);
+    BuildProgress local;
+    BuildProgress& progress = progress_in ? *progress_in : local;
+    const Obj d = scene_root(desc);
+    auto scene = std::make_shared<Scene>();
+    scene->settings = parse_settings(d.child("settings"));
+
+    Camera& cam = scene->camera;
+    parse_camera(d.child("camera"), cam);
+    if (d.has("resolution")) {
+        ArrayView res = d.array("resolution");
+        cam.width = int(res.data[0]);
+        cam.height = int(res.data[1]);
+    }
+    parse_world(d.child("world"), *scene);
+    for (const Obj& s : d.children("suns")) {
+        SunLight sun;
+        Vec3 dir = s.vec3("to_light");
+        if (!(length(dir) > 0.0f)) throw SchemaError(s.at("to_light") + ": sun direction is zero");
+        sun.to_light = normalize(dir);
+        sun.irradiance = s.rgb("irradiance");
+        sun.angle = std::min(std::max(float(s.number("angle")), 0.0f), kPi);
+        sun.normalize = s.flag("normalize");
+        sun.visible_camera = s.flag("visible_camera");
+        sun.visible_volume = s.flag("visible_volume");
+        sun.volume_factor = std::max(float(s.number("volume_factor")), 0.0f);
+        sun.finalize();
+        scene->suns.push_back(sun);
+    }
+    for (const Obj& l : d.children("lights")) scene->lights.push_back(parse_light(l));
+
+    std::vector<VolumeDesc> descs;
+    {
+        size_t i = 0;
+        for (const Obj& v : d.children("volumes")) descs.push_back(parse_volume(v, i++));
+    }
+    const Settings& st = scene->settings;
+    for (size_t i = 0; i < descs.size(); ++i) {
+        progress.check();
+        const double f0 = double(i) / descs.size(), f1 = double(i + 1) / descs.size();
+        // One bad volume never blanks the frame: it is left out with one message.
+        std::vector<std::string> warnings;
+        try {
+            std::vector<Volume> built = build_volumes(descs[i], st, warnings, progress, f0, f1);
+            for (Volume& v : built) {
+                scene->build_seconds += v.build_seconds;
+                scene->volumes.push_back(std::move(v));
+            }
+        } catch (const Cancelled&) {
+            throw;
+        } catch (const std::exception& e) {
+            const std::string prefix = "volume '" + descs[i].name + "'";
+            std::string msg = e.what();
+            scene->errors.push_back(msg.compare(0, prefix.size(), prefix) == 0 ? msg : prefix + ": " + msg);
+        }
+        for (std::string& w : warnings) scene->warnings.push_back(std::move(w));
+    }
+    progress.set(1.0, "planning");
+
+    if (cam.degenerate_frame()) {
+        // A zero-area view frame (orthographic scale 0, say) sees no volume:
+        // Cycles shows the world there.
+        scene->warnings.push_back("the camera's view frame has zero area (orthographic scale 0?); only the world "
+                                  "is rendered");
+        scene->volumes.clear();
+        for (LocalLight& l : scene->lights) l.visible_camera = false;
+        for (SunLight& s : scene->suns) s.visible_camera = false;
+    }
+    for (const Volume& v : scene->volumes) {
+        if (!v.coeff.grey()) scene->chromatic = true;
+        if (v.emits()) scene->emissive = true;
+    }
+    plan_scene(*scene);
+    return scene;
+}
+
+// ---------------------------------------------------------------- SceneLoader
+
+SceneLoader::SceneLoader(Value desc) : desc_(std::move(desc)) {
+    validate_scene(desc_);
+    progress_.set(0.0, "starting");
+    thread_ = std::thread([this] {
+        std::shared_ptr<Scene> s;
+        std::exception_ptr err;
+        try {
+            s = build_scene(desc_, &progress_);
+        } catch (...) {
+            err = std::current_exception();
+        }
+        std::lock_guard<std::mutex> lock(mutex_);
+        scene_ = std::move(s);
+        error_ = err;
+        done_ = true;
+        cv_.notify_all();
+    });
+}
+
+SceneLoader::~SceneLoader() {
+    cancel();
+    if (thread_.joinable()) thread_.join();
+}
+
+bool SceneLoader::done() const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    return done_;
+}
+
+bool SceneLoader::wait(double timeout_s) {
+    std::unique_lock<std::mutex> lock(mutex_);
+    if (!(timeout_s >= 0.0)) timeout_s = 0.0;
+    timeout_s = std::min(timeout_s, 1e7);
+    return cv_.wait_for(lock, std::chrono::duration<double>(timeout_s), [this] { return done_; });
+}
+
+std::shared_ptr<Scene> SceneLoader::scene() {
+    std::unique_lock<std::mutex> lock(mutex_);
+    cv_.wait(lock, [this] { return done_; });
+    if (error_) std::rethrow_exception(error_);
+    return scene_;
+}
+
+}  // namespace nimbus
