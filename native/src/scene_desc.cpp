@@ -148,7 +148,7 @@ struct VolumeDesc {
     std::vector<std::string> grid_names;    // every grid the shader reads
     std::vector<std::string> domain_only;   // grids that only make the domain (loaded only if it is needed)
     std::vector<std::string> colour_grids;  // colour (vector) grids, read per component
-    std::vector<std::pair<std::string, ArrayView>> arrays;  // for array volumes
+    std::vector<GridEntry> arrays;  // for array volumes
     int index_min[3] = {0, 0, 0};
     Affine object_to_world, index_to_world;
     bool from_file = false;
@@ -192,14 +192,21 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
         v.object_to_world = d.matrix("matrix");
     } else if (d.has("density_array")) {
         d.index3("index_min", v.index_min);
-        v.arrays.emplace_back(density_grid, d.array("density_array"));
-        for (auto& [name, a] : d.array_map("grids")) {
-            bool dup = false;
-            for (auto& x : v.arrays) dup = dup || x.first == name;
-            if (dup) throw SchemaError(d.at("grids") + ": grid '" + name + "' is also the density_array's name");
-            v.arrays.emplace_back(name, a);
-        }
         v.index_to_world = d.matrix("index_to_world");
+        GridEntry density;
+        density.name = density_grid;
+        density.array = d.array("density_array");
+        v.arrays.push_back(density);
+        for (GridEntry& e : d.grid_map("grids")) {
+            for (const GridEntry& x : v.arrays)
+                if (x.name == e.name)
+                    throw SchemaError(d.at("grids") + ": grid '" + e.name + "' is also the density_array's name");
+            v.arrays.push_back(e);
+        }
+        for (GridEntry& e : v.arrays) {
+            if (!e.own_transform) e.index_to_world = v.index_to_world;
+            if (!e.own_min) std::copy(v.index_min, v.index_min + 3, e.index_min);
+        }
     } else {
         throw SchemaError(d.path() + ": volume '" + v.name + "' needs a 'filepath' or a 'density_array'");
     }
@@ -310,22 +317,23 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
     } else {
         if (!finite(v.index_to_world)) fail("its index_to_world matrix is not finite");
         stage("reading '" + v.name + "' (arrays)");
-        std::map<std::string, const ArrayView*> given;
-        for (auto& [name, a] : v.arrays) given[name] = &a;
+        std::map<std::string, const GridEntry*> given;
+        for (const GridEntry& e : v.arrays) given[e.name] = &e;
         auto grid_of = [&](const std::string& g, const char* role) -> PlacedDense {
             auto it = given.find(g);
             if (it == given.end()) {
                 std::vector<std::string> names;
-                for (auto& [n, a] : v.arrays) names.push_back(n);
+                for (const GridEntry& e : v.arrays) names.push_back(e.name);
                 fail(std::string("the shader reads ") + role + " '" + g + "', which was not given (grids: " +
                      quoted_list(names) + ")");
             }
-            const ArrayView& a = *it->second;
+            const ArrayView& a = it->second->array;
             const int n[3] = {int(a.shape[0]), int(a.shape[1]), int(a.shape[2])};
             if (double(n[0]) * n[1] * n[2] > 2.0e9) fail("grid '" + g + "' is too large to hold densely");
             PlacedDense p;
-            p.grid.assign(v.index_min, n, a.data, size_t(n[1]) * n[2], size_t(n[2]), 1);
-            p.index_to_world = v.index_to_world;
+            p.grid.assign(it->second->index_min, n, a.data, size_t(n[1]) * n[2], size_t(n[2]), 1);
+            p.index_to_world = it->second->index_to_world;
+            if (!finite(p.index_to_world)) fail("grid '" + g + "' has a non-finite index_to_world matrix");
             return p;
         };
         for (const std::string& g : v.grid_names) grids[g] = grid_of(g, "grid");

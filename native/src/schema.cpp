@@ -173,8 +173,15 @@ std::vector<KindSpec> make_schema() {
                  "Principled Volume defaults"),
         key("density_array", KeyType::Array3D, "arrays: the density grid [x][y][z] (named by 'grid')"),
         in_words(key("index_min", KeyType::Index3, "arrays: index of element [0][0][0]"), "(0, 0, 0)"),
-        key("grids", KeyType::ArrayMap, "arrays: more named grids, same shape as density_array"),
+        key("grids", KeyType::ArrayMap, "arrays: more named grids: an array (placed as density_array) or a "
+            "'grid' object with its own placement"),
         in_words(key("index_to_world", KeyType::Matrix, "arrays: index to world, 4 rows of 4"), "identity"),
+    }});
+    s.push_back({"grid", "arrays: one named grid with its own placement (grids of a VDB each have their own "
+                 "transform too).", {
+        required(key("array", KeyType::Array3D, "the values [x][y][z]")),
+        in_words(key("index_min", KeyType::Index3, "index of element [0][0][0]"), "the volume's index_min"),
+        in_words(key("index_to_world", KeyType::Matrix, "index to world, 4 rows of 4"), "the volume's index_to_world"),
     }});
     const char* type_doc = "closure type";
     s.push_back({"principled", "Principled Volume (also the kind of a volume's 'material').", {
@@ -497,7 +504,11 @@ void validate_value(const Value& v, const KeySpec& k, const std::string& path) {
             if (v.kind != Value::Dict) fail(path, "must be a dict of grid name -> array, got " + std::string(v.type_name()));
             KeySpec a = k;
             a.type = KeyType::Array3D;
-            for (const auto& kv : v.dict) validate_value(kv.second, a, path + "['" + printable(kv.first) + "']");
+            for (const auto& kv : v.dict) {
+                const std::string p = path + "['" + printable(kv.first) + "']";
+                if (kv.second.kind == Value::Dict) validate_object(kv.second, schema_kind("grid"), p);
+                else validate_value(kv.second, a, p);
+            }
             return;
         }
     }
@@ -685,16 +696,25 @@ std::vector<std::string> Obj::strings(const char* key) const {
     return out;
 }
 
-std::vector<std::pair<std::string, ArrayView>> Obj::array_map(const char* key) const {
+std::vector<GridEntry> Obj::grid_map(const char* key) const {
     const Value* x = get(key, nullptr);
-    std::vector<std::pair<std::string, ArrayView>> out;
+    std::vector<GridEntry> out;
     if (!x) return out;
     for (const auto& kv : x->dict) {
-        if (kv.second.kind == Value::None) continue;
-        ArrayView a;
+        GridEntry e;
+        e.name = kv.first;
         std::string why;
-        flatten(kv.second, a, why);
-        out.emplace_back(kv.first, a);
+        if (kv.second.kind == Value::Dict) {
+            const Obj g(&kv.second, &schema_kind("grid"), at(key) + "['" + kv.first + "']");
+            e.array = g.array("array");
+            e.own_transform = g.has("index_to_world");
+            e.index_to_world = g.matrix("index_to_world");
+            e.own_min = g.has("index_min");
+            g.index3("index_min", e.index_min);
+        } else {
+            flatten(kv.second, e.array, why);
+        }
+        out.push_back(e);
     }
     return out;
 }

@@ -37,7 +37,7 @@ enum class KeyType {
     ObjectList,   // a list of dicts of kind `kind`
     ClosureList,  // a list of closures; each one's "type" picks its kind
     StringList,
-    ArrayMap,     // a dict of name -> Array3D
+    ArrayMap,     // a dict of name -> Array3D, or name -> object of kind "grid" (an array with its own placement)
 };
 
 struct KeySpec {
@@ -78,6 +78,15 @@ struct ArrayView {
     }
 };
 
+// One entry of an ArrayMap: the array and, when given, its own placement.
+struct GridEntry {
+    std::string name;
+    ArrayView array;
+    bool own_transform = false, own_min = false;
+    Affine index_to_world;
+    int index_min[3] = {0, 0, 0};
+};
+
 // Read access to a validated object: given values, else the schema's defaults.
 class Obj {
 public:
@@ -95,7 +104,7 @@ public:
     Obj child(const char* key) const;  // an absent object reads as all defaults
     std::vector<Obj> children(const char* key) const;
     std::vector<std::string> strings(const char* key) const;
-    std::vector<std::pair<std::string, ArrayView>> array_map(const char* key) const;
+    std::vector<GridEntry> grid_map(const char* key) const;
     const std::string& path() const { return path_; }
     const KindSpec& kind() const { return *kind_; }
     std::string at(const char* key) const { return path_.empty() ? std::string(key) : path_ + "." + key; }
