@@ -8,9 +8,9 @@
 #include <pybind11/stl.h>
 #include <algorithm>
 #include <array>
-#include <chrono>
 #include <cstring>
 #include <stdexcept>
+#include "probes.h"
 #include "scene_desc.h"
 #include "schema.h"
 #include "session.h"
@@ -196,67 +196,34 @@ py::array_t<float> tile_array(const Session& s, const Tile& t, const std::string
     return out;
 }
 
-// Many independent transmittance estimates along one ray, for tests against
-// closed forms: n x 3 per-channel estimates (channel >= 0 tracks only that
-// channel, as one-channel-per-path methods do). Sample i uses stream (seed, 0, i).
-py::object estimate(py::handle scene_dict, py::handle origin, py::handle direction, float tmin, float tmax,
-                    const std::string& estimator, int channel, int n, uint64_t seed, bool with_stats) {
+py::object py_estimate(py::handle scene_dict, py::handle origin, py::handle direction, float tmin, float tmax,
+                       const std::string& estimator, int channel, int n, uint64_t seed, bool with_stats) {
     auto scene = build(scene_dict);
     Ray ray{vec3(origin, "origin"), normalize(vec3(direction, "direction"))};
-    if (channel < -1 || channel > 2) fail("channel must be -1 (all), 0, 1 or 2");
-    ShadowEstimator est;
-    if (estimator == "ratio") est = ShadowEstimator::Ratio;
-    else if (estimator == "track-length") est = ShadowEstimator::TrackLength;
-    else if (estimator == "residual-ratio") est = ShadowEstimator::ResidualRatio;
-    else if (estimator == "ray-marching") est = ShadowEstimator::RayMarching;
-    else fail("unknown estimator '" + estimator + "' (ratio, track-length, residual-ratio, ray-marching)");
+    const ShadowEstimator est = parse_estimator(estimator);
+    if (n < 0) fail("n must be >= 0");
     py::array_t<float> out({n, 3});
-    float* o = out.mutable_data();
     Stats stats;
     {
         py::gil_scoped_release nogil;
-        const Settings& st = scene->settings;
-        for (int i = 0; i < n; ++i) {
-            Rng rng(seed, 0, uint64_t(i));
-            RGB T = transmittance(scene->volumes, est, st.majorant_scale, st.step, ray, tmin, tmax, channel, rng, stats);
-            for (int k = 0; k < 3; ++k) o[i * 3 + k] = T[k];
-        }
+        estimate_transmittance(*scene, ray, tmin, tmax, est, channel, n, seed, out.mutable_data(), stats);
     }
     if (with_stats) return py::make_tuple(out, stats_dict(stats));
     return std::move(out);
 }
 
-// Free paths with the scene's method, started as the path tracer starts them
-// (one random channel weighted by 3 on chromatic media unless spectral).
-// Returns event (0 escape, 1 absorb, 2 scatter), distance and weight per sample.
-py::dict sample_free_paths(py::handle scene_dict, py::handle origin, py::handle direction, float tmin, float tmax,
-                           int n, uint64_t seed) {
+py::dict py_sample_free_paths(py::handle scene_dict, py::handle origin, py::handle direction, float tmin, float tmax,
+                              int n, uint64_t seed) {
     auto scene = build(scene_dict);
     Ray ray{vec3(origin, "origin"), normalize(vec3(direction, "direction"))};
+    if (n < 0) fail("n must be >= 0");
     py::array_t<int> ev(n);
     py::array_t<float> t(n), w({n, 3});
-    int* pe = ev.mutable_data();
-    float* pt = t.mutable_data();
-    float* pw = w.mutable_data();
     Stats stats;
     {
         py::gil_scoped_release nogil;
-        for (int i = 0; i < n; ++i) {
-            Rng rng(seed, 0, uint64_t(i));
-            int c = 0;
-            RGB weight(1.0f);
-            if (scene->chromatic && !scene->plan.spectral) {
-                c = std::min(int(rng.uniform() * 3.0f), 2);
-                weight = RGB(0.0f);
-                weight[c] = 3.0f;
-            } else if (scene->chromatic) {
-                c = -1;
-            }
-            FreePath fp = sample_free_path(scene->volumes, scene->plan.free_path, ray, tmin, tmax, c, weight, rng, stats);
-            pe[i] = int(fp.type);
-            pt[i] = fp.t;
-            for (int k = 0; k < 3; ++k) pw[i * 3 + k] = weight[k];
-        }
+        nimbus::sample_free_paths(*scene, ray, tmin, tmax, n, seed, ev.mutable_data(), t.mutable_data(),
+                                  w.mutable_data(), stats);
     }
     py::dict d;
     d["event"] = ev;
@@ -290,51 +257,17 @@ py::dict plan_dict(const Scene& s) {
     return d;
 }
 
-// Unit costs for the benchmark's time breakdown: nanoseconds per density
-// lookup at random points inside volume 0, and per octree node visit along
-// random rays through it (single thread).
-py::dict unit_costs(py::handle scene_dict, int n, uint64_t seed) {
+py::dict py_unit_costs(py::handle scene_dict, int n, uint64_t seed) {
     auto scene = build(scene_dict);
-    if (scene->volumes.empty()) fail("unit_costs needs a volume");
-    const Volume& v = scene->volumes[0];
-    double lookup_ns, visit_ns;
-    uint64_t visits = 0;
+    UnitCosts c;
     {
         py::gil_scoped_release nogil;
-        Rng rng(seed, 1, 2);
-        std::vector<Vec3> pts(static_cast<size_t>(n));
-        for (auto& p : pts)
-            p = Vec3(rng.uniform() * (v.grid.dims[0] - 1), rng.uniform() * (v.grid.dims[1] - 1),
-                     rng.uniform() * (v.grid.dims[2] - 1));
-        volatile float sink = 0;
-        auto t0 = std::chrono::steady_clock::now();
-        float acc = 0;
-        for (const Vec3& p : pts) acc += v.density(p);
-        auto t1 = std::chrono::steady_clock::now();
-        sink = acc;
-        (void)sink;
-        lookup_ns = std::chrono::duration<double, std::nano>(t1 - t0).count() / n;
-        Stats st;
-        const int rays = std::max(1, n / 100);
-        const float* ext = v.octree.extent();
-        t0 = std::chrono::steady_clock::now();
-        for (int i = 0; i < rays; ++i) {
-            Vec3 o(rng.uniform() * ext[0], rng.uniform() * ext[1], rng.uniform() * ext[2]);
-            Vec3 d = normalize(Vec3(rng.uniform() - 0.5f, rng.uniform() - 0.5f, rng.uniform() - 0.5f));
-            OctreeWalker w(v.octree, o, d, -1e30f, 1e30f);
-            float a, b;
-            DensityBounds bb;
-            while (w.next(a, b, bb, st)) {
-            }
-        }
-        t1 = std::chrono::steady_clock::now();
-        visits = st.node_visits;
-        visit_ns = std::chrono::duration<double, std::nano>(t1 - t0).count() / std::max<uint64_t>(1, visits);
+        c = nimbus::unit_costs(*scene, n, seed);
     }
     py::dict d;
-    d["lookup_ns"] = lookup_ns;
-    d["visit_ns"] = visit_ns;
-    d["visits_measured"] = visits;
+    d["lookup_ns"] = c.lookup_ns;
+    d["visit_ns"] = c.visit_ns;
+    d["visits_measured"] = c.visits;
     return d;
 }
 
@@ -487,11 +420,11 @@ PYBIND11_MODULE(_nimbus_core, m) {
         },
         py::arg("path"), py::arg("grids"), py::arg("index_to_world"), py::arg("tolerance") = 0.0f);
 
-    m.def("estimate", &estimate, py::arg("scene"), py::arg("origin"), py::arg("direction"), py::arg("tmin"),
+    m.def("estimate", &py_estimate, py::arg("scene"), py::arg("origin"), py::arg("direction"), py::arg("tmin"),
           py::arg("tmax"), py::arg("estimator"), py::arg("channel") = -1, py::arg("n") = 10000, py::arg("seed") = 0,
           py::arg("with_stats") = false);
-    m.def("unit_costs", &unit_costs, py::arg("scene"), py::arg("n") = 2000000, py::arg("seed") = 0);
-    m.def("sample_free_paths", &sample_free_paths, py::arg("scene"), py::arg("origin"), py::arg("direction"),
+    m.def("unit_costs", &py_unit_costs, py::arg("scene"), py::arg("n") = 2000000, py::arg("seed") = 0);
+    m.def("sample_free_paths", &py_sample_free_paths, py::arg("scene"), py::arg("origin"), py::arg("direction"),
           py::arg("tmin"), py::arg("tmax"), py::arg("n") = 10000, py::arg("seed") = 0);
     m.def(
         "octree_leaves",

@@ -1,0 +1,32 @@
+// Measurements on a built scene for tests and the benchmark, outside any
+// render: many transmittance estimates or free paths along one ray, density
+// lookups at given points, and the unit costs of lookups and node visits.
+#pragma once
+#include <string>
+#include <vector>
+#include "scene.h"
+
+namespace nimbus {
+
+ShadowEstimator parse_estimator(const std::string& name);
+
+// n x 3 per-channel estimates into `out` (channel >= 0 tracks only that
+// channel, as one-channel-per-path methods do). Sample i uses stream (seed, 0, i).
+void estimate_transmittance(const Scene& scene, const Ray& ray, float tmin, float tmax, ShadowEstimator est,
+                            int channel, int n, uint64_t seed, float* out, Stats& stats);
+
+// Free paths with the scene's method, started as the path tracer starts them
+// (one random channel weighted by 3 on chromatic media unless spectral):
+// event (0 escape, 1 absorb, 2 scatter), distance and weight (n x 3) per sample.
+void sample_free_paths(const Scene& scene, const Ray& ray, float tmin, float tmax, int n, uint64_t seed, int* event,
+                       float* t, float* weight, Stats& stats);
+
+struct UnitCosts {
+    double lookup_ns = 0, visit_ns = 0;
+    uint64_t visits = 0;
+};
+// Nanoseconds per density lookup at random points inside volume 0, and per
+// octree node visit along random rays through it (single thread).
+UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed);
+
+}  // namespace nimbus
