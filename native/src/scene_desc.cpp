@@ -274,11 +274,13 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
     const bool need_domain = v.needs_domain();
     std::vector<std::string> domain_only;
     if (need_domain) domain_only = v.domain_only;
-    const size_t steps = v.grid_names.size() + 3 * v.colour_grids.size() + domain_only.size() + 1;
+    // Progress steps: each grid read, the arrays, the domain, each tracker volume.
+    const size_t steps = v.grid_names.size() + 3 * v.colour_grids.size() + domain_only.size() + 2 +
+                         v.shader.media.size() + 1 + v.shader.blackbody.size();
     size_t step = 0;
     auto stage = [&](const std::string& s) {
         progress.check();
-        progress.set(f0 + (f1 - f0) * double(step++) / double(steps), s);
+        progress.set(std::min(f1, f0 + (f1 - f0) * double(step++) / double(steps)), s);
     };
     std::vector<std::string> vector_domain;  // domain grids that hold vectors: their components make the box
     if (v.from_file) {

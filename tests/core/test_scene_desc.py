@@ -166,6 +166,18 @@ def test_loader_cancel(core):
     assert issubclass(core.native.Cancelled, RuntimeError)
 
 
+def test_loader_progress_rises_from_0_to_1(core):
+    loader = core.native.SceneLoader(many_volumes(20, 24))
+    seen = []
+    while not loader.wait(0.0005):
+        seen.append(loader.progress)
+    seen.append(loader.progress)
+    assert all(0.0 <= p <= 1.0 for p in seen)
+    assert all(b >= a for a, b in zip(seen, seen[1:])), seen
+    assert seen[-1] == 1.0 and loader.stage == "planning"
+    assert len(loader.scene().plan["volumes"]) == 20
+
+
 def test_loader_dropped_while_building(core):
     loader = core.native.SceneLoader(many_volumes(20))
     del loader  # cancels and joins; must not crash or hang
