@@ -9,19 +9,14 @@ except ImportError as e:  # pragma: no cover - only when the build is missing
 Session = native.Session
 METHODS = tuple(native.methods)
 
-# The core's limits on the render settings and the resolution (parse_settings and the camera
-# in native/src/bindings.cpp): the add-on's properties and the command line check the same
-# ranges, so a value is refused with a message rather than clamped by Blender.
-LIMITS = {
-    "spp": (1, 1 << 24),
-    "time_limit": (0.0, 7 * 24 * 3600.0),
-    "max_bounces": (0, 100000),
-    "tile_size": (8, 4096),
-    "octree_depth": (1, 16),
-    "octree_visit_cost": (0.01, 1000.0),
-    "majorant_scale": (0.01, 100.0),
-    "step": (0.01, 1000.0),
-}
+# The core's limits on the render settings, read from its scene-description schema: the add-on's
+# properties and the command line check the same ranges, so a value is refused with a message
+# rather than clamped by Blender.
+_INT_SETTINGS = ("spp", "max_bounces", "tile_size", "octree_depth")
+LIMITS = {e["key"]: tuple(int(v) if e["key"] in _INT_SETTINGS else float(v) for v in e["range"])
+          for e in native.schema()
+          if e["kind"] == "settings" and e["key"] in _INT_SETTINGS + (
+              "time_limit", "octree_visit_cost", "majorant_scale", "step")}
 MAX_SIDE = 65536
 MAX_PIXELS = 400_000_000
 
@@ -36,35 +31,8 @@ def resolution_error(width, height):
     return None
 
 
-class Cancelled(RuntimeError):
-    """Loading was cancelled (the core's own Cancelled after the merge of issue 9)."""
-
-
-class _SynchronousLoader:
-    """Stands in for the core's SceneLoader until it is merged: the same interface, but the
-    scene is built in scene() (by Session itself), so loading can be neither followed nor
-    cancelled part-way."""
-
-    def __init__(self, desc):
-        self._desc = desc
-        self._cancelled = False
-        self.done = True
-        self.progress = 1.0
-        self.stage = "loading volumes"
-
-    def cancel(self):
-        self._cancelled = True
-
-    def wait(self, timeout_s):
-        return True
-
-    def scene(self):
-        if self._cancelled:
-            raise Cancelled("cancelled")
-        return self._desc
-
-
-SceneLoader = _SynchronousLoader
+Cancelled = native.Cancelled  # a RuntimeError: loading was cancelled
+SceneLoader = native.SceneLoader
 
 
 def load_scene(desc, on_progress=None, should_cancel=None, poll_s=0.1):

@@ -223,7 +223,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         for msg in session.warnings:
             self._report("WARNING", msg)
         # A volume the core dropped (with its reason): an error, but the rest of the frame renders.
-        for msg in getattr(session, "errors", []):
+        for msg in session.errors:
             self._report("ERROR", msg)
         plan = session.plan
         for model in plan["volumes"]:

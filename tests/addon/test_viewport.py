@@ -178,6 +178,8 @@ def test_stop_and_restarts_free_native_memory():
         base = rss()
         ps = viewport.ProgressiveSession()
         ps.start(desc)
+        while ps.loading:  # the scene loads on the core's thread
+            ps.update(0.05)
         ref = weakref.ref(ps.native)
         ps.update()
         running = rss()
@@ -515,6 +517,8 @@ ENGINE_SCRIPT = """
     json.dump(desc, open(OUT + "/density.json", "w"))
 
     E.view_draw(eng, moved, dg)  # running again when the engine goes
+    while vp.progressive.loading:  # the scene loads on the core's thread
+        vp.progressive.update(0.05)
     native = weakref.ref(vp.progressive.native)
     E.__del__(eng)  # Blender frees the engine when the view leaves Rendered shading
     gc.collect()
