@@ -390,7 +390,10 @@ void validate_value(const Value& v, const KeySpec& k, const std::string& path) {
     std::vector<double> nums;
     auto range = [&](double x) {
         if (!std::isfinite(x)) fail(path, "must be a finite number, got " + fmt(x));
-        if (x < k.lo || x > k.hi)
+        // Blender's float properties hold float32: 0.01 arrives as 0.0099999998, so the ends of a
+        // range are compared with float32's rounding (a relative 1e-7) to spare.
+        const double slack_lo = 1e-7 * std::abs(k.lo), slack_hi = 1e-7 * std::abs(k.hi);
+        if (x < k.lo - slack_lo || x > k.hi + slack_hi)
             fail(path, (k.label.empty() ? std::string("value") : k.label) + " must be between " + fmt(k.lo) +
                            " and " + fmt(k.hi) + ", got " + fmt(x));
     };
