@@ -39,6 +39,8 @@ PACKAGE_PLATFORM = "linux-x64"
 
 # Debian packages whose headers OpenVDB's C++ headers include.
 APT_PACKAGES = ["g++", "libopenvdb-dev", "libboost-dev", "libtbb-dev", "libblosc-dev", "libimath-dev"]
+# Only `fuzz` (clang's libFuzzer and ASan runtimes) needs these; installed on demand.
+FUZZ_APT_PACKAGES = ["clang", "libclang-rt-14-dev"]
 PY_REQUIREMENTS = [
     "bpy==5.0.1",
     "numpy>=1.24,<2",
@@ -64,8 +66,8 @@ def run(cmd, **kw):
 
 # ---------------------------------------------------------------- set-up steps
 
-def ensure_apt():
-    missing = [p for p in APT_PACKAGES
+def ensure_apt(packages=APT_PACKAGES):
+    missing = [p for p in packages
                if subprocess.run(["dpkg-query", "-W", "-f=${Status}", p], capture_output=True, text=True)
                .stdout.strip() != "install ok installed"]
     if not missing:
@@ -257,7 +259,9 @@ def main(argv):
         venv_exec(["-m", "nimbus.cli", "render"] + rest)
     if cmd == "test":
         setup()
-        venv_exec(["-m", "pytest", "-q", "-p", "no:cacheprovider", "tests"] + rest)
+        # Chosen test files or node ids replace the default of the whole suite.
+        chosen = any(Path(a.split("::")[0]).exists() for a in rest if not a.startswith("-"))
+        venv_exec(["-m", "pytest", "-q", "-p", "no:cacheprovider"] + ([] if chosen else ["tests"]) + rest)
     if cmd == "bench":
         setup()
         venv_exec(["-m", "nimbus.bench"] + rest)

@@ -70,11 +70,22 @@ struct GridInfo {
     int bbox_min[3] = {0, 0, 0}, bbox_max[3] = {0, 0, 0};
 };
 
-// VDB I/O (vdb_io.cpp). Errors are std::runtime_error with a message for the user.
-// `index_to_file` receives the grid's index->file-space transform.
-// component >= 0 reads that component of a vector grid (a float grid serves every component).
+class BuildProgress;
+
+// VDB I/O (vdb_io.cpp, vdb_loader.cpp). Errors are std::runtime_error with one message
+// for the user naming the file (and grid) and the fault.
+// `index_to_file` receives the grid's index->file-space transform. Density reads scalar
+// grids (float, double, int32, int64, bool, mask) as float; component >= 0 reads that
+// component of a vector grid (a scalar grid serves every component).
+// OpenVDB reads the grid in a forked child process, so that a fault inside OpenVDB on a
+// corrupt file becomes an error here; `progress` (optional) is polled for cancel while it
+// runs (the child is killed and Cancelled thrown). Negative voxels are set to 0 and counted
+// in DenseGrid::negative_voxels, NaN/Inf in nonfinite_replaced; a grid without active voxels
+// gives one zero voxel.
 DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, Affine& index_to_file,
-                        int component = -1);
+                        int component = -1, const BuildProgress* progress = nullptr);
+// Names, value types, voxel counts and bounds from the file's descriptors and metadata,
+// read by Nimbus' own bounds-checked scan (no OpenVDB).
 std::vector<GridInfo> list_vdb_grids(const std::string& path);
 // components[g] == 3: arrays[g] is [x][y][z][3], written as a vector grid.
 void write_vdb(const std::string& path, const std::vector<std::string>& names,
