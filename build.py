@@ -3,7 +3,16 @@
 
     python3 build.py setup      apt packages, .venv, native module, scenes (idempotent)
     python3 build.py render ... render a shipped scene or a .blend (see --help)
-    python3 build.py test       run the test suite
+    python3 build.py test [PATHS] [PYTEST ARGS]
+                                run the test suite (or the chosen test files)
+    python3 build.py test --sanitize [PATHS]
+                                build the core with ASan and UBSan (g++) into native/build/asan
+                                and run tests/core (or PATHS) against it; the normal build is
+                                untouched
+    python3 build.py fuzz [--seconds N]
+                                libFuzzer on the VDB loader (clang, installed on demand) for N s
+                                (default 60), seeded from the shipped VDBs; prints exec/s and
+                                coverage, fails on a crash in Nimbus' code
     python3 build.py bench ...  speed/accuracy benchmark
     python3 build.py package [--out PATH]
                                 set-up, then the Blender extension zip (Install from Disk);
@@ -17,6 +26,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -167,6 +177,260 @@ def setup():
     build_scenes()
 
 
+# ---------------------------------------------------------------- fuzzing and sanitizers
+
+FUZZ_BUILD = NATIVE_BUILD / "fuzz"
+ASAN_BUILD = NATIVE_BUILD / "asan"
+FUZZ_DIR = ROOT / "native" / "fuzz"
+# Nimbus' loader code, built with the fuzzer's instrumentation (libopenvdb is not).
+FUZZ_SOURCES = [FUZZ_DIR / "vdb_fuzz.cpp", NATIVE_SRC / "vdb_loader.cpp", NATIVE_SRC / "vdb_io.cpp",
+                NATIVE_SRC / "grid.cpp"]
+FUZZ_FLAGS = ["-std=c++17", "-g", "-O1", "-fno-omit-frame-pointer", "-Wno-deprecated-declarations",
+              "-fsanitize=fuzzer,address,undefined", "-fno-sanitize=vptr", "-fno-sanitize-recover=undefined",
+              "-pthread"]
+FUZZ_MAX_LEN = 32768  # seeds above this are cut to it
+# Unoptimised builds call Imath's half conversion instead of inlining it (libimath-dev).
+DEBUG_LIBS = LIBS + ["-lImath"]
+SANITIZE_FLAGS = ["-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=undefined"]
+
+
+def stale(target, sources, stamp_text=None, stamp=None):
+    """True if `target` is missing or older than any source, or its flags stamp differs."""
+    if stamp is not None and (not stamp.exists() or stamp.read_text() != stamp_text):
+        return True
+    if not target.exists():
+        return True
+    t = target.stat().st_mtime
+    return any(p.stat().st_mtime > t for p in sources)
+
+
+def build_fuzzer():
+    ensure_apt(FUZZ_APT_PACKAGES)
+    FUZZ_BUILD.mkdir(parents=True, exist_ok=True)
+    exe = FUZZ_BUILD / "vdb_fuzz"
+    headers = sorted(NATIVE_SRC.glob("*.h"))
+    compile_flags = [f.replace("-fsanitize=fuzzer,", "-fsanitize=fuzzer-no-link,") for f in FUZZ_FLAGS]
+    objects = []
+    for src in FUZZ_SOURCES:
+        obj = FUZZ_BUILD / (src.stem + ".o")
+        objects.append(obj)
+        # OpenVDB's templates instantiated in vdb_io.cpp (tree reading) keep edge coverage
+        # but not comparison tracing, which made each execution 2.5x slower.
+        extra = ["-fno-sanitize-coverage=trace-cmp"] if src.name == "vdb_io.cpp" else []
+        cmd = ["clang++", *compile_flags, *extra, "-I", NATIVE_SRC, "-c", src, "-o", obj]
+        stamp = FUZZ_BUILD / (src.stem + ".flags")
+        if stale(obj, [src] + headers, " ".join(map(str, cmd)), stamp):
+            log(f"compiling {src.name} for the fuzzer (clang, -fsanitize=fuzzer,address,undefined)")
+            run(cmd)
+            stamp.write_text(" ".join(map(str, cmd)))
+    if stale(exe, objects):
+        run(["clang++", *FUZZ_FLAGS, *objects, "-o", exe, *DEBUG_LIBS])
+    return exe
+
+
+SEED_SCRIPT = """
+import sys, numpy as np
+from nimbus import core
+out = sys.argv[1]
+w = lambda name, grids, m=np.eye(4): core.native.write_vdb(f"{out}/{name}.vdb", grids, m)
+a = np.zeros((6, 5, 4), np.float32); a[1:4, 1:3, 1:3] = 0.5; a[2, 2, 2] = -1
+w("tiny_float", {"density": a})
+w("two_grids", {"density": a, "temperature": 2 * a}, np.diag([0.1, 0.2, 0.3, 1.0]))
+w("vector", {"velocity": np.ones((3, 3, 3, 3), np.float32)})
+t = np.zeros((18, 18, 18), np.float32); t[:16, :16, :16] = 1.0
+w("tiles", {"density": t})
+w("empty", {"density": np.zeros((2, 2, 2), np.float32)})
+# An int32 tree stores 4-byte values as a float tree does: a patched type name makes one.
+i = np.zeros((5, 5, 5), np.int32); i[1:4, 1:4, 1:4] = 2
+w("int32", {"density": i.view(np.float32)})
+p = f"{out}/int32.vdb"
+open(p, "wb").write(open(p, "rb").read().replace(b"Tree_float_5_4_3", b"Tree_int32_5_4_3"))
+"""
+
+
+def fuzz_seeds():
+    """The seed corpus: the shipped VDBs that fit FUZZ_MAX_LEN, the first bytes of the
+    larger ones, and a few tiny files (float, two grids, vector, tiles, empty)."""
+    seeds = FUZZ_BUILD / "seeds"
+    shutil.rmtree(seeds, ignore_errors=True)
+    seeds.mkdir(parents=True)
+    for vdb in sorted((SCENES / "generated").glob("*.vdb")):
+        data = vdb.read_bytes()
+        (seeds / vdb.name).write_bytes(data[:FUZZ_MAX_LEN])
+    run([VENV_PY, "-c", SEED_SCRIPT, seeds], env=dict(os.environ, PYTHONPATH=str(ADDON)))
+    return seeds
+
+
+RUNTIME_FRAME = re.compile(r"^(__asan|__interceptor|__sanitizer|__ubsan|__lsan|operator new|operator delete|"
+                           r"malloc|calloc|realloc|free|std::__throw|__cxa|abort|raise|__GI_|fuzzer::)")
+
+
+def first_frame(report):
+    """(function, location) of the first stack frame of a sanitizer report that is not the
+    sanitizer's runtime, libc or libstdc++: the code that did the bad access. The location
+    is a source file:line where symbols exist (Nimbus' code), else the module."""
+    for line in report.splitlines():
+        m = re.match(r"\s*#\d+ 0x[0-9a-f]+ in (.*)$", line)
+        if not m:
+            continue
+        text = m.group(1)
+        mod = re.search(r" \((/[^()]*?)(\+0x[0-9a-f]+)?\)( \(BuildId: \w+\))?$", text)
+        if mod:
+            func, where = text[:mod.start()], mod.group(1)
+        else:
+            func, _, where = text.rpartition(" ")
+        if RUNTIME_FRAME.match(func) or re.search(r"libc\.so|libstdc\+\+|libgcc|compiler-rt|ld-linux", where):
+            continue
+        return func, where
+    return "?", "?"
+
+
+def in_nimbus(where):
+    return "/native/src/" in where or "/native/fuzz/" in where
+
+
+def fuzz(seconds):
+    setup()
+    exe = build_fuzzer()
+    seeds = fuzz_seeds()
+    corpus = FUZZ_BUILD / "corpus"  # kept between runs, so coverage accumulates
+    artifacts = FUZZ_BUILD / "artifacts"
+    corpus.mkdir(exist_ok=True)
+    shutil.rmtree(artifacts, ignore_errors=True)
+    artifacts.mkdir()
+    env = dict(os.environ, ASAN_OPTIONS="detect_leaks=0:allocator_may_return_null=1:handle_abort=1",
+               UBSAN_OPTIONS="print_stacktrace=1:halt_on_error=1")
+    # -fork keeps the run going past a crash inside OpenVDB (which the loader contains
+    # with its forked reader); every crash is then classified below.
+    cmd = [exe, "-fork=1", "-ignore_crashes=1", "-ignore_ooms=1", "-ignore_timeouts=1",
+           f"-max_total_time={seconds}", f"-max_len={FUZZ_MAX_LEN}", "-timeout=20", "-rss_limit_mb=2048",
+           "-print_final_stats=1", f"-artifact_prefix={artifacts}/", corpus, seeds]
+    log(f"fuzzing the VDB loader for {seconds} s")
+    start = time.time()
+    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=env)
+    elapsed = time.time() - start
+    (FUZZ_BUILD / "last_run.log").write_text(proc.stdout + proc.stderr)
+    stats = [ln for ln in (proc.stdout + proc.stderr).splitlines() if re.match(r"#\d+: cov: ", ln)]
+    faults = {}
+    for art in sorted(artifacts.iterdir()):
+        for _ in range(5):  # some faults inside OpenVDB depend on uninitialised memory
+            res = subprocess.run([str(exe), str(art)], capture_output=True, text=True, env=env, timeout=120)
+            if res.returncode != 0:
+                break
+        report = res.stdout + res.stderr
+        kind = re.search(r"ERROR: (?:AddressSanitizer|UndefinedBehaviorSanitizer|libFuzzer): ([\w-]+)", report)
+        kind = kind.group(1) if kind else art.name.split("-")[0]
+        if kind == "allocator" or "requested allocation size" in report:
+            kind = "huge-allocation"
+        if "runtime error:" in report:
+            kind = "undefined-behaviour"
+        func, where = first_frame(report) if res.returncode != 0 else ("(nondeterministic: does not reproduce in 5 runs)", "?")
+        func = re.sub(r"<[^<>]*>", "", re.sub(r"<[^<>]*>", "", func)).replace("openvdb::v10_0::", "openvdb::")
+        faults.setdefault((kind, where, func), []).append(art.name)
+    nimbus = {k: v for k, v in faults.items() if in_nimbus(k[1])}
+    table = []
+    for (kind, where, func), arts in sorted(faults.items()):
+        owner = "NIMBUS" if (kind, where, func) in nimbus else "OpenVDB"
+        table.append(f"{owner}: {kind} in {func} ({Path(where).name}): {len(arts)} input(s), e.g. {arts[0]}")
+    (FUZZ_BUILD / "faults.txt").write_text("".join(t + "\n" for t in table))
+    for t in table:
+        log("fault " + t)
+    if proc.returncode != 0 and not stats:
+        sys.stderr.write(proc.stdout[-4000:] + proc.stderr[-4000:])
+        sys.exit(f"[build] the fuzzer failed (exit {proc.returncode})")
+    last = stats[-1] if stats else ""
+    m = re.match(r"#(\d+):.*time: (\d+)s", last)
+    rate = f"{int(m.group(1)) / max(1, int(m.group(2))):.0f} exec/s overall; " if m else ""
+    log(f"fuzzed for {elapsed:.0f} s; {rate}final stats: {last or 'none'}")
+    if nimbus:
+        sys.exit(f"[build] {sum(len(v) for v in nimbus.values())} crash(es) in Nimbus' code; "
+                 f"reproduce with {exe} <input>")
+    log(f"no crash in Nimbus' code ({sum(len(v) for v in faults.values())} input(s) crash OpenVDB itself, "
+        "which the forked reader contains)")
+    return 0
+
+
+def build_sanitized():
+    """The core built with ASan and UBSan (g++) into native/build/asan, as a complete copy
+    of the package (the .py files and the sanitized module) in native/build/asan/pkg."""
+    py_inc, pb_inc, suffix = python_build_info()
+    flags = [f for f in CXXFLAGS if f not in ("-O3", "-DNDEBUG")] + ["-O1", "-g"] + SANITIZE_FLAGS
+    pkg = ASAN_BUILD / "pkg" / "nimbus"
+    target = pkg / ("_nimbus_core" + suffix)
+    ASAN_BUILD.mkdir(parents=True, exist_ok=True)
+    headers = sorted(NATIVE_SRC.glob("*.h"))
+    stamp = " ".join(flags + DEBUG_LIBS + [py_inc, pb_inc])
+    flags_file = ASAN_BUILD / "flags"
+    jobs, objects = [], []
+    for src in sorted(NATIVE_SRC.glob("*.cpp")):
+        obj = ASAN_BUILD / (src.stem + ".o")
+        objects.append(obj)
+        if stale(obj, [src] + headers, stamp, flags_file):
+            jobs.append((src, obj))
+    if jobs:
+        log(f"compiling {len(jobs)} native source file(s) with ASan and UBSan")
+
+        def compile_one(job):
+            src, obj = job
+            return subprocess.run(["g++", *flags, "-I", py_inc, "-I", pb_inc, "-c", str(src), "-o", str(obj)],
+                                  capture_output=True, text=True)
+
+        with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
+            for (src, _), res in zip(jobs, pool.map(compile_one, jobs)):
+                if res.returncode != 0:
+                    sys.stderr.write(res.stdout + res.stderr)
+                    sys.exit(f"[build] compiling {src.name} (sanitized) failed")
+    flags_file.write_text(stamp)
+    # The package's Python files, fresh each time (they are small).
+    for path in sorted(PACKAGE.rglob("*")):
+        rel = path.relative_to(PACKAGE)
+        if path.is_dir() or "__pycache__" in rel.parts or path.suffix in (".so", ".pyc", ".o", ".zip"):
+            continue
+        dest = pkg / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if not dest.exists() or dest.read_bytes() != path.read_bytes():
+            shutil.copy2(path, dest)
+    if jobs or stale(target, objects):
+        log(f"linking {target.relative_to(ROOT)}")
+        run(["g++", "-shared", *SANITIZE_FLAGS, "-o", target, *objects, *DEBUG_LIBS])
+    return pkg.parent
+
+
+def sanitized_env(pkg_root):
+    def lib(name):
+        return subprocess.run(["g++", f"-print-file-name={name}"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(pkg_root), str(ADDON), env.get("PYTHONPATH")]))
+    # ASan's runtime must come first in an uninstrumented Python, and libstdc++ must be
+    # loaded when it starts, or it cannot intercept C++ throws. Python's and NumPy's
+    # allocations live to exit by design, so no leak check.
+    env["LD_PRELOAD"] = os.pathsep.join(filter(None, [lib("libasan.so"), lib("libstdc++.so.6"),
+                                                      env.get("LD_PRELOAD")]))
+    env["ASAN_OPTIONS"] = "detect_leaks=0:abort_on_error=1:strict_init_order=1:detect_stack_use_after_return=0"
+    env["UBSAN_OPTIONS"] = "print_stacktrace=1:halt_on_error=1"
+    env["NIMBUS_SANITIZED"] = "1"
+    return env
+
+
+def test_sanitized(rest):
+    setup()
+    pkg_root = build_sanitized()
+    env = sanitized_env(pkg_root)
+    # Make sure the tests import the sanitized module, not addon/nimbus/.
+    check = ("from nimbus import core; f = core.native.__file__; "
+             f"assert f.startswith({str(pkg_root)!r}), f; print(f)")
+    found = subprocess.run([VENV_PY, "-c", check], env=env, capture_output=True, text=True)
+    if found.returncode != 0:
+        sys.exit("[build] the sanitized module is not the one imported:\n" + found.stdout + found.stderr)
+    log(f"running the core tests under ASan and UBSan ({found.stdout.strip()})")
+    chosen = any(Path(a.split("::")[0]).exists() for a in rest if not a.startswith("-"))
+    args = [VENV_PY, "-m", "pytest", "-q", "-p", "no:cacheprovider"] + ([] if chosen else ["tests/core"]) + rest
+    sys.stdout.flush()
+    os.chdir(ROOT)
+    os.execve(str(VENV_PY), [str(a) for a in args], env)
+
+
 # ---------------------------------------------------------------- extension package
 
 def manifest_value(key):
@@ -257,6 +521,17 @@ def main(argv):
     if cmd == "render":
         setup()
         venv_exec(["-m", "nimbus.cli", "render"] + rest)
+    if cmd == "test" and "--sanitize" in rest:
+        test_sanitized([a for a in rest if a != "--sanitize"])
+    if cmd == "fuzz":
+        seconds = 60
+        if rest[:1] == ["--seconds"] and len(rest) == 2 and rest[1].isdigit():
+            seconds = int(rest[1])
+        elif len(rest) == 1 and re.fullmatch(r"--seconds=\d+", rest[0]):
+            seconds = int(rest[0].split("=")[1])
+        elif rest:
+            sys.exit("[build] usage: python3 build.py fuzz [--seconds N]")
+        return fuzz(seconds)
     if cmd == "test":
         setup()
         # Chosen test files or node ids replace the default of the whole suite.
@@ -278,7 +553,7 @@ def main(argv):
         log(f"package written: {path}")
         print(path)
         return 0
-    sys.exit(f"[build] unknown command '{cmd}' (setup, render, test, bench, package)")
+    sys.exit(f"[build] unknown command '{cmd}' (setup, render, test, fuzz, bench, package)")
 
 
 if __name__ == "__main__":
