@@ -304,6 +304,7 @@ def fuzz(seconds):
     # with its forked reader); every crash is then classified below.
     cmd = [exe, "-fork=1", "-ignore_crashes=1", "-ignore_ooms=1", "-ignore_timeouts=1",
            f"-max_total_time={seconds}", f"-max_len={FUZZ_MAX_LEN}", "-timeout=20", "-rss_limit_mb=2048",
+           "-malloc_limit_mb=65536",  # huge claimed sizes fail as bad_alloc (see vdb_fuzz.cpp), not as OOM
            "-print_final_stats=1", f"-artifact_prefix={artifacts}/", corpus, seeds]
     log(f"fuzzing the VDB loader for {seconds} s")
     start = time.time()

@@ -6,11 +6,28 @@
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
+#include <new>
 #include <stdexcept>
 #include <string>
 #include <unistd.h>
 #include <vector>
 #include "vdb_loader.h"
+
+// ASan's own operator new reports a failed allocation as a crash, even with
+// allocator_may_return_null=1; OpenVDB allocates whatever size a corrupt file claims.
+// These throw std::bad_alloc as the loader's build does (where the child reports
+// "out of memory"), so that the fuzzer moves on instead of restarting a job.
+void* operator new(size_t n) {
+    if (void* p = std::malloc(n ? n : 1)) return p;
+    throw std::bad_alloc();
+}
+void* operator new[](size_t n) { return operator new(n); }
+void* operator new(size_t n, const std::nothrow_t&) noexcept { return std::malloc(n ? n : 1); }
+void* operator new[](size_t n, const std::nothrow_t&) noexcept { return std::malloc(n ? n : 1); }
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete[](void* p) noexcept { std::free(p); }
+void operator delete(void* p, size_t) noexcept { std::free(p); }
+void operator delete[](void* p, size_t) noexcept { std::free(p); }
 
 namespace {
 

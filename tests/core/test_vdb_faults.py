@@ -43,18 +43,16 @@ def blob(core, tmp_path, n=20):
     return write(core, tmp_path / "full.vdb", {"density": a, "temperature": a})
 
 
-def descriptor_end(data):
-    """Byte offset just past the first grid's descriptor (its grid_pos field, 3rd int64 from the end)."""
-    # The first descriptor's name 'density' is preceded by its uint32 length.
-    at = data.index(b"\x07\x00\x00\x00density")
-    return at
+def descriptor_start(data):
+    """Byte offset of the first grid descriptor: the name 'density' after its uint32 length."""
+    return data.index(b"\x07\x00\x00\x00density")
 
 
 @pytest.mark.parametrize("where", ["header", "descriptor", "grid data", "second grid"])
 def test_truncated_file_names_the_fault(core, tmp_path, where):
     full = blob(core, tmp_path)
     data = full.read_bytes()
-    first = descriptor_end(data)
+    first = descriptor_start(data)
     cut = {"header": 20, "descriptor": first + 10, "grid data": first + 200,
            "second grid": len(data) - 100}[where]
     p = tmp_path / "t.vdb"
@@ -92,11 +90,16 @@ def test_directory_is_not_reported_as_missing(core, tmp_path):
     assert "not found" not in session_error(core, vdb_volume(p))
 
 
-def test_fifo_does_not_hang(core, tmp_path):
-    # Opening a FIFO for reading would block until a writer appears.
+def test_fifo_does_not_hang(tmp_path):
+    # Opening a FIFO for reading blocks until a writer appears: a subprocess, so that a
+    # regression fails (the timeout only catches that hang) instead of stalling the run.
     p = tmp_path / "pipe.vdb"
     os.mkfifo(p)
-    assert list_error(core, p) == f"cannot read VDB file '{p}': it is not a regular file"
+    code = ("import sys; from nimbus import core\n"
+            "try: core.native.list_grids(sys.argv[1])\n"
+            "except RuntimeError as e: print(e)")
+    proc = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip() == f"cannot read VDB file '{p}': it is not a regular file", proc.stderr
 
 
 def test_missing_file_and_missing_directory(core, tmp_path):
@@ -114,7 +117,7 @@ def test_unknown_format_version(core, tmp_path):
 
 def test_corrupt_offsets(core, tmp_path):
     data = bytearray(blob(core, tmp_path).read_bytes())
-    first = descriptor_end(data)
+    first = descriptor_start(data)
     # name (4+7), type (4+16), instance parent (4+0), then grid_pos: make it point backwards.
     at = first + 11 + 20 + 4
     data[at:at + 8] = (3).to_bytes(8, "little")
@@ -203,3 +206,27 @@ def test_contained_read_cancels(contain_check):
     proc = subprocess.run([str(contain_check), "cancel"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert proc.stdout.startswith("cancelled; child gone"), proc.stdout
+
+
+# Two inputs libFuzzer found (build.py fuzz) that pass the layout scan and make OpenVDB 10
+# itself overflow a heap buffer (io::bloscFromStream copies a block size read from the file
+# into a smaller buffer): read in process, one dies of SIGSEGV, the other of glibc's heap
+# check (SIGABRT). The forked reader turns both into an error naming the file and grid.
+@pytest.mark.parametrize("name", ["openvdb_overflow_segv.vdb", "openvdb_overflow_abort.vdb"])
+def test_crash_inside_openvdb_becomes_an_error(tmp_path, name):
+    p = tmp_path / name
+    shutil.copy(Path(__file__).parent / "data" / name, p)
+    code = ("import sys, numpy as np; from nimbus import core\n"
+            "vol = {'name': 'v', 'filepath': sys.argv[1], 'matrix': np.eye(4),\n"
+            "       'material': {'density': 1.0, 'color': (1, 1, 1)}}\n"
+            "sc = {'resolution': (8, 8), 'volumes': [vol], 'world': {'color': (0, 0, 0)}, 'suns': [],\n"
+            "      'camera': {'type': 'ORTHO', 'matrix': np.eye(4).tolist(),\n"
+            "                 'frame': [(1, 1, -1), (1, -1, -1), (-1, -1, -1), (-1, 1, -1)]},\n"
+            "      'settings': {'spp': 1, 'threads': 1}}\n"
+            "try: core.Session(sc)\n"
+            "except RuntimeError as e: print('ERROR', e)\n")
+    # A subprocess: on a build that reads in process, this input kills the interpreter.
+    proc = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stderr[-3000:]}"
+    assert proc.stdout.startswith(f"ERROR cannot read grid 'density' from VDB file '{p}': "), proc.stdout
+    assert "crashed" in proc.stdout or "out of memory" in proc.stdout, proc.stdout
