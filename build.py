@@ -191,6 +191,7 @@ FUZZ_FLAGS = ["-std=c++17", "-g", "-O1", "-fno-omit-frame-pointer", "-Wno-deprec
 FUZZ_MAX_LEN = 32768  # seeds above this are cut to it
 # Unoptimised builds call Imath's half conversion instead of inlining it (libimath-dev).
 DEBUG_LIBS = LIBS + ["-lImath"]
+SANITIZE_DESELECT = ["tests/core/test_render.py::test_cancel_stops_quickly"]
 SANITIZE_FLAGS = ["-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=undefined"]
 
 
@@ -426,7 +427,9 @@ def test_sanitized(rest):
         sys.exit("[build] the sanitized module is not the one imported:\n" + found.stdout + found.stderr)
     log(f"running the core tests under ASan and UBSan ({found.stdout.strip()})")
     chosen = any(Path(a.split("::")[0]).exists() for a in rest if not a.startswith("-"))
-    args = [VENV_PY, "-m", "pytest", "-q", "-p", "no:cacheprovider"] + ([] if chosen else ["tests/core"]) + rest
+    args = [VENV_PY, "-m", "pytest", "-q", "-p", "no:cacheprovider"] + ([] if chosen else ["tests/core"])
+    # A test that bounds wall time, which ASan's slow-down on a shared machine makes meaningless.
+    args += [f"--deselect={t}" for t in SANITIZE_DESELECT] + rest
     sys.stdout.flush()
     os.chdir(ROOT)
     os.execve(str(VENV_PY), [str(a) for a in args], env)

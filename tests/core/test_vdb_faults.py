@@ -22,9 +22,17 @@ def vdb_volume(path, grid="density", material=None):
 
 
 def session_error(core, volume):
-    with pytest.raises(RuntimeError) as e:
-        core.Session(scene([volume]))
-    return str(e.value)
+    """The one message a single-volume scene gives for the volume: raised, where one bad
+    volume fails the scene, or its one entry in Session.errors (prefixed with the volume's
+    name, which is dropped here), where the core leaves a bad volume out."""
+    try:
+        s = core.Session(scene([volume]))
+    except RuntimeError as e:
+        return str(e)
+    errors = list(getattr(s, "errors", []))
+    assert len(errors) == 1, errors
+    prefix = f"volume '{volume['name']}': "
+    return errors[0][len(prefix):] if errors[0].startswith(prefix) else errors[0]
 
 
 def list_error(core, path):
@@ -216,17 +224,12 @@ def test_contained_read_cancels(contain_check):
 def test_crash_inside_openvdb_becomes_an_error(tmp_path, name):
     p = tmp_path / name
     shutil.copy(Path(__file__).parent / "data" / name, p)
-    code = ("import sys, numpy as np; from nimbus import core\n"
-            "vol = {'name': 'v', 'filepath': sys.argv[1], 'matrix': np.eye(4),\n"
-            "       'material': {'density': 1.0, 'color': (1, 1, 1)}}\n"
-            "sc = {'resolution': (8, 8), 'volumes': [vol], 'world': {'color': (0, 0, 0)}, 'suns': [],\n"
-            "      'camera': {'type': 'ORTHO', 'matrix': np.eye(4).tolist(),\n"
-            "                 'frame': [(1, 1, -1), (1, -1, -1), (-1, -1, -1), (-1, 1, -1)]},\n"
-            "      'settings': {'spp': 1, 'threads': 1}}\n"
-            "try: core.Session(sc)\n"
-            "except RuntimeError as e: print('ERROR', e)\n")
+    code = ("import sys; sys.path.insert(0, sys.argv[2])\n"
+            "from test_vdb_faults import session_error, vdb_volume; from nimbus import core\n"
+            "print('ERROR', session_error(core, vdb_volume(sys.argv[1])))\n")
     # A subprocess: on a build that reads in process, this input kills the interpreter.
-    proc = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code, str(p), str(Path(__file__).parent)], capture_output=True,
+                          text=True, timeout=120)
     assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stderr[-3000:]}"
     assert proc.stdout.startswith(f"ERROR cannot read grid 'density' from VDB file '{p}': "), proc.stdout
     assert "crashed" in proc.stdout or "out of memory" in proc.stdout, proc.stdout
