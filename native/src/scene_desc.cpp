@@ -288,28 +288,28 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
         for (const std::string& g : v.grid_names) {
             stage("loading '" + v.name + "' (grid '" + g + "')");
             Affine index_to_file;
-            DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file);
+            DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, -1, &progress);
             grids[g] = {std::move(dg), v.object_to_world * index_to_file};
         }
         for (const std::string& g : v.colour_grids)
             for (int c = 0; c < 3; ++c) {
                 stage("loading '" + v.name + "' (colour grid '" + g + "')");
                 Affine index_to_file;
-                DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, c);
+                DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, c, &progress);
                 colours[g][c] = {std::move(dg), v.object_to_world * index_to_file};
             }
         for (const std::string& g : domain_only) {
             stage("loading '" + v.name + "' (grid '" + g + "' for the domain)");
             Affine index_to_file;
             try {
-                DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file);
+                DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, -1, &progress);
                 grids[g] = {std::move(dg), v.object_to_world * index_to_file};
             } catch (const Cancelled&) {
                 throw;
             } catch (const std::exception&) {
                 // Cycles' domain counts vector grids too: their components' boxes.
                 for (int c = 0; c < 3; ++c) {
-                    DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, c);
+                    DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, c, &progress);
                     std::string key = g + "#" + std::to_string(c);
                     grids[key] = {std::move(dg), v.object_to_world * index_to_file};
                     vector_domain.push_back(key);

@@ -231,5 +231,8 @@ def test_crash_inside_openvdb_becomes_an_error(tmp_path, name):
     proc = subprocess.run([sys.executable, "-c", code, str(p), str(Path(__file__).parent)], capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stderr[-3000:]}"
-    assert proc.stdout.startswith(f"ERROR cannot read grid 'density' from VDB file '{p}': "), proc.stdout
-    assert "crashed" in proc.stdout or "out of memory" in proc.stdout, proc.stdout
+    # The overflow's outcome depends on the heap's layout: the child dies of a signal, runs out of
+    # memory, or OpenVDB notices the bad size and throws. Each is one error naming grid and file.
+    assert proc.stdout.startswith("ERROR cannot read grid 'density' from "), proc.stdout
+    assert f"'{p}'" in proc.stdout, proc.stdout
+    assert any(k in proc.stdout for k in ("crashed", "out of memory", "Expected to read")), proc.stdout
