@@ -72,7 +72,8 @@ RGB escaped_radiance(const Scene& scene, Vec3 d) {
 
 }  // namespace
 
-PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats) {
+PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats,
+                               const std::atomic<bool>* cancel) {
     ++stats.paths;
     float tmin, tmax;
     Ray ray = scene.camera.generate(u, v, tmin, tmax, &rng);
@@ -107,6 +108,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         L[kCombined] += seen;
     }
     for (int vertex = 1;; ++vertex) {
+        if (cancel && vertex > 1 && cancel->load(std::memory_order_relaxed)) break;
         RGB emitted(0.0f);
         FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats,
                                        emission ? &emitted : nullptr);

@@ -1,6 +1,7 @@
 // Volumetric path tracer: delta-tracked free paths, next-event estimation to
 // suns and the world at every scattering vertex, phase-function sampling.
 #pragma once
+#include <atomic>
 #include "scene.h"
 
 namespace nimbus {
@@ -15,6 +16,9 @@ struct PathSample {
 };
 
 // Radiance estimate of one camera sample through (u, v) on the image plane.
-PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats);
+// If `cancel` is given and becomes true, the path stops at its next vertex (the
+// caller discards the sample): one sample is bounded work at any bounce count.
+PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats,
+                               const std::atomic<bool>* cancel = nullptr);
 
 }  // namespace nimbus

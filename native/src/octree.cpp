@@ -4,11 +4,16 @@
 namespace nimbus {
 
 Octree::Octree(const DenseGrid& g, const OctreeParams& p) {
-    // Pyramid level 0: cell (i,j,k) spans voxels i..i+1 (what a lookup inside it reads).
+    auto check = [&] {
+        if (p.progress) p.progress->check();
+    };
+    // Pyramid level 0: cell (i,j,k) spans voxels i..i+1 (what a trilinear lookup
+    // inside it reads; a nearest-voxel lookup reads voxel i, one of them).
     std::array<int, 3> cd{std::max(1, g.dims[0] - 1), std::max(1, g.dims[1] - 1), std::max(1, g.dims[2] - 1)};
     const std::array<int, 3> cd0 = cd;
     std::vector<DensityBounds> level(size_t(cd[0]) * cd[1] * cd[2]);
-    for (int k = 0; k < cd[2]; ++k)
+    for (int k = 0; k < cd[2]; ++k) {
+        check();
         for (int j = 0; j < cd[1]; ++j)
             for (int i = 0; i < cd[0]; ++i) {
                 float mn = INFINITY, mx = -INFINITY;
@@ -22,13 +27,15 @@ Octree::Octree(const DenseGrid& g, const OctreeParams& p) {
                 // Density is clamped at zero after interpolation.
                 level[(size_t(k) * cd[1] + j) * cd[0] + i] = {std::max(mn, 0.0f), std::max(mx, 0.0f)};
             }
+    }
     pyramid_.push_back(std::move(level));
     pyramid_dims_.push_back(cd);
     while (cd[0] > 1 || cd[1] > 1 || cd[2] > 1) {
         std::array<int, 3> nd{(cd[0] + 1) / 2, (cd[1] + 1) / 2, (cd[2] + 1) / 2};
         const auto& prev = pyramid_.back();
         std::vector<DensityBounds> next(size_t(nd[0]) * nd[1] * nd[2]);
-        for (int k = 0; k < nd[2]; ++k)
+        for (int k = 0; k < nd[2]; ++k) {
+            check();
             for (int j = 0; j < nd[1]; ++j)
                 for (int i = 0; i < nd[0]; ++i) {
                     DensityBounds b{INFINITY, -INFINITY};
@@ -46,6 +53,7 @@ Octree::Octree(const DenseGrid& g, const OctreeParams& p) {
                     if (outside) b.dmin = 0.0f;
                     next[(size_t(k) * nd[1] + j) * nd[0] + i] = b;
                 }
+        }
         pyramid_.push_back(std::move(next));
         pyramid_dims_.push_back(nd);
         cd = nd;
@@ -79,7 +87,7 @@ Octree::Octree(const DenseGrid& g, const OctreeParams& p) {
     }
 }
 
-DensityBounds Octree::bounds(const DenseGrid& g, const float lo[3], float size) const {
+DensityBounds Octree::bounds(const DenseGrid& g, const float lo[3], float size, bool nearest) const {
     if (size >= 1.0f) {
         int level = int(std::lround(std::log2(size)));
         if (level >= int(pyramid_.size())) return pyramid_.back()[0];  // the root covers all data
@@ -90,6 +98,13 @@ DensityBounds Octree::bounds(const DenseGrid& g, const float lo[3], float size) 
             if (idx[a] >= d[a]) return {0.0f, 0.0f};  // beyond the data: empty
         }
         return pyramid_[level][(size_t(idx[2]) * d[1] + idx[1]) * d[0] + idx[0]];
+    }
+    // A sub-voxel node lies inside one cell [i, i+1)^3: a nearest-voxel lookup
+    // returns voxel i everywhere in it (the trilinear range below would miss
+    // it: the patch can be far below voxel i away from its corner).
+    if (nearest) {
+        const float v = g.at(int(lo[0]), int(lo[1]), int(lo[2]));
+        return {std::max(v, 0.0f), std::max(v, 0.0f)};
     }
     // Inside one voxel cell the lookup is a single trilinear patch: its range
     // over a sub-box is attained at the sub-box corners.
@@ -111,7 +126,8 @@ DensityBounds Octree::bounds(const DenseGrid& g, const float lo[3], float size) 
 // (mean chord = 2/3 edge) lookups plus its visit. A node is split when its
 // children's optimal cost is lower.
 double Octree::build(const DenseGrid& g, int node, const float lo[3], float size, int depth, const OctreeParams& p) {
-    const DensityBounds b = bounds(g, lo, size);
+    if (p.progress && (++build_calls_ & 1023) == 0) p.progress->check();  // ~1024 nodes: well under a millisecond
+    const DensityBounds b = bounds(g, lo, size, p.nearest);
     nodes_[node].b = b;
     nodes_[node].first_child = -1;
     const double chord = (2.0 / 3.0) * size * p.world_scale;

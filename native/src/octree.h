@@ -2,7 +2,8 @@
 // stores the min and max density a trilinear lookup can return anywhere inside
 // it (including the one-voxel filter border; sub-voxel nodes use the exact
 // range of the trilinear patch, which a multilinear function attains at its
-// corners), so every bound is conservative. A node is split only where a cost
+// corners, or the one voxel a nearest-voxel read returns there), so every
+// bound is conservative. A node is split only where a cost
 // model says tighter majorants save more lookups than the extra node visits
 // cost (see build). A resumable front-to-back walker yields the leaves a ray
 // crosses, as pbrt-v4's majorant iterator does.
@@ -11,6 +12,7 @@
 #include <cstdint>
 #include <vector>
 #include "grid.h"
+#include "progress.h"
 #include "stats.h"
 
 namespace nimbus {
@@ -30,6 +32,8 @@ struct OctreeParams {
     float world_scale = 1.0f;    // world length of one voxel (geometric mean)
     float visit_cost = 4.0f;     // node visit / lookup cost: the benchmark measures ~60 ns vs ~14 ns
     size_t max_nodes = 1 << 24;  // memory guard
+    bool nearest = false;        // the volume reads cell floor(p) (a domain mask), not trilinear
+    const BuildProgress* progress = nullptr;  // cancel: check() is called every few ms of building
 };
 
 class Octree {
@@ -58,7 +62,7 @@ public:
 
 private:
     double build(const DenseGrid& g, int node, const float lo[3], float size, int depth, const OctreeParams& p);
-    DensityBounds bounds(const DenseGrid& g, const float lo[3], float size) const;
+    DensityBounds bounds(const DenseGrid& g, const float lo[3], float size, bool nearest) const;
     void collect(int node, const float lo[3], float size, std::vector<Leaf>& out) const;
 
     // Min/max pyramid over voxel cells: level l holds nodes of 2^l voxels.
@@ -71,6 +75,7 @@ private:
     int depth_ = 1;
     size_t leaves_ = 0;
     double sum_min_ = 0, sum_max_ = 0;
+    uint64_t build_calls_ = 0;  // nodes evaluated while building (for cancel checks)
 };
 
 // Walks the leaves a ray crosses in front-to-back order. Resumable, so several

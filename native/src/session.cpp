@@ -10,6 +10,7 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
             tiles_.push_back({x, y, std::min(ts, cam.width - x), std::min(ts, cam.height - y)});
     accum_.assign(size_t(cam.width) * cam.height * 3 * kPassCount, 0.0f);
     lookups_.assign(size_t(cam.width) * cam.height, 0.0f);
+    valid_.assign(size_t(cam.width) * cam.height, 0u);
     tile_samples_.assign(tiles_.size(), 0);
     tile_locks_.reset(new std::mutex[tiles_.size()]);
     unsigned hw = std::max(1u, std::thread::hardware_concurrency());
@@ -29,6 +30,13 @@ void Session::start() {
     for (int i = 0; i < nthreads_; ++i) workers_.emplace_back(&Session::worker, this, i);
 }
 
+void Session::cancel() {
+    cancelled_ = true;
+    // Under the lock, so that a poll() about to wait cannot miss the wake-up.
+    std::lock_guard<std::mutex> lock(mutex_);
+    cv_.notify_all();
+}
+
 void Session::wait() {
     for (auto& t : workers_)
         if (t.joinable()) t.join();
@@ -42,23 +50,28 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
     // leaves half a pass in the image.
     const size_t npix = size_t(t.w) * t.h;
     std::vector<float> sums(npix * 3 * kPassCount, 0.0f), looks(npix, 0.0f);
+    std::vector<uint32_t> valid(npix, 0u);
     for (int y = t.y; y < t.y + t.h; ++y) {
         for (int x = t.x; x < t.x + t.w; ++x) {
-            if (cancelled_) return;
             const uint64_t pixel = uint64_t(y) * cam.width + x;
             const size_t local = size_t(y - t.y) * t.w + (x - t.x);
             uint64_t lookups_before = stats.lookups;
             for (int s = s0; s < s1; ++s) {
+                // Per sample (a relaxed load): cancel latency is one sample, not one pixel's samples.
+                if (cancelled_.load(std::memory_order_relaxed)) return;
                 Rng rng(seed, pixel, uint64_t(s));
                 // Box filter of one pixel: uniform jitter inside the pixel.
                 float u = (x + rng.uniform()) / cam.width;
                 float v = (y + rng.uniform()) / cam.height;
-                PathSample ps = trace_camera_sample(*scene_, u, v, rng, stats);
-                const RGB& L = ps.L[kCombined];
-                if (!(std::isfinite(L[0]) && std::isfinite(L[1]) && std::isfinite(L[2]))) {
-                    ++stats.nonfinite;  // never let one bad sample poison a pixel
+                PathSample ps = trace_camera_sample(*scene_, u, v, rng, stats, &cancelled_);
+                bool finite = true;
+                for (int p = 0; p < kPassCount; ++p)
+                    for (int c = 0; c < 3; ++c) finite = finite && std::isfinite(ps.L[p][c]);
+                if (!finite) {
+                    ++stats.nonfinite;  // never let one bad sample poison a pixel, nor count towards its mean
                     continue;
                 }
+                ++valid[local];
                 for (int p = 0; p < kPassCount; ++p)
                     for (int c = 0; c < 3; ++c) sums[(p * npix + local) * 3 + c] += ps.L[p][c];
             }
@@ -74,6 +87,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
             for (int p = 0; p < kPassCount; ++p)
                 for (int c = 0; c < 3; ++c) accum_[(p * image + pixel) * 3 + c] += sums[(p * npix + local) * 3 + c];
             lookups_[pixel] += looks[local];
+            valid_[pixel] += valid[local];
         }
     std::lock_guard<std::mutex> lock(mutex_);
     tile_samples_[tile] += s1 - s0;  // passes of one tile may finish out of order
@@ -132,7 +146,7 @@ void Session::worker(int) {
 std::vector<Tile> Session::poll(double timeout_s) {
     std::unique_lock<std::mutex> lock(mutex_);
     cv_.wait_for(lock, std::chrono::duration<double>(std::max(0.0, timeout_s)),
-                 [&] { return !finished_.empty() || done_.load() || !started_; });
+                 [&] { return !finished_.empty() || done_.load() || !started_ || cancelled_.load(); });
     std::vector<Tile> out;
     // A progressive render may finish a tile several times; report it once per poll.
     std::vector<char> seen(tiles_.size(), 0);
@@ -152,15 +166,12 @@ void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
     while (idx < tiles_.size() && !(tiles_[idx].x == t.x && tiles_[idx].y == t.y)) ++idx;
     if (idx == tiles_.size()) return;
     std::lock_guard<std::mutex> tile_lock(tile_locks_[idx]);
-    int n;
-    {
-        std::lock_guard<std::mutex> lock(mutex_);
-        n = tile_samples_[idx];
-    }
-    float inv = n > 0 ? 1.0f / float(n) : 0.0f;
     for (int y = 0; y < t.h; ++y)
         for (int x = 0; x < t.w; ++x) {
-            const float* a = &accum_[offset + (size_t(t.y + y) * width + (t.x + x)) * 3];
+            const size_t pixel = size_t(t.y + y) * width + (t.x + x);
+            const uint32_t n = valid_[pixel];
+            const float inv = n > 0 ? 1.0f / float(n) : 0.0f;
+            const float* a = &accum_[offset + pixel * 3];
             float* o = &rgba[(size_t(y) * t.w + x) * 4];
             o[0] = a[0] * inv;
             o[1] = a[1] * inv;
@@ -170,8 +181,27 @@ void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
 }
 
 Stats Session::stats() const {
-    std::lock_guard<std::mutex> lock(mutex_);
-    return stats_;
+    Stats s;
+    {
+        std::lock_guard<std::mutex> lock(mutex_);
+        s = stats_;
+    }
+    // Pixels of tiles that received samples, none of them finite.
+    s.empty_pixels = 0;
+    const int width = scene_->camera.width;
+    for (size_t i = 0; i < tiles_.size(); ++i) {
+        std::lock_guard<std::mutex> tile_lock(tile_locks_[i]);
+        int n;
+        {
+            std::lock_guard<std::mutex> lock(mutex_);
+            n = tile_samples_[i];
+        }
+        if (n == 0) continue;
+        const Tile& t = tiles_[i];
+        for (int y = t.y; y < t.y + t.h; ++y)
+            for (int x = t.x; x < t.x + t.w; ++x) s.empty_pixels += valid_[size_t(y) * width + x] == 0;
+    }
+    return s;
 }
 
 std::vector<float> Session::lookups_per_pixel() const {

@@ -24,7 +24,8 @@ public:
     ~Session();
 
     void start();
-    void cancel() { cancelled_ = true; }
+    // Workers see it within one camera sample (checked per sample and per path vertex).
+    void cancel();
     // Wait until at least one tile finished (or the render ended, or timeout),
     // then return the finished tiles not returned before.
     std::vector<Tile> poll(double timeout_s);
@@ -34,7 +35,9 @@ public:
 
     const Scene& scene() const { return *scene_; }
     const std::vector<Tile>& tiles() const { return tiles_; }
-    // Mean radiance of a pixel rectangle in one pass, RGBA rows top-down (alpha = 1).
+    // Mean radiance of a pixel rectangle in one pass over the pixel's finite
+    // samples (NaN/Inf samples are dropped and not counted; a pixel without a
+    // finite sample reads 0), RGBA rows top-down (alpha = 1).
     void read_pixels(const Tile& t, float* rgba, int pass = kCombined) const;
     Stats stats() const;
     std::vector<float> lookups_per_pixel() const;
@@ -53,6 +56,7 @@ private:
     std::vector<float> accum_;    // RGB sums per pixel and pass (pass-major)
     std::vector<float> lookups_;  // density lookups per pixel
     std::vector<int> tile_samples_;
+    std::vector<uint32_t> valid_;  // finite samples per pixel (the divisor of its mean)
     // One lock per tile: in progressive mode two passes of a tile may be in flight.
     std::unique_ptr<std::mutex[]> tile_locks_;
     int nthreads_ = 1;

@@ -16,6 +16,7 @@ struct Stats {
     uint64_t shadow_rays = 0;      // transmittance estimates
     uint64_t scatter_events = 0;
     uint64_t nonfinite = 0;        // samples dropped because they were NaN/Inf
+    uint64_t empty_pixels = 0;     // rendered pixels without one finite sample (they read 0); set by Session::stats
     uint64_t diverged = 0;         // paths / shadow rays ended because a weight exceeded 1e20
     double max_weight = 0;         // largest |path weight| seen
 
@@ -28,6 +29,7 @@ struct Stats {
         shadow_rays += o.shadow_rays;
         scatter_events += o.scatter_events;
         nonfinite += o.nonfinite;
+        empty_pixels += o.empty_pixels;
         diverged += o.diverged;
         max_weight = std::max(max_weight, o.max_weight);
     }

@@ -25,7 +25,7 @@ bool SegmentStream::next(Segment& seg, Stats& stats) {
         }
         if (start == kInf) return false;
         float end = kInf;
-        seg.n = 0;
+        seg.part.clear();
         for (Track& tr : tracks_) {
             if (!tr.alive) continue;
             if (tr.s0 > start) {
@@ -33,14 +33,12 @@ bool SegmentStream::next(Segment& seg, Stats& stats) {
                 continue;
             }
             end = std::min(end, tr.s1);
-            if (tr.b.dmax > 0.0f && seg.n < kMaxOverlap) {
-                seg.part[seg.n++] = Segment::Part{tr.vol, tr.index, &tr.ray, tr.b};
-            }
+            if (tr.b.dmax > 0.0f) seg.part.push_back(Segment::Part{tr.vol, tr.index, &tr.ray, tr.b});
         }
         seg.t0 = start;
         seg.t1 = end;
         t_ = end;
-        if (seg.n > 0 && end > start) return true;  // empty pieces are skipped
+        if (seg.size() > 0 && end > start) return true;  // empty pieces are skipped
     }
 }
 
@@ -89,53 +87,61 @@ FreePath march_free_path(const std::vector<Volume>& vols, const FreePathConfig& 
                          float tmax, int c, const RGB& w, Rng& rng, Stats& stats, RGB* emitted) {
     const float target = -std::log(1.0f - rng.uniform());
     const float jitter = rng.uniform();
+    const int ch = c < 0 ? 0 : c;
     float tau = 0.0f;
     FreePath out;
     Segment seg;
     SegmentStream stream(vols, ray, tmin, tmax, emitted != nullptr);
     Mix mix;
     while (stream.next(seg, stats)) {
-        float h = kInf;
-        for (int i = 0; i < seg.n; ++i) h = std::min(h, cfg.step * seg.part[i].vol->voxel_length);
-        mix.n = seg.n;
-        for (float a = seg.t0; a < seg.t1; a += h) {
-            const float b = std::min(a + h, seg.t1);
-            const float tm = a + jitter * (b - a);
-            for (int i = 0; i < seg.n; ++i) {
-                mix.vol[i] = seg.part[i].vol;
-                mix.index[i] = seg.part[i].index;
-                const Volume& v = *seg.part[i].vol;
+        const int n = seg.size();
+        double h = kInf;
+        for (int i = 0; i < n; ++i) h = std::min(h, double(cfg.step) * seg.part[i].vol->voxel_length);
+        mix.e.resize(n);
+        // Step k starts at t0 + k h, in double: `a += h` in float stalls once h is below the resolution of t.
+        const double t0 = seg.t0, len = double(seg.t1) - t0;
+        const int64_t steps = std::max<int64_t>(1, int64_t(std::ceil(len / h)));
+        for (int64_t k = 0; k < steps; ++k) {
+            const double a = t0 + double(k) * h, b = std::min(a + h, double(seg.t1));
+            const float tm = float(a + double(jitter) * (b - a));
+            const float dt = float(b - a);
+            for (int i = 0; i < n; ++i) {
+                Mix::Entry& e = mix.e[i];
+                e.vol = seg.part[i].vol;
+                e.index = seg.part[i].index;
+                const Volume& v = *e.vol;
                 const Vec3 pa = seg.part[i].ray->at(tm);
-                mix.x[i] = v.emits() ? 0.0f : mix.read(i, pa);
-                if (v.emits()) mix.em[i] = v.emission(pa);
+                e.x = v.emits() ? 0.0f : mix.read(i, pa);
+                if (v.emits()) e.em = v.emission(pa);
                 ++stats.lookups;
             }
             const RGB mu_t = mix.mu_t();
-            const float mu = mu_t[c < 0 ? 0 : c];
-            const bool hit = tau + mu * (b - a) >= target && mu > 0.0f;
-            if (emitted) *emitted += w * mix.emission() * ((hit ? a + (target - tau) / mu : b) - a);
+            const float mu = mu_t[ch];
+            const bool hit = tau + mu * dt >= target && mu > 0.0f;
+            const float t_hit = hit ? float(a + double((target - tau) / mu)) : 0.0f;
+            if (emitted) *emitted += w * mix.emission() * (hit ? float(double(t_hit) - a) : dt);
             if (hit) {
-                out.t = a + (target - tau) / mu;
+                out.t = t_hit;
                 ++stats.real_collisions;
                 const RGB mu_s = mix.mu_s();
-                const float ms = mu_s[c < 0 ? 0 : c];
+                const float ms = mu_s[ch];
                 if (rng.uniform() * mu >= ms) {
                     out.type = FreePath::Absorb;
                     return out;
                 }
                 out.type = FreePath::Scatter;
                 float u = rng.uniform() * ms;
-                out.volume = mix.index[mix.n - 1];
-                for (int i = 0; i < mix.n; ++i) {
-                    u -= mix.mu_s_of(i)[c < 0 ? 0 : c];
+                out.volume = mix.e[n - 1].index;
+                for (int i = 0; i < n; ++i) {
+                    u -= mix.mu_s_of(i)[ch];
                     if (u < 0.0f) {
-                        out.volume = mix.index[i];
+                        out.volume = mix.e[i].index;
                         break;
                     }
                 }
                 return out;
             }
-            tau += mu * (b - a);
+            tau += mu * dt;
         }
     }
     return out;
@@ -150,71 +156,207 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
     if (cfg.ray_marching) return march_free_path(vols, cfg, ray, tmin, tmax, c, w, rng, stats, emitted);
     FreePath out;
     const EventRule rule = cfg.rule;
-    track(vols, ray, tmin, tmax, c, cfg.control, cfg.majorant_scale, rng, stats,
-          [&](float t, const Mix& mix, float mu_bar) {
-              // Emission before the event: the path reached t with weight w.
-              if (emitted && !mix.control) *emitted += w * mix.emission() * (1.0f / mu_bar);
-              const RGB mu_t = mix.mu_t(), mu_s = mix.mu_s();
-              const RGB mu_a = mu_t - mu_s;
-              const RGB mu_n = RGB(mu_bar) - mu_t;
-              const float pa = event_measure(rule, mu_a, w, c), ps = event_measure(rule, mu_s, w, c),
-                          pn = event_measure(rule, mu_n, w, c);
-              const float sum = pa + ps + pn;
-              if (!(sum > 0.0f)) {  // nothing can happen here (e.g. zero weights): pass through
-                  ++stats.null_collisions;
-                  return true;
-              }
-              const float u = rng.uniform() * sum;
-              const bool weighted = rule != EventRule::Analog;
-              if (u < pn) {
-                  ++stats.null_collisions;
-                  if (weighted) {
-                      const float k = sum / (mu_bar * pn);  // 1 / (mu_bar * P_n)
-                      w = w * (mu_n * k);
-                      if (!note_weight(w, stats)) {
-                          out.type = FreePath::Absorb;
-                          out.t = t;
-                          return false;
-                      }
-                  }
-                  return true;
-              }
-              ++stats.real_collisions;
-              out.t = t;
-              if (u < pn + pa) {
-                  out.type = FreePath::Absorb;
-                  if (weighted) {
-                      w = w * (mu_a * (sum / (mu_bar * pa)));
-                      note_weight(w, stats);
-                  }
-                  return false;
-              }
-              out.type = FreePath::Scatter;
-              // Which volume scatters (overlapping volumes may differ in phase function).
-              int pick = 0;
-              float q = 1.0f;
-              if (mix.n > 1) {
-                  float m[kMaxOverlap], total = 0.0f;
-                  for (int i = 0; i < mix.n; ++i) total += (m[i] = event_measure(rule, mix.mu_s_of(i), w, c));
-                  float v = rng.uniform() * total;
-                  pick = mix.n - 1;
-                  for (int i = 0; i < mix.n; ++i) {
-                      if (v < m[i]) {
-                          pick = i;
-                          break;
-                      }
-                      v -= m[i];
-                  }
-                  q = total > 0.0f ? m[pick] / total : 1.0f;
-              }
-              out.volume = mix.index[pick];
-              if (weighted) {
-                  w = w * (mix.mu_s_of(pick) * (sum / (mu_bar * ps * q)));
-                  note_weight(w, stats);
-              }
-              return false;
-          },
-          [](float, const RGB&) { return true; }, emitted != nullptr);
+    const bool weighted = rule != EventRule::Analog;
+    // Weight factors of homogeneous cells passed in closed form, kept in double
+    // until the weight is next used (many cells with nearly equal factors would
+    // bias a float product).
+    double pend[3] = {1.0, 1.0, 1.0};
+    bool pending = false;
+    auto flush = [&] {
+        if (!pending) return;
+        for (int k = 0; k < 3; ++k) w[k] = float(double(w[k]) * pend[k]), pend[k] = 1.0;
+        pending = false;
+    };
+    auto collide = [&](float t, const Mix& mix, float mu_bar) {
+        flush();
+        // Emission before the event: the path reached t with weight w.
+        if (emitted && !mix.control) *emitted += w * mix.emission() * (1.0f / mu_bar);
+        // Coefficients relative to mu_bar (the event probabilities and weights
+        // only need ratios; this keeps them finite at any density).
+        const RGB mu_t = mix.mu_t(), mu_s = mix.mu_s();
+        const RGB m_t(mu_t[0] / mu_bar, mu_t[1] / mu_bar, mu_t[2] / mu_bar);
+        const RGB m_s(mu_s[0] / mu_bar, mu_s[1] / mu_bar, mu_s[2] / mu_bar);
+        const RGB m_a = m_t - m_s;
+        const RGB m_n = RGB(1.0f) - m_t;
+        const float pa = event_measure(rule, m_a, w, c), ps = event_measure(rule, m_s, w, c),
+                    pn = event_measure(rule, m_n, w, c);
+        const float sum = pa + ps + pn;
+        if (!(sum > 0.0f)) {  // nothing can happen here (e.g. zero weights): pass through
+            ++stats.null_collisions;
+            return true;
+        }
+        const float u = rng.uniform() * sum;
+        if (u < pn) {
+            ++stats.null_collisions;
+            if (weighted) {
+                w = w * (m_n * (sum / pn));  // 1 / P_n = sum / pn
+                if (!note_weight(w, stats)) {
+                    out.type = FreePath::Absorb;
+                    out.t = t;
+                    return false;
+                }
+            }
+            return true;
+        }
+        ++stats.real_collisions;
+        out.t = t;
+        if (u < pn + pa) {
+            out.type = FreePath::Absorb;
+            if (weighted) {
+                w = w * (m_a * (sum / pa));
+                note_weight(w, stats);
+            }
+            return false;
+        }
+        out.type = FreePath::Scatter;
+        // Which volume scatters (overlapping volumes may differ in phase function).
+        const int n = mix.size();
+        int pick = 0;
+        float q = 1.0f;
+        if (n > 1) {
+            float total = 0.0f;
+            for (int i = 0; i < n; ++i) total += event_measure(rule, mix.mu_s_of(i), w, c);
+            float v = rng.uniform() * total;
+            pick = n - 1;
+            for (int i = 0; i < n; ++i) {
+                const float m = event_measure(rule, mix.mu_s_of(i), w, c);
+                if (v < m) {
+                    pick = i;
+                    break;
+                }
+                v -= m;
+            }
+            const float mp = event_measure(rule, mix.mu_s_of(pick), w, c);
+            q = total > 0.0f ? mp / total : 1.0f;
+        }
+        out.volume = mix.e[pick].index;
+        if (weighted) {
+            const RGB s_pick = mix.mu_s_of(pick);
+            w = w * (RGB(s_pick[0] / mu_bar, s_pick[1] / mu_bar, s_pick[2] / mu_bar) * (sum / (ps * q)));
+            note_weight(w, stats);
+        }
+        return false;
+    };
+    // A homogeneous stretch of length len (below float resolution, see track), in closed form.
+    auto cell = [&](float t, const CellMedium& m, double len) {
+        const RGB mu_t = m.mu_t(), mu_s = m.mu_s();
+        const int n = m.size();
+        if (c >= 0) {
+            // Channel c stands for all (grey media, or the only channel with weight):
+            // analog free-flight sampling, weights untouched.
+            const double rate = std::max(mu_t[c], 0.0f);
+            if (emitted) *emitted += w * m.emission() * float(expected_length(rate, len));
+            const double x = sample_exp_d(rng, rate);
+            if (!(x < len)) return true;
+            ++stats.real_collisions;
+            out.t = t;
+            const float ms = std::min(std::max(mu_s[c], 0.0f), mu_t[c]);
+            if (rng.uniform() * mu_t[c] >= ms) {
+                out.type = FreePath::Absorb;
+                return false;
+            }
+            out.type = FreePath::Scatter;
+            float total = 0.0f;
+            for (int i = 0; i < n; ++i) total += std::max(m.mu_s_of(i)[c], 0.0f);
+            float v = rng.uniform() * total;
+            out.volume = m.index(n - 1);
+            for (int i = 0; i < n; ++i) {
+                v -= std::max(m.mu_s_of(i)[c], 0.0f);
+                if (v < 0.0f) {
+                    out.volume = m.index(i);
+                    break;
+                }
+            }
+            return false;
+        }
+        // All channels: the distance from a mixture of the channels' exponentials,
+        // q_k ~ |w_k| (one-sample MIS, balance heuristic), so weights stay bounded
+        // and a channel without extinction passes with probability >= q_k.
+        double we[3], q[3], wsum = 0.0, mt[3];  // the weight now, q ~ |weight|
+        for (int k = 0; k < 3; ++k) {
+            we[k] = double(w[k]) * pend[k];
+            wsum += (q[k] = std::abs(we[k]));
+            mt[k] = std::max(double(mu_t[k]), 0.0);
+        }
+        if (!(wsum > 0.0)) return true;  // no weight left: nothing to estimate
+        if (emitted) {
+            const RGB E = m.emission();
+            for (int k = 0; k < 3; ++k) (*emitted)[k] += float(we[k] * E[k] * expected_length(mt[k], len));
+        }
+        for (int k = 0; k < 3; ++k) q[k] /= wsum;
+        const double uc = double(rng.uniform());
+        const int j = uc < q[0] ? 0 : (uc < q[0] + q[1] || q[2] == 0.0 ? 1 : 2);
+        const double x = sample_exp_d(rng, mt[j]);
+        if (!(x < len)) {
+            double tr[3], pass = 0.0, mx = 0.0;
+            for (int k = 0; k < 3; ++k) pass += q[k] * (tr[k] = std::exp(-mt[k] * len));
+            for (int k = 0; k < 3; ++k) {
+                pend[k] *= tr[k] / pass;
+                mx = std::max(mx, std::abs(we[k] * tr[k] / pass));
+            }
+            pending = true;
+            if (!(mx <= kDivergedWeight)) {
+                flush();
+                note_weight(w, stats);  // counts it and zeroes the weight
+                out.type = FreePath::Absorb;
+                out.t = t;
+                return false;
+            }
+            return true;
+        }
+        flush();
+        ++stats.real_collisions;
+        out.t = t;
+        double tr[3], pdf = 0.0, A = 0.0, S = 0.0;
+        for (int k = 0; k < 3; ++k) {
+            tr[k] = std::exp(-mt[k] * x);
+            pdf += q[k] * mt[k] * tr[k];
+            A += q[k] * tr[k] * std::max(double(mu_t[k]) - mu_s[k], 0.0);
+            S += q[k] * tr[k] * std::max(double(mu_s[k]), 0.0);
+        }
+        if (!(A + S > 0.0) || !(pdf > 0.0)) {
+            out.type = FreePath::Absorb;
+            w = RGB(0.0f);
+            return false;
+        }
+        if (double(rng.uniform()) * (A + S) < A) {
+            out.type = FreePath::Absorb;
+            for (int k = 0; k < 3; ++k)
+                w[k] = float(double(w[k]) * tr[k] * std::max(double(mu_t[k]) - mu_s[k], 0.0) / (pdf * (A / (A + S))));
+            note_weight(w, stats);
+            return false;
+        }
+        out.type = FreePath::Scatter;
+        // The scattering volume, chosen by its share of the weighted scattering.
+        auto measure = [&](int i) {
+            const RGB s = m.mu_s_of(i);
+            double r = 0.0;
+            for (int k = 0; k < 3; ++k) r += q[k] * tr[k] * std::max(double(s[k]), 0.0);
+            return r;
+        };
+        int pick = n - 1;
+        double total = 0.0;
+        for (int i = 0; i < n; ++i) total += measure(i);
+        double v = double(rng.uniform()) * total;
+        for (int i = 0; i < n; ++i) {
+            const double mi = measure(i);
+            if (v < mi) {
+                pick = i;
+                break;
+            }
+            v -= mi;
+        }
+        const double qv = total > 0.0 ? measure(pick) / total : 1.0;
+        out.volume = m.index(pick);
+        const RGB sp = m.mu_s_of(pick);
+        for (int k = 0; k < 3; ++k)
+            w[k] = float(double(w[k]) * tr[k] * std::max(double(sp[k]), 0.0) / (pdf * (S / (A + S)) * qv));
+        note_weight(w, stats);
+        return false;
+    };
+    track(vols, ray, tmin, tmax, c, cfg.control, cfg.majorant_scale, rng, stats, collide,
+          [](float, const RGB&) { return true; }, cell, emitted != nullptr);
+    flush();
     return out;
 }
 
@@ -222,21 +364,31 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
 
 namespace {
 
+// Transmittance estimates are kept in double: a ray may pass thousands of
+// homogeneous float cells (see track) with nearly equal factors, and rounding
+// each product to float would bias them systematically.
+struct Estimate3 {
+    double v[3] = {1.0, 1.0, 1.0};
+    double max_abs() const { return std::max(std::abs(v[0]), std::max(std::abs(v[1]), std::abs(v[2]))); }
+    void zero() { v[0] = v[1] = v[2] = 0.0; }
+    RGB rgb() const { return RGB(float(v[0]), float(v[1]), float(v[2])); }
+};
+
 // Unbiased Russian roulette once the estimate is small: survive with 1/2.
-inline bool roulette(RGB& T, int c, Rng& rng, Stats& stats) {
-    const float m = c >= 0 ? std::abs(T[c]) : T.max_abs();
+inline bool roulette(Estimate3& T, int c, Rng& rng, Stats& stats) {
+    const double m = c >= 0 ? std::abs(T.v[c]) : T.max_abs();
     if (!(m <= kDivergedWeight)) {  // non-bounding majorants: ratio weights may grow
         ++stats.diverged;
-        T = RGB(0.0f);
+        T.zero();
         return false;
     }
-    if (m <= 0.0f) return false;
-    if (m < 0.1f) {
+    if (m <= 0.0) return false;
+    if (m < 0.1) {
         if (rng.uniform() < 0.5f) {
-            T = RGB(0.0f);
+            T.zero();
             return false;
         }
-        T *= 2.0f;
+        for (double& x : T.v) x *= 2.0;
     }
     return true;
 }
@@ -248,17 +400,20 @@ RGB march_transmittance(const std::vector<Volume>& vols, float step, const Ray& 
     Segment seg;
     SegmentStream stream(vols, ray, tmin, tmax);
     while (stream.next(seg, stats)) {
-        float h = kInf;
-        for (int i = 0; i < seg.n; ++i) h = std::min(h, step * seg.part[i].vol->voxel_length);
-        for (float a = seg.t0; a < seg.t1; a += h) {
-            const float b = std::min(a + h, seg.t1);
-            const float tm = a + jitter * (b - a);
-            for (int i = 0; i < seg.n; ++i) {
+        const int n = seg.size();
+        double h = kInf;
+        for (int i = 0; i < n; ++i) h = std::min(h, double(step) * seg.part[i].vol->voxel_length);
+        const double t0 = seg.t0, len = double(seg.t1) - t0;
+        const int64_t steps = std::max<int64_t>(1, int64_t(std::ceil(len / h)));  // see march_free_path
+        for (int64_t k = 0; k < steps; ++k) {
+            const double a = t0 + double(k) * h, b = std::min(a + h, double(seg.t1));
+            const float tm = float(a + double(jitter) * (b - a));
+            for (int i = 0; i < n; ++i) {
                 const Volume& v = *seg.part[i].vol;
                 const Vec3 pa = seg.part[i].ray->at(tm);
                 RGB st = v.coeff.sigma_t, ss;
                 if (v.colored()) v.colour_at(pa, st, ss);
-                tau += st * (v.density(pa) * (b - a));
+                tau += clamp_rate(st * v.density(pa)) * float(b - a);
                 ++stats.lookups;
             }
         }
@@ -273,55 +428,83 @@ namespace {
 RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, float majorant_scale, float step,
                       const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats) {
     if (est == ShadowEstimator::RayMarching) return march_transmittance(vols, step, ray, tmin, tmax, rng, stats);
-    RGB T(1.0f);
+    Estimate3 T;
     auto no_segment_hook = [](float, const RGB&) { return true; };
     // Ratio tracking's weight at a tentative collision (also on the residual).
     auto ratio_step = [&](float, const Mix& mix, float mu_bar) {
         ++stats.null_collisions;
-        T = T * ((RGB(mu_bar) - mix.mu_t()) * (1.0f / mu_bar));
+        const RGB mu_t = mix.mu_t();
+        for (int k = 0; k < 3; ++k) T.v[k] *= 1.0 - double(mu_t[k]) / mu_bar;
+        return roulette(T, c, rng, stats);
+    };
+    // A homogeneous stretch (see track): ratio tracking's expected product over
+    // its Poisson number of tentative collisions is exp(-mu_t len), exactly.
+    auto ratio_cell = [&](float, const CellMedium& m, double len) {
+        const RGB mu_t = m.mu_t();
+        for (int k = 0; k < 3; ++k) T.v[k] *= std::exp(-std::max(double(mu_t[k]), 0.0) * len);
         return roulette(T, c, rng, stats);
     };
     switch (est) {
-        case ShadowEstimator::TrackLength:
+        case ShadowEstimator::TrackLength: {
             // Delta tracking to the light; T = 0 at a real collision. Tracking all
             // channels at once, a collision is real for all of them with the
             // smallest channel's probability; the others keep the weight
-            // (mu_bar - mu_t) / (mu_bar (1 - p)) <= 1, so each stays unbiased.
-            track(vols, ray, tmin, tmax, c, ControlMode::None, majorant_scale, rng, stats,
-                  [&](float, const Mix& mix, float mu_bar) {
-                      const RGB mu_t = mix.mu_t();
-                      const float p_real = std::min(std::max(c >= 0 ? mu_t[c] : mu_t.min(), 0.0f) / mu_bar, 1.0f);
-                      if (rng.uniform() < p_real) {
-                          ++stats.real_collisions;
-                          T = RGB(0.0f);
-                          return false;
-                      }
-                      ++stats.null_collisions;
-                      if (c < 0 && p_real > 0.0f) {
-                          T = T * ((RGB(mu_bar) - mu_t) * (1.0f / (mu_bar * (1.0f - p_real))));
-                          return roulette(T, c, rng, stats);
-                      }
-                      return true;
-                  },
-                  no_segment_hook);
-            return T;
+            // (mu_bar - mu_t) / (mu_bar (1 - p)) <= 1, so each stays unbiased
+            // (with p = 0, e.g. a channel without extinction, that is ratio tracking).
+            auto collide = [&](float, const Mix& mix, float mu_bar) {
+                const RGB mu_t = mix.mu_t();
+                const float p_real = std::min(std::max(c >= 0 ? mu_t[c] : mu_t.min(), 0.0f) / mu_bar, 1.0f);
+                if (rng.uniform() < p_real) {
+                    ++stats.real_collisions;
+                    T.zero();
+                    return false;
+                }
+                ++stats.null_collisions;
+                if (c < 0) {
+                    const double k = 1.0 / (1.0 - double(p_real));
+                    for (int j = 0; j < 3; ++j) T.v[j] *= (1.0 - double(mu_t[j]) / mu_bar) * k;
+                    return roulette(T, c, rng, stats);
+                }
+                return true;
+            };
+            // Homogeneous stretch: real with the smallest channel's rate r, else
+            // each channel keeps its expected weight exp(-(mu_t - r) len).
+            auto cell = [&](float, const CellMedium& m, double len) {
+                const RGB mu_t = m.mu_t();
+                const double rate = std::max(double(c >= 0 ? mu_t[c] : mu_t.min()), 0.0);
+                if (sample_exp_d(rng, rate) < len) {
+                    ++stats.real_collisions;
+                    T.zero();
+                    return false;
+                }
+                if (c < 0) {
+                    for (int k = 0; k < 3; ++k) T.v[k] *= std::exp(-(std::max(double(mu_t[k]), 0.0) - rate) * len);
+                    return roulette(T, c, rng, stats);
+                }
+                return true;
+            };
+            track(vols, ray, tmin, tmax, c, ControlMode::None, majorant_scale, rng, stats, collide, no_segment_hook,
+                  cell);
+            return T.rgb();
+        }
         case ShadowEstimator::Ratio:
             track(vols, ray, tmin, tmax, c, ControlMode::None, majorant_scale, rng, stats, ratio_step,
-                  no_segment_hook);
-            return T;
+                  no_segment_hook, ratio_cell);
+            return T.rgb();
         case ShadowEstimator::ResidualRatio:
             // Control in closed form per segment, ratio tracking of the residual.
             track(vols, ray, tmin, tmax, c, ControlMode::ClosedForm, majorant_scale, rng, stats, ratio_step,
                   [&](float len, const RGB& mu_c) {
                       // Exact: no roulette here, it would only add variance to a closed form.
-                      T = T * RGB(std::exp(-mu_c[0] * len), std::exp(-mu_c[1] * len), std::exp(-mu_c[2] * len));
+                      for (int k = 0; k < 3; ++k) T.v[k] *= std::exp(-double(mu_c[k]) * len);
                       // Non-bounding majorants make ratio weights signed: test |T|.
-                      return (c >= 0 ? std::abs(T[c]) : T.max_abs()) > 0.0f;
-                  });
-            return T;
+                      return (c >= 0 ? std::abs(T.v[c]) : T.max_abs()) > 0.0;
+                  },
+                  ratio_cell);
+            return T.rgb();
         default: break;
     }
-    return T;
+    return T.rgb();
 }
 
 }  // namespace

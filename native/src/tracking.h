@@ -3,6 +3,9 @@
 // probabilities (EventRule) and which majorant they step with (plain, or
 // control + residual for decomposition tracking). See shared/docs/methods.md.
 #pragma once
+#include <algorithm>
+#include <cmath>
+#include <limits>
 #include <vector>
 #include "octree.h"
 #include "rng.h"
@@ -25,18 +28,62 @@ struct VolumeRay {
 
 // ------------------------------------------------------------------ segments
 
-constexpr int kMaxOverlap = 16;  // volumes overlapping at one point
+// A vector with room for N elements inline: no heap allocation in the common
+// case, and it grows when more volumes overlap at one point (none is dropped).
+template <class T, int N>
+class SmallVec {
+public:
+    SmallVec() = default;
+    SmallVec(const SmallVec& o) { *this = o; }
+    SmallVec& operator=(const SmallVec& o) {
+        if (this != &o) {
+            resize(o.n_);
+            std::copy(o.data_, o.data_ + o.n_, data_);
+        }
+        return *this;
+    }
+    int size() const { return n_; }
+    void clear() { n_ = 0; }
+    void resize(int n) {
+        if (n > cap_) grow(n);
+        n_ = n;
+    }
+    void push_back(const T& v) {
+        if (n_ == cap_) grow(n_ + 1);
+        data_[n_++] = v;
+    }
+    T& operator[](int i) { return data_[i]; }
+    const T& operator[](int i) const { return data_[i]; }
+
+private:
+    void grow(int n) {
+        const int cap = std::max(n, 2 * cap_);
+        std::vector<T> h(static_cast<size_t>(cap));
+        std::copy(data_, data_ + n_, h.begin());
+        heap_.swap(h);
+        data_ = heap_.data();
+        cap_ = cap;
+    }
+    T local_[N];
+    std::vector<T> heap_;
+    T* data_ = local_;
+    int n_ = 0, cap_ = N;
+};
+
+constexpr int kInlineOverlap = 16;  // volumes overlapping at one point without a heap allocation
+constexpr float kMaxRate = std::numeric_limits<float>::max();  // extinction beyond this (overflow) is opaque alike
 
 // The volumes present along one piece of a ray, with their density bounds there.
 struct Segment {
     float t0, t1;
-    int n = 0;
     struct Part {
         const Volume* vol;
         int index;
         const VolumeRay* ray;
         DensityBounds b;
-    } part[kMaxOverlap];
+    };
+    SmallVec<Part, kInlineOverlap> part;
+    int size() const { return part.size(); }
 };
 
 // Merges the octree walkers of every volume the ray meets into one front-to-back
@@ -63,42 +110,63 @@ private:
 
 // Per-channel reduction of a scalar quantity: one channel c, or the max (c < 0).
 inline float reduce_max(const RGB& v, int c) { return c >= 0 ? v[c] : v.max(); }
+inline RGB clamp_rate(RGB v) {
+    for (int k = 0; k < 3; ++k) v[k] = std::min(v[k], kMaxRate);
+    return v;
+}
 
 // Coefficients at a tentative collision: each part's density share x_i
 // (density, residual density or control density), so that
-// mu_t = sum sigma_t,i x_i and mu_s = sum sigma_s,i x_i.
+// mu_t = sum sigma_t,i x_i and mu_s = sum sigma_s,i x_i (clamped to the
+// largest float: sigma x density may overflow, and such a medium is opaque).
 struct Mix {
-    int n = 0;
+    struct Entry {
+        const Volume* vol;
+        int index;
+        float x;
+        RGB ct, cs;  // coefficients at the point, for volumes with a colour grid
+        RGB em;      // emitters' emission at the point
+    };
+    SmallVec<Entry, kInlineOverlap> e;
     bool control = false;  // a control collision (no lookups; emission is collected at the others)
-    const Volume* vol[kMaxOverlap];
-    int index[kMaxOverlap];
-    float x[kMaxOverlap];
-    RGB ct[kMaxOverlap], cs[kMaxOverlap];  // coefficients at the point, for volumes with a colour grid
-    RGB sig_t(int i) const { return vol[i]->colored() ? ct[i] : vol[i]->coeff.sigma_t; }
-    RGB sig_s(int i) const { return vol[i]->colored() ? cs[i] : vol[i]->coeff.sigma_s; }
+    int size() const { return e.size(); }
+    RGB sig_t(int i) const { return e[i].vol->colored() ? e[i].ct : e[i].vol->coeff.sigma_t; }
+    RGB sig_s(int i) const { return e[i].vol->colored() ? e[i].cs : e[i].vol->coeff.sigma_s; }
     RGB mu_t() const {
         RGB r(0.0f);
-        for (int i = 0; i < n; ++i) r += sig_t(i) * x[i];
-        return r;
+        for (int i = 0; i < size(); ++i) r += sig_t(i) * e[i].x;
+        return clamp_rate(r);
     }
     RGB mu_s() const {
         RGB r(0.0f);
-        for (int i = 0; i < n; ++i) r += sig_s(i) * x[i];
-        return r;
+        for (int i = 0; i < size(); ++i) r += sig_s(i) * e[i].x;
+        return clamp_rate(r);
     }
-    RGB mu_s_of(int i) const { return sig_s(i) * x[i]; }
+    RGB mu_s_of(int i) const { return clamp_rate(sig_s(i) * e[i].x); }
     // Reads part i at pa: its coefficients there if they vary, and returns the density.
     float read(int i, Vec3 pa) {
-        if (vol[i]->colored()) vol[i]->colour_at(pa, ct[i], cs[i]);
-        return vol[i]->density(pa);
+        if (e[i].vol->colored()) e[i].vol->colour_at(pa, e[i].ct, e[i].cs);
+        return e[i].vol->density(pa);
     }
-    RGB em[kMaxOverlap];  // emitters' emission at the point
     RGB emission() const {
         RGB r(0.0f);
-        for (int i = 0; i < n; ++i)
-            if (vol[i]->emits()) r += em[i];
+        for (int i = 0; i < size(); ++i)
+            if (e[i].vol->emits()) r += e[i].em;
         return r;
     }
+};
+
+// The whole medium in a stretch of ray where it is constant (see track): the
+// residual at the point plus, for decomposition tracking, the control.
+struct CellMedium {
+    const Mix& r;
+    const Mix* c;  // control to add, or null
+    int size() const { return r.size(); }
+    int index(int i) const { return r.e[i].index; }
+    RGB mu_s_of(int i) const { return clamp_rate(r.mu_s_of(i) + (c ? c->mu_s_of(i) : RGB(0.0f))); }
+    RGB mu_t() const { return clamp_rate(r.mu_t() + (c ? c->mu_t() : RGB(0.0f))); }
+    RGB mu_s() const { return clamp_rate(r.mu_s() + (c ? c->mu_s() : RGB(0.0f))); }
+    RGB emission() const { return r.emission(); }
 };
 
 enum class ControlMode {
@@ -108,6 +176,12 @@ enum class ControlMode {
 };
 
 inline float sample_exp(Rng& rng, float rate) { return -std::log(1.0f - rng.uniform()) / rate; }
+// Exponential distance in double: rates may be up to the largest float.
+inline double sample_exp_d(Rng& rng, double rate) {
+    return rate > 0.0 ? -std::log(1.0 - double(rng.uniform())) / rate : double(kInf);
+}
+// Expected length travelled in a stretch of length len at extinction rate (closed form).
+inline double expected_length(double rate, double len) { return rate > 0.0 ? -std::expm1(-rate * len) / rate : len; }
 
 // The loop shared by every estimator. Walks the segments, draws exponential
 // tentative collisions with each segment's majorant(s) (restarting at segment
@@ -116,11 +190,19 @@ inline float sample_exp(Rng& rng, float rate) { return -std::log(1.0f - rng.unif
 // control collisions need no lookup, and parts whose bounds are equal (constant
 // density) are never looked up either. With `emitters`, emitting parts raise the
 // residual majorant to their rate and are read at residual collisions (their
-// value is the mask or temperature; they add no extinction). Returns false if a
-// callback stopped it.
-template <class Collide, class OnSegment>
+// value is the mask or temperature; they add no extinction).
+//
+// Positions along the segment are kept in double. Where the majorant is so
+// large that tentative steps fall below the float resolution of t (a dense
+// medium), two events round to the same t: every position in that float cell
+// reads the same coefficients, so the rest of the cell is a homogeneous medium
+// and cell(t, medium, length) passes it in closed form (returns false if it
+// stopped there). That bounds the work per segment by its float cells, at any
+// density, and stays exact for the medium as the lookups see it. Returns false
+// if a callback stopped it.
+template <class Collide, class OnSegment, class Cell>
 bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c, ControlMode cm,
-           float majorant_scale, Rng& rng, Stats& stats, Collide&& collide, OnSegment&& on_segment,
+           float majorant_scale, Rng& rng, Stats& stats, Collide&& collide, OnSegment&& on_segment, Cell&& cell,
            bool emitters = false) {
     SegmentStream stream(vols, ray, tmin, tmax, emitters);
     Segment seg;
@@ -130,55 +212,87 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         const bool use_control = cm != ControlMode::None;
         RGB bound(0.0f), ctl(0.0f);
         float emit_rate = 0.0f;
-        control.n = residual.n = seg.n;
-        for (int i = 0; i < seg.n; ++i) {
+        const int n = seg.size();
+        control.e.resize(n);
+        residual.e.resize(n);
+        for (int i = 0; i < n; ++i) {
             const Segment::Part& p = seg.part[i];
-            control.vol[i] = residual.vol[i] = p.vol;
-            control.index[i] = residual.index[i] = p.index;
+            Mix::Entry& ce = control.e[i];
+            Mix::Entry& re = residual.e[i];
+            ce.vol = re.vol = p.vol;
+            ce.index = re.index = p.index;
             // Defined coefficients for colour-grid parts at control collisions (x = 0 there).
-            control.ct[i] = p.vol->coeff.sigma_t;
-            control.cs[i] = p.vol->coeff.sigma_s;
+            ce.ct = p.vol->coeff.sigma_t;
+            ce.cs = p.vol->coeff.sigma_s;
+            ce.em = RGB(0.0f);
             if (p.vol->emits()) {
                 emit_rate = std::max(emit_rate, p.vol->emitter.rate);
-                control.x[i] = residual.x[i] = 0.0f;  // emitters add no extinction
-                control.em[i] = RGB(0.0f);
+                ce.x = re.x = 0.0f;  // emitters add no extinction
                 continue;
             }
             // A control needs coefficients known without lookups: none where a colour grid varies them.
             const float base = use_control && !p.vol->colored() ? p.b.dmin : 0.0f;
             bound += p.vol->coeff.sigma_t * (p.b.dmax - base);
             ctl += p.vol->coeff.sigma_t * base;
-            control.x[i] = base;
+            ce.x = base;
         }
-        const float mu_r = std::max(majorant_scale * reduce_max(bound, c), emit_rate);
+        bound = clamp_rate(bound);
+        ctl = clamp_rate(ctl);
+        const float mu_r = std::min(std::max(majorant_scale * reduce_max(bound, c), emit_rate), kMaxRate);
         float mu_c = 0.0f;
         if (cm == ControlMode::Tracked) mu_c = reduce_max(ctl, c);
         if (cm == ControlMode::ClosedForm && !on_segment(seg.t1 - seg.t0, ctl)) return false;
 
-        float tr = mu_r > 0.0f ? seg.t0 + sample_exp(rng, mu_r) : kInf;
-        float tc = mu_c > 0.0f ? seg.t0 + sample_exp(rng, mu_c) : kInf;
-        for (;;) {
-            if (tr <= tc) {
-                if (!(tr < seg.t1)) break;
-                for (int i = 0; i < seg.n; ++i) {
-                    const Segment::Part& p = seg.part[i];
-                    const float base = use_control && !p.vol->emits() && !p.vol->colored() ? p.b.dmin : 0.0f;
-                    if (p.b.dmax > p.b.dmin || p.vol->colored()) {
-                        const Vec3 pa = p.ray->at(tr);
-                        if (p.vol->emits()) residual.em[i] = p.vol->emission(pa);
-                        else residual.x[i] = residual.read(i, pa) - base;
-                        ++stats.lookups;
-                    } else {  // constant here: no lookup needed
-                        if (p.vol->emits()) residual.em[i] = p.vol->emitter.at(p.b.dmax);
-                        else residual.x[i] = p.b.dmax - base;
-                    }
+        // Residual coefficients at t (lookups where a part varies).
+        auto eval_residual = [&](float t) {
+            for (int i = 0; i < n; ++i) {
+                const Segment::Part& p = seg.part[i];
+                Mix::Entry& re = residual.e[i];
+                const float base = use_control && !p.vol->emits() && !p.vol->colored() ? p.b.dmin : 0.0f;
+                if (p.b.dmax > p.b.dmin || p.vol->colored()) {
+                    const Vec3 pa = p.ray->at(t);
+                    if (p.vol->emits()) re.em = p.vol->emission(pa);
+                    else re.x = residual.read(i, pa) - base;
+                    ++stats.lookups;
+                } else {  // constant here: no lookup needed
+                    if (p.vol->emits()) re.em = p.vol->emitter.at(p.b.dmax);
+                    else re.x = p.b.dmax - base;
                 }
-                if (!collide(tr, residual, mu_r)) return false;
-                tr += sample_exp(rng, mu_r);
+            }
+        };
+
+        const double t0 = seg.t0, len = double(seg.t1) - t0;
+        double sr = mu_r > 0.0f ? double(sample_exp(rng, mu_r)) : double(kInf);
+        double sc = mu_c > 0.0f ? double(sample_exp(rng, mu_c)) : double(kInf);
+        float last_t = NAN, mix_t = NAN;  // float t of the last event, and where `residual` was read
+        for (;;) {
+            const bool is_residual = sr <= sc;
+            const double s = is_residual ? sr : sc;
+            if (!(s < len)) break;
+            const float t = float(t0 + s);
+            if (t == last_t) {
+                // Below float resolution: the rest of this float cell is homogeneous.
+                if (!(mix_t == t)) {
+                    eval_residual(t);
+                    mix_t = t;
+                }
+                const double upper = 0.5 * (double(t) + double(std::nextafter(t, kInf)));
+                const double end = std::min(len, upper - t0);
+                const CellMedium m{residual, cm == ControlMode::Tracked ? &control : nullptr};
+                if (!cell(t, m, std::max(0.0, end - s))) return false;
+                sr = mu_r > 0.0f ? end + double(sample_exp(rng, mu_r)) : double(kInf);
+                sc = mu_c > 0.0f ? end + double(sample_exp(rng, mu_c)) : double(kInf);
+                continue;
+            }
+            last_t = t;
+            if (is_residual) {
+                eval_residual(t);
+                mix_t = t;
+                if (!collide(t, residual, mu_r)) return false;
+                sr += double(sample_exp(rng, mu_r));
             } else {
-                if (!(tc < seg.t1)) break;
-                if (!collide(tc, control, mu_c)) return false;
-                tc += sample_exp(rng, mu_c);
+                if (!collide(t, control, mu_c)) return false;
+                sc += double(sample_exp(rng, mu_c));
             }
         }
     }
