@@ -39,10 +39,15 @@ METHODS = [
 ]
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6, 1.2], "ref_spp": 256, "cycles_ref_spp": 128,
-              "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000},
+              "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000,
+              "cancel_after": 0.2, "renders": 6, "engine_renders": 4},
     "full": {"res": (160, 90), "budgets": [0.5, 1.0, 2.0, 4.0, 8.0], "ref_spp": 2048, "cycles_ref_spp": 512,
-             "depth_spp": 16, "throughput_spp": 32, "stress_n": 20000},
+             "depth_spp": 16, "throughput_spp": 32, "stress_n": 20000,
+             "cancel_after": 0.5, "renders": 50, "engine_renders": 50},
 }
+CANCEL_SPP = 1_000_000
+CANCEL_TARGET_S = 0.2
+RSS_TARGET_BYTES = 1 << 20
 BOUNCES = 8
 EPS = 0.01  # relative MSE: mean((x - ref)^2 / (ref^2 + EPS))
 
@@ -216,6 +221,63 @@ def throughput(b, desc, costs):
     }
 
 
+def cancel_latency(b, descs):
+    """Per scene: a render at 1e6 spp, cancelled after some sampling; seconds from
+    cancel() until the session is done (all workers stopped)."""
+    out = {}
+    for scene, desc in descs.items():
+        d = dict(desc)
+        d["settings"] = {"max_bounces": BOUNCES, "threads": b.threads, "seed": 1, "tile_size": 16,
+                         "spp": CANCEL_SPP}
+        sess = b.core.Session(d)  # the scene build is not part of the latency
+        sess.start()
+        time.sleep(b.p["cancel_after"])
+        t0 = time.perf_counter()
+        sess.cancel()
+        sess.wait()
+        out[scene] = {"seconds": time.perf_counter() - t0, "sampled_seconds": b.p["cancel_after"],
+                      "done": bool(sess.done)}
+    return out
+
+
+def rss_bytes():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * __import__("os").sysconf("SC_PAGE_SIZE")
+
+
+def repeated_renders(b, scene, desc):
+    """Resident memory after each of many consecutive renders in this one process:
+    core sessions, then the engine through bpy.ops.render.render."""
+    import gc
+    core_rss = []
+    for _ in range(b.p["renders"]):
+        d = dict(desc)
+        d["settings"] = {"max_bounces": BOUNCES, "threads": b.threads, "seed": 1, "tile_size": 16, "spp": 1}
+        sess = b.core.Session(d)
+        sess.start()
+        sess.wait()
+        sess.image()
+        del sess
+        gc.collect()
+        core_rss.append(rss_bytes())
+    import bpy
+    s = b.open(scene)
+    s.render.engine = "NIMBUS"
+    s.nimbus.samples = 1
+    s.render.resolution_percentage = 25
+    engine_rss = []
+    for _ in range(b.p["engine_renders"]):
+        bpy.ops.render.render()
+        gc.collect()
+        engine_rss.append(rss_bytes())
+
+    def growth(rss):  # after the second render: the first ones set up caches and pools
+        return float(max(rss[1:]) - rss[1]) if len(rss) > 1 else 0.0
+    return {"scene": scene, "core_renders": len(core_rss), "engine_renders": len(engine_rss),
+            "core_rss": core_rss, "engine_rss": engine_rss,
+            "core_growth_bytes": growth(core_rss), "engine_growth_bytes": growth(engine_rss)}
+
+
 def stability(n):
     sys.path.insert(0, str(REPO / "tests" / "core"))
     from nimbus import core
@@ -307,6 +369,15 @@ def targets(results):
     t.append(("2 threads at least 1.8x the throughput of 1", tp["scaling_2_over_1"] >= 1.8))
     t.append(("Peak memory at most twice the VDB's in-core size plus image buffers",
               tp["grid_bytes"] + tp["octree_bytes"] + tp["image_bytes"] <= 2 * tp["vdb_bytes"] + tp["image_bytes"]))
+    if results.get("cancel"):
+        worst = max(r["seconds"] for r in results["cancel"].values())
+        t.append((f"Cancel latency at {CANCEL_SPP:.0e} spp, worst over the benchmark scenes, <= {CANCEL_TARGET_S} s "
+                  f"(measured {worst:.3f} s)", worst <= CANCEL_TARGET_S))
+    rr = results.get("renders")
+    if rr:
+        g = max(rr["core_growth_bytes"], rr["engine_growth_bytes"])
+        t.append((f"{rr['core_renders']} core and {rr['engine_renders']} engine renders in one process: resident "
+                  f"memory growth after the second <= 1 MB (measured {g / 1e6:.3f} MB)", g <= RSS_TARGET_BYTES))
     return t
 
 
@@ -369,6 +440,23 @@ def report(out, results, figs, cmd):
           f"- memory: dense grid {tp['grid_bytes'] / 1e6:.2f} MB + octree {tp['octree_bytes'] / 1e6:.2f} MB vs the "
           f"VDB's in-core size {tp['vdb_bytes'] / 1e6:.2f} MB (ratio {tp['memory_ratio']:.2f}); image buffers "
           f"{tp['image_bytes'] / 1e6:.2f} MB", ""]
+    if results.get("cancel"):
+        L += ["## Cancel latency", "", f"Command: `{cmd}`", "",
+              f"Each scene renders at {CANCEL_SPP:,} spp; after some seconds of sampling, `cancel()`; the time is from "
+              "the call until every worker has stopped.", "",
+              "| scene | sampled before cancel, s | cancel to done, s |", "|---|---|---|"]
+        for scene, r in results["cancel"].items():
+            L.append(f"| {scene} | {r['sampled_seconds']:.2f} | {r['seconds']:.4f} |")
+        L.append("")
+    rr = results.get("renders")
+    if rr:
+        L += ["## Consecutive renders in one process", "", f"Command: `{cmd}`", "",
+              f"{rr['scene']}: {rr['core_renders']} core sessions (1 spp), then {rr['engine_renders']} engine renders "
+              "(bpy.ops.render.render, 1 spp, 25 % resolution); resident memory after each.", "",
+              f"- core: first {rr['core_rss'][0] / 1e6:.1f} MB, after the second {rr['core_rss'][1] / 1e6:.1f} MB, "
+              f"growth after the second {rr['core_growth_bytes'] / 1e6:.3f} MB",
+              f"- engine: first {rr['engine_rss'][0] / 1e6:.1f} MB, after the second {rr['engine_rss'][1] / 1e6:.1f} "
+              f"MB, growth after the second {rr['engine_growth_bytes'] / 1e6:.3f} MB", ""]
     L += ["## Stability on stress media", "", f"Command: `{cmd}`", "", f"![stability]({figs['stability']})", "",
           "| medium | method | mean (R G B) | exact | largest weight | NaN/Inf | diverged |", "|---|---|---|---|---|---|---|"]
     for r in results["stability"]:
@@ -402,8 +490,9 @@ def main(argv=None):
     results = {"profile": profile, "date": date, "code": code_version(), "threads": args.threads or "all",
                "res": p["res"], "ref_spp": p["ref_spp"], "cycles_ref_spp": p["cycles_ref_spp"],
                "equal_time_budget": p["budgets"][-1], "scenes": {}}
+    descs = {}
     for scene in scenes:
-        desc = b.export(scene)
+        desc = descs[scene] = b.export(scene)
         ref, cyc, secs, cached = reference(b, scene, desc)
         conv = convergence(b, scene, desc, ref)
         names = [m for m, _ in METHODS] + ["cycles"]
@@ -419,6 +508,10 @@ def main(argv=None):
     costs = b.core.native.unit_costs(dict(cloud, settings={}), 2_000_000 if not args.quick else 500_000)
     results["throughput"] = throughput(b, cloud, costs)
     results["depth_table"] = depth_table(b, cloud, costs) if "cloud" in scenes else []
+    log("cancel latency")
+    results["cancel"] = cancel_latency(b, descs)
+    log("consecutive renders")
+    results["renders"] = repeated_renders(b, "cloud", cloud)
     log("stability")
     results["stability"] = stability(p["stress_n"])
     (out / "results.json").write_text(json.dumps(results, indent=1))

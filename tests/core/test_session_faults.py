@@ -8,10 +8,10 @@ import numpy as np
 from conftest import ROOT, run_python
 from scenes import camera_looking_along_y, grid_volume, scene
 
-# A fog around the camera, with long paths (many bounces per sample). A
-# cancelled render must come back within one sample's work. On the old code
-# cancel was seen only between pixels: one pixel of 1e6 samples here takes
-# far longer than the hang guard. The guard is a thread join with a generous
+# A fog around the camera, with long paths (~100 bounces, ~90 us per sample
+# here). A cancelled render must come back within one sample's work. On the
+# old code cancel was seen only between pixels: one pixel of 1e6 samples here
+# takes about 90 s, far longer than the hang guard. The guard is a thread join with a generous
 # timeout in a fresh process (no timing assertion: it only catches a hang).
 CANCEL_SCRIPT = textwrap.dedent("""
     import json, sys, threading, time
@@ -20,18 +20,19 @@ CANCEL_SCRIPT = textwrap.dedent("""
     from nimbus import core
     from scenes import camera_looking_along_y, grid_volume, scene
     fog = grid_volume(np.ones((24, 24, 24), np.float32), voxel=0.2,
-                      material={{"density": 8.0, "color": (0.99, 0.99, 0.99), "absorption_color": (0, 0, 0)}})
+                      material={{"density": 30.0, "color": (0.99, 0.99, 0.99), "absorption_color": (0, 0, 0)}})
     cam = camera_looking_along_y(distance=0.0, ortho=False)
     out = {{}}
     for mode, extra in (("fixed", {{}}), ("progressive", {{"time_limit": 1000.0}})):
-        s = core.Session(scene([fog], camera=cam, res=(8, 8), world=(1, 1, 1), spp=1000000, max_bounces=200,
+        s = core.Session(scene([fog], camera=cam, res=(8, 8), world=(1, 1, 1), spp=1000000, max_bounces=1000,
                                threads=2, tile_size=8, **extra))
         s.start()
         s.poll(0.5)  # no tile of 1e6 samples finishes in that time: it only lets sampling start
         started = s.seconds > 0
         s.cancel()
-        polled = s.poll(30.0)  # must return at once after cancel
-        waiter = threading.Thread(target=s.wait)
+        # poll must return at once after cancel (the old one waited its whole
+        # timeout), and wait once the workers stop.
+        waiter = threading.Thread(target=lambda: (s.poll(60.0), s.wait()))
         waiter.start()
         waiter.join(20.0)
         if waiter.is_alive():

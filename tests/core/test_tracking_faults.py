@@ -134,32 +134,53 @@ def exact_along(vol, sigma, origin, direction, t0, t1, n=20001):
 CHROMA = {"density": 600.0, "color": (0.9, 0.5, 0.2), "absorption_color": (0.1, 0.4, 0.8)}
 
 
+# In a fresh process for the same reason as the dense box: the old code never returned.
+STALLED_SCRIPT = textwrap.dedent("""
+    import json, os, sys
+    sys.path[:0] = [{tests!r}, os.path.dirname({tests!r})]
+    from nimbus import core
+    from scenes import scene
+    from test_tracking_faults import spike_medium, CHROMA, STALLED_RAY
+    vol = spike_medium(CHROMA)
+    origin, d, t0, t1 = STALLED_RAY
+    n, out = 3000, {{}}
+    sc = scene([vol], octree_depth=1)
+    for e in ("track-length", "ratio", "residual-ratio"):
+        out[e] = core.native.estimate(sc, origin, d, t0, t1, e, -1, n, 11).tolist()
+    out["track-length channel 1"] = core.native.estimate(sc, origin, d, t0, t1, "track-length", 1, n, 12).tolist()
+    for m in ("delta", "decomposition", "spectral", "spectral-decomposition", "weighted-delta"):
+        r = core.native.sample_free_paths(scene([vol], method=m, octree_depth=1), origin, d, t0, t1, n, 21)
+        out[m] = (r["weight"] * (r["event"] == 0)[:, None]).tolist()
+    print("RESULT " + json.dumps(out), flush=True)
+""")
+STALLED_RAY = ((-5.0, 0.03, -0.04), (1.0, 0.0, 0.0), 5.0, 5.0015)  # ~3000 float cells of t
+
+
 def test_stalled_tracking_is_unbiased(core):
+    from conftest import ROOT
     vol = spike_medium(CHROMA)
     sig = np.array(core.native.principled_coefficients(CHROMA["density"], CHROMA["color"],
                                                        CHROMA["absorption_color"])["sigma_t"])
-    origin, d = (-5.0, 0.03, -0.04), (1.0, 0.0, 0.0)
-    t0, t1 = 5.0, 5.0015  # ~3000 float cells of t
+    origin, d, t0, t1 = STALLED_RAY
     exact = exact_along(vol, sig, origin, d, t0, t1)
     assert np.all((exact > 0.05) & (exact < 0.95)), exact
-    sc = scene([vol], octree_depth=1)
-    n = 3000
+    proc = run_python(STALLED_SCRIPT.format(tests=str(ROOT / "tests" / "core")), timeout=300)
+    res = json.loads(next(l for l in reversed(proc.stdout.splitlines()) if l.startswith("RESULT "))[7:])
     # Ratio tracking passes each float cell with its exact factor, so its
-    # spread is tiny: what remains is float rounding, ~6e-8 per cell over
-    # ~3000 cells (a random walk: well below 1e-5 relative).
+    # spread is tiny: what remains is float rounding of positions and
+    # coefficients (~1e-7 relative per cell, a random walk over ~3000 cells).
     floor = 1e-5 * exact
     for e in ("track-length", "ratio", "residual-ratio"):
-        v = core.native.estimate(sc, origin, d, t0, t1, e, -1, n, 11)
+        v = np.array(res[e])
         for ch in range(3):
             check_mean(v[:, ch], exact[ch], f"stalled {e} all-channel ch{ch}", floor[ch])
-    v = core.native.estimate(sc, origin, d, t0, t1, "track-length", 1, n, 12)  # one channel tracked
+    v = np.array(res["track-length channel 1"])  # one channel tracked
     check_mean(v[:, 1], exact[1], "stalled track-length channel 1", floor[1])
     for m in ("delta", "decomposition", "spectral", "spectral-decomposition", "weighted-delta"):
-        r = core.native.sample_free_paths(scene([vol], method=m, octree_depth=1), origin, d, t0, t1, n, 21)
-        w, ev = r["weight"], r["event"]
-        assert np.isfinite(w).all()
+        est = np.array(res[m])  # E[w 1(escape)] = T per channel
+        assert np.isfinite(est).all()
         for ch in range(3):
-            check_mean(w[:, ch] * (ev == 0), exact[ch], f"stalled {m} escape ch{ch}")
+            check_mean(est[:, ch], exact[ch], f"stalled {m} escape ch{ch}")
 
 
 # ---------------------------------------------------------------- overlap (item 4)
