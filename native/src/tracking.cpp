@@ -173,9 +173,8 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
         if (emitted && !mix.control) *emitted += w * mix.emission() * (1.0f / mu_bar);
         // Coefficients relative to mu_bar (the event probabilities and weights
         // only need ratios; this keeps them finite at any density).
-        const RGB mu_t = mix.mu_t(), mu_s = mix.mu_s();
-        const RGB m_t(mu_t[0] / mu_bar, mu_t[1] / mu_bar, mu_t[2] / mu_bar);
-        const RGB m_s(mu_s[0] / mu_bar, mu_s[1] / mu_bar, mu_s[2] / mu_bar);
+        const float inv = 1.0f / mu_bar;
+        const RGB m_t = mix.mu_t() * inv, m_s = mix.mu_s() * inv;
         const RGB m_a = m_t - m_s;
         const RGB m_n = RGB(1.0f) - m_t;
         const float pa = event_measure(rule, m_a, w, c), ps = event_measure(rule, m_s, w, c),
@@ -231,8 +230,7 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
         }
         out.volume = mix.e[pick].index;
         if (weighted) {
-            const RGB s_pick = mix.mu_s_of(pick);
-            w = w * (RGB(s_pick[0] / mu_bar, s_pick[1] / mu_bar, s_pick[2] / mu_bar) * (sum / (ps * q)));
+            w = w * (mix.mu_s_of(pick) * inv * (sum / (ps * q)));
             note_weight(w, stats);
         }
         return false;
@@ -434,7 +432,8 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
     auto ratio_step = [&](float, const Mix& mix, float mu_bar) {
         ++stats.null_collisions;
         const RGB mu_t = mix.mu_t();
-        for (int k = 0; k < 3; ++k) T.v[k] *= 1.0 - double(mu_t[k]) / mu_bar;
+        const double inv = 1.0 / mu_bar;
+        for (int k = 0; k < 3; ++k) T.v[k] *= 1.0 - double(mu_t[k]) * inv;
         return roulette(T, c, rng, stats);
     };
     // A homogeneous stretch (see track): ratio tracking's expected product over
@@ -461,8 +460,8 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
                 }
                 ++stats.null_collisions;
                 if (c < 0) {
-                    const double k = 1.0 / (1.0 - double(p_real));
-                    for (int j = 0; j < 3; ++j) T.v[j] *= (1.0 - double(mu_t[j]) / mu_bar) * k;
+                    const double inv = 1.0 / mu_bar, k = 1.0 / (1.0 - double(p_real));
+                    for (int j = 0; j < 3; ++j) T.v[j] *= (1.0 - double(mu_t[j]) * inv) * k;
                     return roulette(T, c, rng, stats);
                 }
                 return true;

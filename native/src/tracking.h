@@ -70,6 +70,14 @@ private:
     int n_ = 0, cap_ = N;
 };
 
+#if defined(__GNUC__)
+#define NIMBUS_INLINE __attribute__((always_inline))
+#define NIMBUS_COLD __attribute__((noinline, cold))
+#else
+#define NIMBUS_INLINE
+#define NIMBUS_COLD
+#endif
+
 constexpr int kInlineOverlap = 16;  // volumes overlapping at one point without a heap allocation
 constexpr float kMaxRate = std::numeric_limits<float>::max();  // extinction beyond this (overflow) is opaque alike
 
@@ -132,19 +140,19 @@ struct Mix {
     int size() const { return e.size(); }
     RGB sig_t(int i) const { return e[i].vol->colored() ? e[i].ct : e[i].vol->coeff.sigma_t; }
     RGB sig_s(int i) const { return e[i].vol->colored() ? e[i].cs : e[i].vol->coeff.sigma_s; }
-    RGB mu_t() const {
+    NIMBUS_INLINE RGB mu_t() const {
         RGB r(0.0f);
         for (int i = 0; i < size(); ++i) r += sig_t(i) * e[i].x;
         return clamp_rate(r);
     }
-    RGB mu_s() const {
+    NIMBUS_INLINE RGB mu_s() const {
         RGB r(0.0f);
         for (int i = 0; i < size(); ++i) r += sig_s(i) * e[i].x;
         return clamp_rate(r);
     }
     RGB mu_s_of(int i) const { return clamp_rate(sig_s(i) * e[i].x); }
     // Reads part i at pa: its coefficients there if they vary, and returns the density.
-    float read(int i, Vec3 pa) {
+    NIMBUS_INLINE float read(int i, Vec3 pa) {
         if (e[i].vol->colored()) e[i].vol->colour_at(pa, e[i].ct, e[i].cs);
         return e[i].vol->density(pa);
     }
@@ -243,8 +251,8 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         if (cm == ControlMode::Tracked) mu_c = reduce_max(ctl, c);
         if (cm == ControlMode::ClosedForm && !on_segment(seg.t1 - seg.t0, ctl)) return false;
 
-        // Residual coefficients at t (lookups where a part varies).
-        auto eval_residual = [&](float t) {
+        // Residual coefficients at t (lookups where a part varies). Inlined: it is the hot loop.
+        auto eval_residual = [&](float t) NIMBUS_INLINE {
             for (int i = 0; i < n; ++i) {
                 const Segment::Part& p = seg.part[i];
                 Mix::Entry& re = residual.e[i];
@@ -261,25 +269,32 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             }
         };
 
-        const double t0 = seg.t0, len = double(seg.t1) - t0;
-        double sr = mu_r > 0.0f ? double(sample_exp(rng, mu_r)) : double(kInf);
-        double sc = mu_c > 0.0f ? double(sample_exp(rng, mu_c)) : double(kInf);
+        // Event positions in double (absolute t: one add and one conversion on the critical path).
+        const double t0 = seg.t0, t1 = seg.t1;
+        double sr = mu_r > 0.0f ? t0 + double(sample_exp(rng, mu_r)) : double(kInf);
+        double sc = mu_c > 0.0f ? t0 + double(sample_exp(rng, mu_c)) : double(kInf);
         float last_t = NAN, mix_t = NAN;  // float t of the last event, and where `residual` was read
+        // Below float resolution: the rest of this float cell is homogeneous.
+        // Out of line and cold: dense media only, kept out of the hot loop.
+        // Returns the cell's end in `end`, or false if the callback stopped.
+        auto stalled = [&](float t, double s, double& end) NIMBUS_COLD {
+            if (!(mix_t == t)) {
+                eval_residual(t);
+                mix_t = t;
+            }
+            const double upper = 0.5 * (double(t) + double(std::nextafter(t, kInf)));
+            end = std::min(t1, upper);
+            const CellMedium m{residual, cm == ControlMode::Tracked ? &control : nullptr};
+            return cell(t, m, std::max(0.0, end - s));
+        };
         for (;;) {
             const bool is_residual = sr <= sc;
             const double s = is_residual ? sr : sc;
-            if (!(s < len)) break;
-            const float t = float(t0 + s);
+            if (!(s < t1)) break;
+            const float t = float(s);
             if (t == last_t) {
-                // Below float resolution: the rest of this float cell is homogeneous.
-                if (!(mix_t == t)) {
-                    eval_residual(t);
-                    mix_t = t;
-                }
-                const double upper = 0.5 * (double(t) + double(std::nextafter(t, kInf)));
-                const double end = std::min(len, upper - t0);
-                const CellMedium m{residual, cm == ControlMode::Tracked ? &control : nullptr};
-                if (!cell(t, m, std::max(0.0, end - s))) return false;
+                double end;
+                if (!stalled(t, s, end)) return false;
                 sr = mu_r > 0.0f ? end + double(sample_exp(rng, mu_r)) : double(kInf);
                 sc = mu_c > 0.0f ? end + double(sample_exp(rng, mu_c)) : double(kInf);
                 continue;
