@@ -125,8 +125,10 @@ inline RGB clamp_rate(RGB v) {
 
 // Coefficients at a tentative collision: each part's density share x_i
 // (density, residual density or control density), so that
-// mu_t = sum sigma_t,i x_i and mu_s = sum sigma_s,i x_i (clamped to the
-// largest float: sigma x density may overflow, and such a medium is opaque).
+// mu_t = sum sigma_t,i x_i and mu_s = sum sigma_s,i x_i (with `clamp`, at
+// most the largest float: sigma x density may overflow, and such a medium is
+// opaque; track sets it only for segments whose bounds overflow, as the
+// clamp costs a few percent in the hot loop).
 struct Mix {
     struct Entry {
         const Volume* vol;
@@ -137,20 +139,21 @@ struct Mix {
     };
     SmallVec<Entry, kInlineOverlap> e;
     bool control = false;  // a control collision (no lookups; emission is collected at the others)
+    bool clamp = true;
     int size() const { return e.size(); }
     RGB sig_t(int i) const { return e[i].vol->colored() ? e[i].ct : e[i].vol->coeff.sigma_t; }
     RGB sig_s(int i) const { return e[i].vol->colored() ? e[i].cs : e[i].vol->coeff.sigma_s; }
     NIMBUS_INLINE RGB mu_t() const {
         RGB r(0.0f);
         for (int i = 0; i < size(); ++i) r += sig_t(i) * e[i].x;
-        return clamp_rate(r);
+        return clamp ? clamp_rate(r) : r;
     }
     NIMBUS_INLINE RGB mu_s() const {
         RGB r(0.0f);
         for (int i = 0; i < size(); ++i) r += sig_s(i) * e[i].x;
-        return clamp_rate(r);
+        return clamp ? clamp_rate(r) : r;
     }
-    RGB mu_s_of(int i) const { return clamp_rate(sig_s(i) * e[i].x); }
+    RGB mu_s_of(int i) const { return clamp ? clamp_rate(sig_s(i) * e[i].x) : sig_s(i) * e[i].x; }
     // Reads part i at pa: its coefficients there if they vary, and returns the density.
     NIMBUS_INLINE float read(int i, Vec3 pa) {
         if (e[i].vol->colored()) e[i].vol->colour_at(pa, e[i].ct, e[i].cs);
@@ -244,6 +247,8 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             ctl += p.vol->coeff.sigma_t * base;
             ce.x = base;
         }
+        // Coefficients along the segment are at most these bounds: clamp them only if the bounds overflow.
+        residual.clamp = control.clamp = !(std::max(bound.max(), ctl.max()) < kMaxRate);
         bound = clamp_rate(bound);
         ctl = clamp_rate(ctl);
         const float mu_r = std::min(std::max(majorant_scale * reduce_max(bound, c), emit_rate), kMaxRate);
