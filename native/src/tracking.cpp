@@ -362,31 +362,56 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
 
 namespace {
 
-// Transmittance estimates are kept in double: a ray may pass thousands of
-// homogeneous float cells (see track) with nearly equal factors, and rounding
-// each product to float would bias them systematically.
+// A transmittance estimate per channel. Once a homogeneous float cell was
+// passed in closed form (see track), factors are collected in double until
+// roulette needs the value or the ray ends: a ray may pass thousands of such
+// cells with nearly equal factors, and rounding each product to float would
+// bias it systematically. Elsewhere the hot loop stays in float.
 struct Estimate3 {
-    double v[3] = {1.0, 1.0, 1.0};
-    double max_abs() const { return std::max(std::abs(v[0]), std::max(std::abs(v[1]), std::abs(v[2]))); }
-    void zero() { v[0] = v[1] = v[2] = 0.0; }
-    RGB rgb() const { return RGB(float(v[0]), float(v[1]), float(v[2])); }
+    float v[3] = {1.0f, 1.0f, 1.0f};
+    double pend[3] = {1.0, 1.0, 1.0};
+    bool pending = false;
+    void merge() {
+        if (!pending) return;
+        for (int k = 0; k < 3; ++k) v[k] = float(double(v[k]) * pend[k]), pend[k] = 1.0;
+        pending = false;
+    }
+    float max_abs() const { return std::max(std::abs(v[0]), std::max(std::abs(v[1]), std::abs(v[2]))); }
+    void zero() {
+        v[0] = v[1] = v[2] = 0.0f;
+        pend[0] = pend[1] = pend[2] = 1.0;
+        pending = false;
+    }
+    RGB rgb() {
+        merge();
+        return RGB(v[0], v[1], v[2]);
+    }
 };
 
 // Unbiased Russian roulette once the estimate is small: survive with 1/2.
 inline bool roulette(Estimate3& T, int c, Rng& rng, Stats& stats) {
-    const double m = c >= 0 ? std::abs(T.v[c]) : T.max_abs();
+    float m;
+    if (T.pending) {  // judged on the estimate with its pending factors
+        double d = 0.0;
+        for (int k = 0; k < 3; ++k)
+            if (c < 0 || k == c) d = std::max(d, std::abs(double(T.v[k]) * T.pend[k]));
+        m = float(d);
+        if (m >= 0.1f && m <= kDivergedWeight) return true;
+        T.merge();
+    }
+    m = c >= 0 ? std::abs(T.v[c]) : T.max_abs();
     if (!(m <= kDivergedWeight)) {  // non-bounding majorants: ratio weights may grow
         ++stats.diverged;
         T.zero();
         return false;
     }
-    if (m <= 0.0) return false;
-    if (m < 0.1) {
+    if (m <= 0.0f) return false;
+    if (m < 0.1f) {
         if (rng.uniform() < 0.5f) {
             T.zero();
             return false;
         }
-        for (double& x : T.v) x *= 2.0;
+        for (float& x : T.v) x *= 2.0f;
     }
     return true;
 }
@@ -432,15 +457,20 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
     auto ratio_step = [&](float, const Mix& mix, float mu_bar) {
         ++stats.null_collisions;
         const RGB mu_t = mix.mu_t();
-        const double inv = 1.0 / mu_bar;
-        for (int k = 0; k < 3; ++k) T.v[k] *= 1.0 - double(mu_t[k]) * inv;
+        const float inv = 1.0f / mu_bar;
+        if (T.pending) {  // inside a run of float cells: stay in double
+            for (int k = 0; k < 3; ++k) T.pend[k] *= 1.0 - double(mu_t[k]) * inv;
+        } else {
+            for (int k = 0; k < 3; ++k) T.v[k] *= 1.0f - mu_t[k] * inv;
+        }
         return roulette(T, c, rng, stats);
     };
     // A homogeneous stretch (see track): ratio tracking's expected product over
     // its Poisson number of tentative collisions is exp(-mu_t len), exactly.
     auto ratio_cell = [&](float, const CellMedium& m, double len) {
         const RGB mu_t = m.mu_t();
-        for (int k = 0; k < 3; ++k) T.v[k] *= std::exp(-std::max(double(mu_t[k]), 0.0) * len);
+        for (int k = 0; k < 3; ++k) T.pend[k] *= std::exp(-std::max(double(mu_t[k]), 0.0) * len);
+        T.pending = true;
         return roulette(T, c, rng, stats);
     };
     switch (est) {
@@ -460,8 +490,12 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
                 }
                 ++stats.null_collisions;
                 if (c < 0) {
-                    const double inv = 1.0 / mu_bar, k = 1.0 / (1.0 - double(p_real));
-                    for (int j = 0; j < 3; ++j) T.v[j] *= (1.0 - double(mu_t[j]) * inv) * k;
+                    const float inv = 1.0f / mu_bar, k = 1.0f / (1.0f - p_real);
+                    if (T.pending) {  // inside a run of float cells: stay in double
+                        for (int j = 0; j < 3; ++j) T.pend[j] *= (1.0 - double(mu_t[j]) * inv) * k;
+                    } else {
+                        for (int j = 0; j < 3; ++j) T.v[j] *= (1.0f - mu_t[j] * inv) * k;
+                    }
                     return roulette(T, c, rng, stats);
                 }
                 return true;
@@ -477,7 +511,8 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
                     return false;
                 }
                 if (c < 0) {
-                    for (int k = 0; k < 3; ++k) T.v[k] *= std::exp(-(std::max(double(mu_t[k]), 0.0) - rate) * len);
+                    for (int k = 0; k < 3; ++k) T.pend[k] *= std::exp(-(std::max(double(mu_t[k]), 0.0) - rate) * len);
+                    T.pending = true;
                     return roulette(T, c, rng, stats);
                 }
                 return true;
@@ -495,9 +530,10 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
             track(vols, ray, tmin, tmax, c, ControlMode::ClosedForm, majorant_scale, rng, stats, ratio_step,
                   [&](float len, const RGB& mu_c) {
                       // Exact: no roulette here, it would only add variance to a closed form.
-                      for (int k = 0; k < 3; ++k) T.v[k] *= std::exp(-double(mu_c[k]) * len);
+                      T.merge();
+                      for (int k = 0; k < 3; ++k) T.v[k] *= std::exp(-mu_c[k] * len);
                       // Non-bounding majorants make ratio weights signed: test |T|.
-                      return (c >= 0 ? std::abs(T.v[c]) : T.max_abs()) > 0.0;
+                      return (c >= 0 ? std::abs(T.v[c]) : T.max_abs()) > 0.0f;
                   },
                   ratio_cell);
             return T.rgb();
