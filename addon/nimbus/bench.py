@@ -372,7 +372,7 @@ def targets(results):
     if results.get("cancel"):
         worst = max(r["seconds"] for r in results["cancel"].values())
         t.append((f"Cancel latency at {CANCEL_SPP:.0e} spp, worst over the benchmark scenes, <= {CANCEL_TARGET_S} s "
-                  f"(measured {worst:.3f} s)", worst <= CANCEL_TARGET_S))
+                  f"(measured {worst:.4f} s)", worst <= CANCEL_TARGET_S))
     rr = results.get("renders")
     if rr:
         g = max(rr["core_growth_bytes"], rr["engine_growth_bytes"])

@@ -33,7 +33,7 @@ struct OctreeParams {
     float visit_cost = 4.0f;     // node visit / lookup cost: the benchmark measures ~60 ns vs ~14 ns
     size_t max_nodes = 1 << 24;  // memory guard
     bool nearest = false;        // the volume reads cell floor(p) (a domain mask), not trilinear
-    const BuildProgress* progress = nullptr;  // cancel: check() is called every few ms of building
+    const BuildProgress* progress = nullptr;  // cancel: check() per pyramid slice and every 1024 nodes built
 };
 
 class Octree {

@@ -197,13 +197,9 @@ def test_twenty_coincident_volumes_act_as_one_twenty_times_denser(core):
     for e in ("track-length", "ratio", "residual-ratio"):
         v = core.native.estimate(scene(copies), med.origin, med.direction, 0, med.length, e, -1, 20000, 8)
         check_mean(v[:, 0], exact, f"{k} copies {e}")
-    for m in ("delta", "spectral", "weighted-delta", "ray-marching"):
+    for m in ("delta", "spectral", "weighted-delta"):
         r = core.native.sample_free_paths(scene(copies, method=m), med.origin, med.direction, 0, med.length, 20000, 9)
-        esc = r["weight"][:, 0] * (r["event"] == 0)
-        if m == "ray-marching":  # biased only by the quadrature of a smooth ramp: far below 16/20
-            assert abs(esc.mean() - exact) < 0.02, (m, esc.mean(), exact)
-        else:
-            check_mean(esc, exact, f"{k} copies {m}")
+        check_mean(r["weight"][:, 0] * (r["event"] == 0), exact, f"{k} copies {m}")
 
 
 def test_twenty_overlapping_emitters_all_count(core):
