@@ -178,6 +178,7 @@ py::dict stats_dict(const Stats& s) {
     d["scatter_events"] = s.scatter_events;
     d["nonfinite"] = s.nonfinite;
     d["diverged"] = s.diverged;
+    d["empty_pixels"] = s.empty_pixels;
     return d;
 }
 

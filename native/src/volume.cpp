@@ -110,6 +110,7 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, 
     p.sigma_max = v.emits() ? v.emitter.rate : v.coeff.sigma_t.max();
     p.world_scale = v.voxel_length;
     p.nearest = v.nearest;
+    p.progress = progress;  // the octree build checks for cancel as it goes
     auto t0 = std::chrono::steady_clock::now();
     v.octree = Octree(v.grid, p);
     v.build_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
