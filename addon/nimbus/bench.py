@@ -40,13 +40,14 @@ METHODS = [
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6, 1.2], "ref_spp": 256, "cycles_ref_spp": 128,
               "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000,
-              "cancel_after": 0.2, "renders": 6, "engine_renders": 4},
+              "cancel_after": 0.2, "renders": 6, "engine_renders": 4, "load_grid": 96},
     "full": {"res": (160, 90), "budgets": [0.5, 1.0, 2.0, 4.0, 8.0], "ref_spp": 2048, "cycles_ref_spp": 512,
              "depth_spp": 16, "throughput_spp": 32, "stress_n": 20000,
-             "cancel_after": 0.5, "renders": 50, "engine_renders": 50},
+             "cancel_after": 0.5, "renders": 50, "engine_renders": 50, "load_grid": 320},
 }
 CANCEL_SPP = 1_000_000
 CANCEL_TARGET_S = 0.2
+LOAD_CANCEL_TARGET_S = 1.0  # loading and building check for cancel at least once a second
 RSS_TARGET_BYTES = 1 << 20
 BOUNCES = 8
 EPS = 0.01  # relative MSE: mean((x - ref)^2 / (ref^2 + EPS))
@@ -240,6 +241,48 @@ def cancel_latency(b, descs):
     return out
 
 
+def load_cancel(b, descs):
+    """Cancel while loading and building: per benchmark scene and for a generated dense grid
+    (load_grid^3 voxels, large enough that reading and the octree build take a while), the
+    full load time, then a load cancelled halfway through it: seconds from cancel() until
+    the loader is done, and the progress the loader reported before."""
+    big = CACHE / f"load_{b.p['load_grid']}.vdb"
+    if not big.exists():
+        n = b.p["load_grid"]
+        x = np.linspace(-1.0, 1.0, n, dtype=np.float32)
+        r2 = x[:, None, None] ** 2 + x[None, :, None] ** 2 + x[None, None, :] ** 2
+        dens = np.clip(1.0 - r2, 0.0, None) * (1.0 + 0.5 * np.sin(17.0 * x)[:, None, None])
+        CACHE.mkdir(parents=True, exist_ok=True)
+        b.core.native.write_vdb(str(big), {"density": dens.astype(np.float32)}, np.diag([2.0 / n] * 3 + [1.0]))
+    cases = dict(descs)
+    cases[f"dense {b.p['load_grid']}^3 grid"] = dict(
+        next(iter(descs.values())), volumes=[{"name": "dense", "filepath": str(big), "grid": "density"}])
+    out = {}
+    for name, desc in cases.items():
+        d = dict(desc, settings={"threads": b.threads, "spp": 1})
+        t0 = time.perf_counter()
+        loader = b.core.SceneLoader(d)
+        while not loader.wait(0.005):
+            pass
+        full = time.perf_counter() - t0
+        loader = b.core.SceneLoader(d)
+        time.sleep(0.5 * full)
+        seen = (float(loader.progress), str(loader.stage))
+        t1 = time.perf_counter()
+        loader.cancel()
+        while not loader.wait(0.001):
+            pass
+        latency = time.perf_counter() - t1
+        try:
+            loader.scene()
+            cancelled = False  # it finished before the cancel arrived
+        except b.core.Cancelled:
+            cancelled = True
+        out[name] = {"load_seconds": full, "cancel_seconds": latency, "cancelled": cancelled,
+                     "progress_at_cancel": seen[0], "stage_at_cancel": seen[1]}
+    return out
+
+
 def rss_bytes():
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * __import__("os").sysconf("SC_PAGE_SIZE")
@@ -373,6 +416,11 @@ def targets(results):
         worst = max(r["seconds"] for r in results["cancel"].values())
         t.append((f"Cancel latency at {CANCEL_SPP:.0e} spp, worst over the benchmark scenes, <= {CANCEL_TARGET_S} s "
                   f"(measured {worst:.4f} s)", worst <= CANCEL_TARGET_S))
+    lc = results.get("load_cancel")
+    if lc:
+        worst = max(r["cancel_seconds"] for r in lc.values())
+        t.append((f"Cancel while loading and building, worst over the benchmark scenes and a dense grid, <= "
+                  f"{LOAD_CANCEL_TARGET_S} s (measured {worst:.4f} s)", worst <= LOAD_CANCEL_TARGET_S))
     rr = results.get("renders")
     if rr:
         g = max(rr["core_growth_bytes"], rr["engine_growth_bytes"])
@@ -448,6 +496,17 @@ def report(out, results, figs, cmd):
         for scene, r in results["cancel"].items():
             L.append(f"| {scene} | {r['sampled_seconds']:.2f} | {r['seconds']:.4f} |")
         L.append("")
+    lc = results.get("load_cancel")
+    if lc:
+        L += ["## Cancel while loading", "", f"Command: `{cmd}`", "",
+              "Each scene loads once to measure its load time (VDB reads, octree builds), then loads again and is "
+              "cancelled halfway through that time; the time is from `cancel()` until the loader is done.", "",
+              "| scene | load, s | cancel to done, s | cancelled | progress at cancel | stage at cancel |",
+              "|---|---|---|---|---|---|"]
+        for scene, r in lc.items():
+            L.append(f"| {scene} | {r['load_seconds']:.3f} | {r['cancel_seconds']:.4f} | {r['cancelled']} | "
+                     f"{r['progress_at_cancel']:.2f} | {r['stage_at_cancel']} |")
+        L.append("")
     rr = results.get("renders")
     if rr:
         L += ["## Consecutive renders in one process", "", f"Command: `{cmd}`", "",
@@ -510,6 +569,8 @@ def main(argv=None):
     results["depth_table"] = depth_table(b, cloud, costs) if "cloud" in scenes else []
     log("cancel latency")
     results["cancel"] = cancel_latency(b, descs)
+    log("cancel while loading")
+    results["load_cancel"] = load_cancel(b, descs)
     log("consecutive renders")
     results["renders"] = repeated_renders(b, "cloud", cloud)
     log("stability")

@@ -29,6 +29,26 @@ MAX_TIME_LIMIT = 7 * 24 * 3600.0
 
 
 # ---------------------------------------------------------------------------- camera
+def inverse4(m):
+    """The inverse of a 4x4 matrix by Gauss-Jordan elimination with partial pivoting, in
+    Python: numpy.linalg would run OpenBLAS' thread pool, which a fork elsewhere in the
+    process (the core's contained VDB reader, loading in the background while the view
+    draws) shuts down under it, and the draw would hang."""
+    a = [list(map(float, row)) + [1.0 if i == j else 0.0 for j in range(4)] for i, row in enumerate(m)]
+    for col in range(4):
+        pivot = max(range(col, 4), key=lambda r: abs(a[r][col]))
+        if a[pivot][col] == 0.0:
+            raise ValueError("the view matrix is singular")
+        a[col], a[pivot] = a[pivot], a[col]
+        inv = 1.0 / a[col][col]
+        a[col] = [v * inv for v in a[col]]
+        for r in range(4):
+            if r != col and a[r][col] != 0.0:
+                f = a[r][col]
+                a[r] = [x - f * y for x, y in zip(a[r], a[col])]
+    return np.array([row[4:] for row in a])
+
+
 def view_camera(view_matrix, window_matrix):
     """The core camera for a view: `view_matrix` (world -> view, RegionView3D.view_matrix)
     and `window_matrix` (view -> clip, OpenGL conventions, RegionView3D.window_matrix).
@@ -43,8 +63,8 @@ def view_camera(view_matrix, window_matrix):
     P = np.array([list(r) for r in window_matrix], dtype=float)
     if V.shape != (4, 4) or P.shape != (4, 4):
         raise ValueError("view and window matrices must be 4x4")
-    to_world = np.linalg.inv(V)
-    unproject_m = np.linalg.inv(P)
+    to_world = inverse4(V)
+    unproject_m = inverse4(P)
 
     def unproject(x, y, z):
         p = unproject_m @ np.array([x, y, z, 1.0])

@@ -167,9 +167,10 @@ def _volume_file(ob, volume, depsgraph, warnings):
     return path
 
 
-# OpenVDB value types: the core reads density and temperature from scalar grids, colour also from vectors.
-SCALAR_TYPES = ("float", "double")
-VECTOR_TYPES = ("vec3s", "vec3d")
+# OpenVDB value types: the core reads density and temperature from scalar grids (integer and
+# boolean grids too, as Cycles does), colour also from vectors.
+SCALAR_TYPES = ("float", "double", "int32", "int64", "bool", "mask")
+VECTOR_TYPES = ("vec3s", "vec3d", "vec3i")
 
 
 def _used_grids(closures):
@@ -197,13 +198,12 @@ def _resolve_grids(ob, closures, requested, types, path, warnings):
     for g, what in used.items():
         ok = SCALAR_TYPES + VECTOR_TYPES if what == "colour" else SCALAR_TYPES
         if g in types and types[g] not in ok:
-            need = "a float or vector grid" if what == "colour" else "a float grid"
+            need = "a scalar or vector grid" if what == "colour" else "a scalar grid (float, double, int, bool)"
             warnings.error(f"volume '{ob.name}': the material reads grid '{g}' as {what}, but in {name} it "
                            f"holds {types[g]} values ({what} needs {need}); the volume is not rendered")
             return None
-    # The core reads a domain grid as a scalar unless it is a colour grid.
-    domain = [g for g in requested if types.get(g) in SCALAR_TYPES or
-              (used.get(g) == "colour" and types.get(g) in VECTOR_TYPES)]
+    # Every requested grid the core can read makes the box (a vector grid by its components').
+    domain = [g for g in requested if types.get(g) in SCALAR_TYPES + VECTOR_TYPES]
     for c in closures:
         if c.get("color_grid") and c["color_grid"] not in types:
             c["color_grid"] = ""  # Cycles: a missing colour attribute leaves the colour as it is
@@ -245,7 +245,7 @@ def export_volumes(inst, depsgraph, warnings):
     return [{
         "name": ob.name,
         "filepath": path,
-        "grid": domain[0],
+        "grid": next((g for g in domain if types[g] in SCALAR_TYPES), domain[0]),
         "domain_grids": domain,
         "matrix": matrix_rows(inst.matrix_world),
         "density_scale": object_density_scale(volume, inst.matrix_world),
