@@ -72,25 +72,24 @@ RGB escaped_radiance(const Scene& scene, Vec3 d) {
 
 }  // namespace
 
+int path_channel(const Scene& scene, Rng& rng, RGB& w) {
+    w = RGB(1.0f);
+    if (!scene.chromatic) return 0;
+    if (scene.plan.spectral) return -1;
+    const int c = std::min(int(rng.uniform() * 3.0f), 2);
+    w = RGB(0.0f);
+    w[c] = 3.0f;
+    return c;
+}
+
 PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats,
                                const std::atomic<bool>* cancel) {
     ++stats.paths;
     float tmin, tmax;
     Ray ray = scene.camera.generate(u, v, tmin, tmax, &rng);
 
-    // Model no more than the scene needs: grey media track one channel that
-    // stands for all three; chromatic media either track one channel per path
-    // (chosen uniformly, weighted by 3: delta tracking's baseline) or all three
-    // at once with per-channel weights (spectral tracking).
-    int c = 0;
-    RGB w(1.0f);
-    if (scene.chromatic && !scene.plan.spectral) {
-        c = std::min(int(rng.uniform() * 3.0f), 2);
-        w = RGB(0.0f);
-        w[c] = 3.0f;
-    } else if (scene.chromatic) {
-        c = -1;
-    }
+    RGB w;
+    const int c = path_channel(scene, rng, w);
     const float w0 = w.max_abs();
 
     PathSample out;

@@ -15,6 +15,13 @@ struct PathSample {
     RGB L[kPassCount];
 };
 
+// The channel a camera path tracks and its starting weight. Model no more than the
+// scene needs: grey media track one channel that stands for all three (0, weight 1);
+// chromatic media either track one channel per path (chosen uniformly, weighted by
+// 3: delta tracking's baseline) or all three at once with per-channel weights
+// (spectral tracking, -1).
+int path_channel(const Scene& scene, Rng& rng, RGB& w);
+
 // Radiance estimate of one camera sample through (u, v) on the image plane.
 // If `cancel` is given and becomes true, the path stops at its next vertex (the
 // caller discards the sample): one sample is bounded work at any bounce count.

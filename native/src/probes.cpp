@@ -1,4 +1,5 @@
 #include "probes.h"
+#include "integrator.h"
 #include <algorithm>
 #include <chrono>
 #include <stdexcept>
@@ -29,15 +30,8 @@ void sample_free_paths(const Scene& scene, const Ray& ray, float tmin, float tma
                        float* t, float* weight, Stats& stats) {
     for (int i = 0; i < n; ++i) {
         Rng rng(seed, 0, uint64_t(i));
-        int c = 0;
-        RGB w(1.0f);
-        if (scene.chromatic && !scene.plan.spectral) {
-            c = std::min(int(rng.uniform() * 3.0f), 2);
-            w = RGB(0.0f);
-            w[c] = 3.0f;
-        } else if (scene.chromatic) {
-            c = -1;
-        }
+        RGB w;
+        const int c = path_channel(scene, rng, w);  // as the path tracer starts its paths
         FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats);
         event[i] = int(fp.type);
         t[i] = fp.t;

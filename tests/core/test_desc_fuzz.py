@@ -143,9 +143,10 @@ def worker(seconds, first_seed, only_run=None):
                 assert str(e).strip()
         check_clean(lambda: native.estimate(d, (0, -3, 0), (0, 1, 0), 0.0, 10.0, "ratio", -1, 4, 1))
 
-    # Extreme but within what the trackers handle on any branch: optical depths up to ~1e4 per
-    # ray (denser media are the subject of tracking tests; issue 9 item 1).
-    extreme = st.sampled_from([0.0, 1e-30, 1e-6, 0.5, 1.0, 30.0])
+    # Extreme: down to nothing and up to densities whose tentative steps fall below float
+    # resolution or whose sigma x density overflows (the trackers cross those in closed form).
+    extreme = st.sampled_from([0.0, 1e-30, 1e-6, 0.5, 1.0, 30.0, 1e12, 1e30])
+    sizes = st.sampled_from([0.0, 1e-30, 1e-6, 0.5, 1.0, 30.0])
     colour = st.tuples(*[st.sampled_from([-1e3, -1.0, 0.0, 0.3, 1.0, 5.0, 1e3])] * 3)
     medium_colour = st.tuples(*[st.sampled_from([-1.0, 0.0, 0.3, 1.0, 5.0])] * 3)
 
@@ -177,7 +178,7 @@ def worker(seconds, first_seed, only_run=None):
                   method=data.draw(st.sampled_from(list(core.METHODS))),
                   suns=[{"to_light": (0.2, -1.0, 0.3), "irradiance": tuple(abs(c) for c in data.draw(colour)),
                          "angle": data.draw(st.sampled_from([0.0, 0.1, math.pi, 10.0]))}])
-        d["lights"] = [{"type": "POINT", "position": (0.0, -scale, 0.0), "radius": data.draw(extreme),
+        d["lights"] = [{"type": "POINT", "position": (0.0, -scale, 0.0), "radius": data.draw(sizes),
                         "power": tuple(abs(c) * 1e3 for c in data.draw(colour))}]
         if os.environ.get("NIMBUS_FUZZ_VERBOSE"):
             print(repr(d), flush=True)

@@ -64,11 +64,12 @@ def test_cancel_returns_within_a_sample_at_a_million_spp():
 
 def nan_scene(spp=64):
     """A dense, white-scattering box in front of a grey world, lit by a sun
-    whose disk radiance overflows to Inf: every sample that scatters is
+    whose disk radiance overflows to Inf (the largest irradiance the scene description
+    takes, spread over a disk of 1e-12 radians): every sample that scatters is
     Inf or NaN, every sample that escapes sees exactly the world (0.5)."""
     box = grid_volume(np.ones((8, 8, 8), np.float32), voxel=0.1,
                       material={"density": 500.0, "color": (1, 1, 1), "absorption_color": (0, 0, 0)})
-    sun = {"to_light": (0.0, 0.0, 1.0), "irradiance": (1e36, 1e36, 1e36), "angle": 0.01,
+    sun = {"to_light": (0.0, 0.0, 1.0), "irradiance": (1e30, 1e30, 1e30), "angle": 1e-12,
            "visible_camera": False}
     # 12 pixels over 1.2 units: the box (0.9 units with its ramps) covers pixels fully and partly.
     return scene([box], res=(12, 12), spp=spp, world=(0.5, 0.5, 0.5), suns=[sun], method="delta",
