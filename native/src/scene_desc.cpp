@@ -3,11 +3,16 @@
 #include <array>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <map>
 #include "schema.h"
 
 namespace nimbus {
 namespace {
+
+// Extinction per unit length above which a medium is scaled down (see build_volumes): far
+// above any real medium, far below float overflow even where thousands of volumes overlap.
+constexpr double kMaxExtinction = 1e34;
 
 [[noreturn]] void fail(const std::string& msg) { throw std::runtime_error(msg); }
 
@@ -374,6 +379,22 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
         if (vol.emits() && !(vol.emitter.radiance.max() < 1e30f && finite(vol.emitter.radiance)))
             fail("its emission overflows");
         finalize_volume(vol, index_to_world, st.octree_depth, st.octree_visit_cost, &progress);
+        // Extinction beyond float range (sigma x density over ~1e34 per unit length) would
+        // overflow inside the tracker, where clamping mu_t and mu_s apart loses the albedo.
+        // Scaling both down keeps the albedo, and the medium stays as opaque: its free paths
+        // are far below the float resolution of positions either way.
+        const double peak = vol.emits() ? 0.0 : double(vol.coeff.sigma_t.max()) * double(vol.octree.global().dmax);
+        if (peak > kMaxExtinction) {
+            const float f = float(kMaxExtinction / peak);
+            vol.coeff.sigma_t *= f;
+            vol.coeff.sigma_s *= f;
+            vol.colour_scale *= f;
+            char buf[64];
+            std::snprintf(buf, sizeof buf, "%.3g", peak);
+            warnings.push_back(what + ": extinction up to " + buf +
+                               " per unit length is beyond float range; it renders as 1e34, as opaque and "
+                               "with the same albedo");
+        }
         out.push_back(std::move(vol));
     };
     const ShaderSpec& sh = v.shader;

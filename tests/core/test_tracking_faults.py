@@ -48,8 +48,9 @@ DENSE_SCRIPT = textwrap.dedent("""
 """)
 
 # (label, Density input, voxel value): sigma x density 1e10, 1e20, 3e38 and
-# one that overflows float to inf (3e38 x 10).
-DENSE = [("1e10", 1e10, 1.0), ("1e20", 1e20, 1.0), ("3e38", 3e38, 1.0), ("overflow", 3e38, 10.0)]
+# one that overflows float to inf (1e30 x 3e38). The scene description takes Density
+# inputs up to 1e30, voxels up to the largest float.
+DENSE = [("1e10", 1e10, 1.0), ("1e20", 1e20, 1.0), ("3e38", 1.0, 3e38), ("overflow", 1e30, 3e38)]
 
 
 @pytest.fixture(scope="module")
@@ -265,3 +266,15 @@ def test_octree_bounds_hold_for_nearest_voxel_masks(core):
     assert v.max() == 1.0 and v.min() == 0.0  # a mask: nearest reads give 0 or 1
     bad = (v < dmin[owner] - 1e-6) | (v > dmax[owner] + 1e-6)
     assert not bad.any(), f"{bad.sum()} mask lookups outside their leaf's bounds"
+
+
+def test_extinction_beyond_float_range_is_scaled_with_a_warning(core):
+    # sigma x density of 3e68 per unit length: scaled to 1e34 (same albedo, as opaque), said once.
+    vol = grid_volume(np.full((4, 4, 4), 3e38, np.float32), voxel=0.1,
+                      material={"density": 1e30, "color": (0.9, 0.7, 0.5), "absorption_color": (0, 0, 0)})
+    s = core.Session(scene([vol]))
+    hits = [w for w in s.warnings if "beyond float range" in w]
+    assert len(hits) == 1 and "3e+68" in hits[0], s.warnings
+    plain = core.Session(scene([grid_volume(np.ones((4, 4, 4), np.float32), voxel=0.1,
+                                            material={"density": 1e20})]))
+    assert not any("beyond float range" in w for w in plain.warnings), plain.warnings
