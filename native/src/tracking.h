@@ -278,17 +278,32 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         const double t0 = seg.t0, t1 = seg.t1;
         double sr = mu_r > 0.0f ? t0 + double(sample_exp(rng, mu_r)) : double(kInf);
         double sc = mu_c > 0.0f ? t0 + double(sample_exp(rng, mu_c)) : double(kInf);
-        float last_t = NAN, mix_t = NAN;  // float t of the last event, and where `residual` was read
-        // Below float resolution: the rest of this float cell is homogeneous.
-        // Out of line and cold: dense media only, kept out of the hot loop.
-        // Returns the cell's end in `end`, or false if the callback stopped.
+        // The float resolution of the lookups along this segment, as a length of ray: within
+        // it the points o + d t (array space, float) of every part round to within about one
+        // ulp of each other, so the stretch reads one medium. It is at least the float
+        // resolution of t itself (two events with the same float t are always within it).
+        double res = double(std::nextafter(float(t1), kInf)) - double(float(t1));
+        for (int i = 0; i < n; ++i) {
+            const VolumeRay& r = *seg.part[i].ray;
+            const double dm = std::max(std::abs(r.d.x), std::max(std::abs(r.d.y), std::abs(r.d.z)));
+            const double om = std::max(std::abs(r.o.x), std::max(std::abs(r.o.y), std::abs(r.o.z))) +
+                              dm * std::max(std::abs(t0), std::abs(t1));
+            if (dm > 0.0) res = std::max(res, std::ldexp(om, -24) / dm);
+        }
+        if (!(res < t1 - t0)) res = 0.0;  // an unbounded or tiny segment: no stretches
+        double last_s = -double(kInf);
+        float mix_t = NAN;  // where `residual` was read
+        // Below the lookups' resolution: the rest of the stretch [last_s, last_s + res) is
+        // homogeneous (it reads one medium), passed in closed form. Out of line and cold:
+        // dense media only, kept out of the hot loop. Returns the stretch's end in `end`, or
+        // false if the callback stopped. Without the stretch, a ray starting at t = 0 in a
+        // medium far below its majorant would step through every float value from 1e-38 on.
         auto stalled = [&](float t, double s, double& end) NIMBUS_COLD {
             if (!(mix_t == t)) {
                 eval_residual(t);
                 mix_t = t;
             }
-            const double upper = 0.5 * (double(t) + double(std::nextafter(t, kInf)));
-            end = std::min(t1, upper);
+            end = std::min(t1, last_s + res);
             const CellMedium m{residual, cm == ControlMode::Tracked ? &control : nullptr};
             return cell(t, m, std::max(0.0, end - s));
         };
@@ -297,14 +312,15 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             const double s = is_residual ? sr : sc;
             if (!(s < t1)) break;
             const float t = float(s);
-            if (t == last_t) {
+            if (s - last_s < res) {
                 double end;
                 if (!stalled(t, s, end)) return false;
                 sr = mu_r > 0.0f ? end + double(sample_exp(rng, mu_r)) : double(kInf);
                 sc = mu_c > 0.0f ? end + double(sample_exp(rng, mu_c)) : double(kInf);
+                last_s = -double(kInf);
                 continue;
             }
-            last_t = t;
+            last_s = s;
             if (is_residual) {
                 eval_residual(t);
                 mix_t = t;
