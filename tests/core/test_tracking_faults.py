@@ -278,3 +278,35 @@ def test_extinction_beyond_float_range_is_scaled_with_a_warning(core):
     plain = core.Session(scene([grid_volume(np.ones((4, 4, 4), np.float32), voxel=0.1,
                                             material={"density": 1e20})]))
     assert not any("beyond float range" in w for w in plain.warnings), plain.warnings
+
+
+# A ray starting (t = 0) where the density is exactly zero at the foot of a ramp under a
+# huge majorant (1e32 per unit): before tracking crossed the lookups' float resolution in
+# closed form, it stepped through every float value of t from ~1e-32 up (found by the
+# scene-description fuzzer); each estimate took seconds. In a fresh process: a hang fails.
+RAMP_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    sys.path.insert(0, {tests!r})
+    from nimbus import core
+    from scenes import grid_volume, scene
+    d = np.zeros((4, 3, 3), np.float32)
+    d[2:] = 100.0  # x index 1 (world x = -0.05) is zero, index 2 (x = 0.05) 100
+    vol = grid_volume(d, voxel=0.1, material={{"density": 1e30, "color": (1, 1, 1), "absorption_color": (0, 0, 0)}})
+    out = {{}}
+    for e in ("ratio", "residual-ratio", "track-length"):
+        out[e] = core.native.estimate(scene([vol]), (-0.05, 0, 0), (1, 0, 0), 0, 1, e, -1, 200, 3).tolist()
+    r = core.native.sample_free_paths(scene([vol], method="delta"), (-0.05, 0, 0), (1, 0, 0), 0, 1, 200, 4)
+    out["t"] = r["t"].tolist()
+    print("RESULT " + json.dumps(out), flush=True)
+""")
+
+
+def test_ray_from_the_foot_of_a_dense_ramp_terminates_exactly():
+    from conftest import ROOT
+    proc = run_python(RAMP_SCRIPT.format(tests=str(ROOT / "tests" / "core")), timeout=60)
+    out = json.loads(next(l for l in reversed(proc.stdout.splitlines()) if l.startswith("RESULT "))[7:])
+    for e in ("ratio", "residual-ratio", "track-length"):
+        assert (np.array(out[e]) == 0).all(), e  # optical depth ~1e30 along the ramp: opaque
+    t = np.array(out["t"])
+    assert ((t >= 0) & (t < 1e-6)).all(), (t.min(), t.max())  # collides within the first micro-unit
