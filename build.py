@@ -162,8 +162,28 @@ def build_native():
     if jobs or not target.exists() or any(o.stat().st_mtime > target.stat().st_mtime for o in objects):
         log(f"linking {target.relative_to(ROOT)}")
         run(["g++", "-shared", "-o", target, *objects, *LIBS])
+    build_reader(py_inc, pb_inc, flags_changed)
     flags_file.write_text(flags)
     return target
+
+
+READER_SRC = ROOT / "native" / "reader" / "vdb_reader.cpp"
+READER_OBJECTS = ("vdb_io", "vdb_loader", "grid")  # the module's own objects it links
+
+
+def build_reader(py_inc, pb_inc, force=False):
+    """The VDB reader executable beside the module (vdb_loader.h: each grid is read in a
+    fresh process, so a fault inside OpenVDB cannot take Blender down)."""
+    exe = PACKAGE / "nimbus_vdb_reader"
+    obj = NATIVE_BUILD / "vdb_reader_main.o"
+    headers = sorted(NATIVE_SRC.glob("*.h"))
+    if force or stale(obj, [READER_SRC] + headers):
+        run(["g++", *CXXFLAGS, "-I", NATIVE_SRC, "-c", READER_SRC, "-o", obj])
+    objects = [obj] + [NATIVE_BUILD / f"{n}.o" for n in READER_OBJECTS]
+    if force or stale(exe, objects):
+        log(f"linking {exe.relative_to(ROOT)}")
+        run(["g++", "-o", exe, *objects, *DEBUG_LIBS])  # OpenVDB's half floats need libImath here
+    return exe
 
 
 def build_scenes():

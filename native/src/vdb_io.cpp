@@ -146,6 +146,18 @@ VdbDenseInfo read_vdb_grid_in_process(const std::string& path, const std::string
     return info;
 }
 
+void read_grid_into(int fd, const std::string& path, const std::string& grid_name, int component) {
+    VdbDenseInfo info = read_vdb_grid_in_process(path, grid_name, component, 2.0e9, [&](const VdbDenseInfo& i) {
+        const uint64_t bytes = uint64_t(i.n[0]) * uint64_t(i.n[1]) * uint64_t(i.n[2]) * sizeof(float);
+        if (ftruncate(fd, off_t(kContainedOffset + bytes)) != 0) throw std::bad_alloc();
+        void* p = mmap(nullptr, bytes, PROT_READ | PROT_WRITE, MAP_SHARED, fd, off_t(kContainedOffset));
+        if (p == MAP_FAILED) throw std::bad_alloc();
+        return static_cast<float*>(p);
+    });
+    if (pwrite(fd, &info, sizeof info, off_t(kContainedInfo)) != ssize_t(sizeof info))
+        throw std::runtime_error("cannot write the result");
+}
+
 DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, Affine& index_to_file, int component,
                         const BuildProgress* progress) {
     if (progress) progress->check();
@@ -162,26 +174,12 @@ DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, A
                                  (component >= 0 ? " values; a colour needs a vector or scalar grid"
                                                  : " values; a density needs a scalar grid (float, double, int32, "
                                                    "int64, bool or mask)"));
-    init_openvdb();  // before the fork, so that the child finds the types registered
 
     // OpenVDB reads the grid in a child process: a fault in it (OpenVDB trusts the
     // sizes it reads) ends the child, not the host.
     const std::string what = "cannot read grid '" + grid_name + "' from VDB file '" + path + "'";
     ContainedResult res;
-    run_contained(
-        what,
-        [&](int fd) {
-            VdbDenseInfo info = read_vdb_grid_in_process(path, grid_name, component, 2.0e9, [&](const VdbDenseInfo& i) {
-                const uint64_t bytes = uint64_t(i.n[0]) * uint64_t(i.n[1]) * uint64_t(i.n[2]) * sizeof(float);
-                if (ftruncate(fd, off_t(kContainedOffset + bytes)) != 0) throw std::bad_alloc();
-                void* p = mmap(nullptr, bytes, PROT_READ | PROT_WRITE, MAP_SHARED, fd, off_t(kContainedOffset));
-                if (p == MAP_FAILED) throw std::bad_alloc();
-                return static_cast<float*>(p);
-            });
-            if (pwrite(fd, &info, sizeof info, off_t(kContainedInfo)) != ssize_t(sizeof info))
-                throw std::runtime_error(what + ": cannot write the result");
-        },
-        progress, res);
+    run_contained_reader(what, {path, grid_name, std::to_string(component)}, progress, res);
     VdbDenseInfo info;
     if (pread(res.fd, &info, sizeof info, off_t(kContainedInfo)) != ssize_t(sizeof info))
         throw std::runtime_error(what + ": the reader returned no result");

@@ -1,6 +1,7 @@
 // The VDB loader's own code: the layout scan (no OpenVDB) and the forked reader.
 #include "vdb_loader.h"
 #include <cerrno>
+#include <climits>
 #include <cstring>
 #include <fcntl.h>
 #include <signal.h>
@@ -8,6 +9,8 @@
 #include <sys/mman.h>
 #include <sys/prctl.h>
 #include <sys/stat.h>
+#include <dlfcn.h>
+#include <spawn.h>
 #include <sys/wait.h>
 #include <time.h>
 #include <unistd.h>
@@ -234,6 +237,8 @@ struct ContainedStatus {
 };
 constexpr uint32_t kStatusMagic = 0x4e56444c;  // "NVDL"
 
+}  // namespace
+
 [[noreturn]] void child_finish(int fd, bool ok, const std::string& message) {
     const size_t n = std::min<size_t>(message.size(), kContainedInfo - sizeof(ContainedStatus));
     ContainedStatus s{kStatusMagic, ok ? 1u : 0u, n};
@@ -241,6 +246,8 @@ constexpr uint32_t kStatusMagic = 0x4e56444c;  // "NVDL"
     written = written && pwrite(fd, &s, sizeof s, 0) == ssize_t(sizeof s);
     _exit(written ? (ok ? 0 : 3) : 4);
 }
+
+namespace {
 
 std::string signal_text(int sig) {
     const char* name = strsignal(sig);
@@ -277,6 +284,10 @@ void run_contained(const std::string& what, const std::function<void(int fd)>& b
         }
         child_finish(result.fd, true, "");
     }
+    wait_contained(pid, what, progress, result);
+}
+
+void wait_contained(pid_t pid, const std::string& what, const BuildProgress* progress, ContainedResult& result) {
     // The parent: poll, so that cancel is seen within a few milliseconds.
     int status = 0;
     bool reaped = true;
@@ -318,6 +329,57 @@ void run_contained(const std::string& what, const std::function<void(int fd)>& b
     struct stat st;
     if (fstat(result.fd, &st) != 0) throw std::runtime_error(what + ": " + std::strerror(errno));
     result.bytes = uint64_t(st.st_size);
+}
+
+std::string reader_executable() {
+    // Beside the native module (the extension's folder): found through the module's own path.
+    Dl_info info{};
+    if (!dladdr(reinterpret_cast<void*>(&reader_executable), &info) || !info.dli_fname)
+        throw std::runtime_error("cannot find Nimbus' native module on disk (dladdr failed)");
+    std::string dir(info.dli_fname);
+    const size_t slash = dir.rfind('/');
+    dir = slash == std::string::npos ? std::string(".") : dir.substr(0, slash);
+    const std::string exe = dir + "/" + kReaderName;
+    if (access(exe.c_str(), X_OK) != 0) {
+        // A zip extracted without modes (Blender's extension installer) loses the executable bit.
+        if (access(exe.c_str(), F_OK) == 0) chmod(exe.c_str(), 0755);
+        if (access(exe.c_str(), X_OK) != 0)
+            throw std::runtime_error("Nimbus' VDB reader '" + exe + "' is missing or not executable; reinstall the "
+                                     "extension or run `python3 build.py setup`");
+    }
+    return exe;
+}
+
+void run_contained_reader(const std::string& what, const std::vector<std::string>& args, const BuildProgress* progress,
+                          ContainedResult& result) {
+    result.fd = memfd_create("nimbus-vdb", MFD_CLOEXEC);
+    if (result.fd < 0) throw std::runtime_error(what + ": cannot create shared memory: " + std::strerror(errno));
+    const std::string exe = reader_executable();
+    std::vector<std::string> argv_s{exe};
+    argv_s.insert(argv_s.end(), args.begin(), args.end());
+    std::vector<char*> argv;
+    for (std::string& a : argv_s) argv.push_back(&a[0]);
+    argv.push_back(nullptr);
+    posix_spawn_file_actions_t fa;
+    posix_spawn_file_actions_init(&fa);
+    posix_spawn_file_actions_adddup2(&fa, result.fd, kReaderFd);  // dup2 clears close-on-exec
+    // No signal blocked, and faults at their defaults, whatever the host's thread had: a
+    // crash must end the reader with its signal.
+    posix_spawnattr_t attr;
+    posix_spawnattr_init(&attr);
+    sigset_t none, faults;
+    sigemptyset(&none);
+    sigemptyset(&faults);
+    for (int sig : {SIGSEGV, SIGBUS, SIGFPE, SIGILL, SIGABRT, SIGTRAP, SIGSYS}) sigaddset(&faults, sig);
+    posix_spawnattr_setsigmask(&attr, &none);
+    posix_spawnattr_setsigdefault(&attr, &faults);
+    posix_spawnattr_setflags(&attr, POSIX_SPAWN_SETSIGMASK | POSIX_SPAWN_SETSIGDEF);
+    pid_t pid = -1;
+    const int err = posix_spawn(&pid, exe.c_str(), &fa, &attr, argv.data(), ::environ);  // environ: <unistd.h> with _GNU_SOURCE
+    posix_spawn_file_actions_destroy(&fa);
+    posix_spawnattr_destroy(&attr);
+    if (err != 0) throw std::runtime_error(what + ": cannot start the reader '" + exe + "': " + std::strerror(err));
+    wait_contained(pid, what, progress, result);
 }
 
 }  // namespace nimbus

@@ -79,5 +79,24 @@ constexpr uint64_t kContainedInfo = 2048;
 constexpr uint64_t kContainedOffset = 4096;  // page-aligned, so the parent can map the bulk data
 void run_contained(const std::string& what, const std::function<void(int fd)>& body, const BuildProgress* progress,
                    ContainedResult& result);
+// The parent's side of both: waits for child `pid`, polling for cancel, and decodes its result.
+void wait_contained(int pid, const std::string& what, const BuildProgress* progress, ContainedResult& result);
+// How a contained child ends: its status and message into the memfd, then _exit.
+[[noreturn]] void child_finish(int fd, bool ok, const std::string& message);
+
+// The reader that load_vdb_grid uses: a separate executable beside the native module
+// (native/reader/vdb_reader.cpp), started with posix_spawn rather than fork. A forked copy
+// of Blender inherits TBB's worker pool without its threads, and OpenVDB (freeing a tree,
+// bounding boxes) waits on that pool forever; it also runs every library's fork handlers
+// (OpenBLAS shuts its pool down under a thread using it). A fresh process has neither
+// problem. The memfd is the reader's descriptor kReaderFd; `args` follow the executable.
+constexpr const char* kReaderName = "nimbus_vdb_reader";
+constexpr int kReaderFd = 3;
+std::string reader_executable();
+void run_contained_reader(const std::string& what, const std::vector<std::string>& args, const BuildProgress* progress,
+                          ContainedResult& result);
+// The reader's work (vdb_io.cpp): grid `grid_name` (component >= 0: of a vector grid) of
+// `path`, densely into memfd `fd` (header at kContainedInfo, voxels at kContainedOffset).
+void read_grid_into(int fd, const std::string& path, const std::string& grid_name, int component);
 
 }  // namespace nimbus
