@@ -31,9 +31,9 @@ MAX_TIME_LIMIT = 7 * 24 * 3600.0
 # ---------------------------------------------------------------------------- camera
 def inverse4(m):
     """The inverse of a 4x4 matrix by Gauss-Jordan elimination with partial pivoting, in
-    Python: numpy.linalg would run OpenBLAS' thread pool, which a fork elsewhere in the
-    process (the core's contained VDB reader, loading in the background while the view
-    draws) shuts down under it, and the draw would hang."""
+    Python: numpy.linalg runs OpenBLAS' thread pool, whose fork handler shuts the pool
+    down under a thread using it when anything in the process forks, and the draw hangs;
+    a 4x4 inverse needs no BLAS."""
     a = [list(map(float, row)) + [1.0 if i == j else 0.0 for j in range(4)] for i, row in enumerate(m)]
     for col in range(4):
         pivot = max(range(col, 4), key=lambda r: abs(a[r][col]))

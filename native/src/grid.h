@@ -88,7 +88,7 @@ class BuildProgress;
 // `index_to_file` receives the grid's index->file-space transform. Density reads scalar
 // grids (float, double, int32, int64, bool, mask) as float; component >= 0 reads that
 // component of a vector grid (a scalar grid serves every component).
-// OpenVDB reads the grid in a forked child process, so that a fault inside OpenVDB on a
+// OpenVDB reads the grid in a separate reader process (run_contained_reader), so that a fault inside OpenVDB on a
 // corrupt file becomes an error here; `progress` (optional) is polled for cancel while it
 // runs (the child is killed and Cancelled thrown). Negative voxels are set to 0 and counted
 // in DenseGrid::negative_voxels, NaN/Inf in nonfinite_replaced; a grid without active voxels

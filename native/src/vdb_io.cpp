@@ -120,7 +120,7 @@ VdbDenseInfo read_vdb_grid_in_process(const std::string& path, const std::string
         for (int j = 0; j < 3; ++j) info.index_to_file[4 * i + j] = m(j, i);
         info.index_to_file[4 * i + 3] = m(3, i);
     }
-    // Serial variants throughout: in the forked reader only this thread exists.
+    // Serial variants throughout: the reader process needs no thread pool for one grid.
     info.vdb_bytes = uint64_t(openvdb::tools::memUsage(grid->tree(), false));
     openvdb::CoordBBox bbox;
     grid->tree().evalActiveVoxelBoundingBox(bbox);  // includes active tiles

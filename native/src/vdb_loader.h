@@ -1,6 +1,6 @@
 // The parts of the VDB loader below load_vdb_grid / list_vdb_grids (grid.h):
 // a bounds-checked scan of the file's layout that needs no OpenVDB, the in-process
-// OpenVDB read, and the forked reader that contains faults inside OpenVDB (which
+// OpenVDB read, and the reader process that contains faults inside OpenVDB (which
 // is not built with Nimbus' checks and trusts the sizes it reads from the file).
 // The fuzz harness (native/fuzz/vdb_fuzz.cpp) calls the same functions.
 #pragma once
@@ -59,6 +59,8 @@ struct VdbDenseInfo {
 VdbDenseInfo read_vdb_grid_in_process(const std::string& path, const std::string& grid_name, int component,
                                       double max_voxels, const std::function<float*(const VdbDenseInfo&)>& alloc);
 
+// (The containment tests, native/fuzz/contain_check.cpp, drive the parent side with bodies of
+// their own: this forks the caller, which only a small single-threaded program may do.)
 // Runs `body` in a forked child process that may only read, compute and write into the
 // shared memory file `fd` (a memfd, empty at the start) from byte `offset` on, then
 // return; the parent waits, polling for cancel (`progress`, kills the child and throws
