@@ -368,7 +368,7 @@ def fuzz(seconds):
         sys.exit(f"[build] {sum(len(v) for v in nimbus.values())} crash(es) in Nimbus' code; "
                  f"reproduce with {exe} <input>")
     log(f"no crash in Nimbus' code ({sum(len(v) for v in faults.values())} input(s) crash OpenVDB itself, "
-        "which the forked reader contains)")
+        "which the reader process contains)")
     return 0
 
 

@@ -1,5 +1,5 @@
 """Bad VDB files: one clear error per fault, naming the file (and grid), through the
-Python API (`list_grids` and a single-volume Session), and the forked reader that
+Python API (`list_grids` and a single-volume Session), and the reader process that
 contains faults inside OpenVDB."""
 import os
 import re
@@ -219,7 +219,7 @@ def test_contained_read_cancels(contain_check):
 # Two inputs libFuzzer found (build.py fuzz) that pass the layout scan and make OpenVDB 10
 # itself overflow a heap buffer (io::bloscFromStream copies a block size read from the file
 # into a smaller buffer): read in process, one dies of SIGSEGV, the other of glibc's heap
-# check (SIGABRT). The forked reader turns both into an error naming the file and grid.
+# check (SIGABRT). The reader process turns both into an error naming the file and grid.
 @pytest.mark.parametrize("name", ["openvdb_overflow_segv.vdb", "openvdb_overflow_abort.vdb"])
 def test_crash_inside_openvdb_becomes_an_error(tmp_path, name):
     p = tmp_path / name
