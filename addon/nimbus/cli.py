@@ -146,7 +146,7 @@ def build_parser():
 
 
 def configure_cycles(scene, spp, time_limit, bounces, threads, seed=0):
-    """The fair Cycles settings of shared/docs/cycles.md."""
+    """The fair Cycles settings of docs/cycles.md."""
     scene.render.engine = "CYCLES"
     c = scene.cycles
     c.device = "CPU"

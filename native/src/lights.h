@@ -1,4 +1,4 @@
-// Point, spot and area lights with Cycles' definitions (shared/docs/cycles.md):
+// Point, spot and area lights with Cycles' definitions (docs/cycles.md):
 // a point or spot light of radius r is a disk of that radius facing the shading
 // point (soft falloff, Blender's default) or a sphere, with radiance
 // P / (4 pi^2 r^2) (normalised); an area light emits from its -Z face with

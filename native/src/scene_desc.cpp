@@ -42,7 +42,7 @@ Settings parse_settings(const Obj& d) {
 }
 
 // A volume object's shader, reduced to what the tracker needs (Cycles'
-// semantics, shared/docs/cycles.md): media that scale a grid (or fill the
+// semantics, docs/cycles.md): media that scale a grid (or fill the
 // shading domain when they name no grid), and emission. Closures combine as
 // Add/Mix Shader do in Cycles: their coefficients add, weighted.
 struct MediumSpec {

@@ -1,7 +1,7 @@
 // Free-path sampling and transmittance estimation: one tentative-collision loop
 // (`track`) serves every method; methods differ only in how they choose event
 // probabilities (EventRule) and which majorant they step with (plain, or
-// control + residual for decomposition tracking). See shared/docs/methods.md.
+// control + residual for decomposition tracking). See docs/methods.md.
 #pragma once
 #include <algorithm>
 #include <cmath>
