@@ -130,6 +130,19 @@ def native_module_path():
     return PACKAGE / ("_nimbus_core" + python_build_info()[2])
 
 
+def compile_parallel(jobs, flags, what):
+    """g++ -c for each (source, object) in `jobs`, on all cores; stops at the first failure."""
+    def compile_one(job):
+        src, obj = job
+        return subprocess.run(["g++", *flags, "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
+
+    with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
+        for (src, _), res in zip(jobs, pool.map(compile_one, jobs)):
+            if res.returncode != 0:
+                sys.stderr.write(res.stdout + res.stderr)
+                sys.exit(f"[build] compiling {src.name}{what} failed")
+
+
 def build_native():
     py_inc, pb_inc, suffix = python_build_info()
     target = PACKAGE / ("_nimbus_core" + suffix)
@@ -148,17 +161,7 @@ def build_native():
             jobs.append((src, obj))
     if jobs:
         log(f"compiling {len(jobs)} native source file(s)")
-
-        def compile_one(job):
-            src, obj = job
-            return subprocess.run(["g++", *CXXFLAGS, "-I", py_inc, "-I", pb_inc, "-c", str(src), "-o", str(obj)],
-                                  capture_output=True, text=True)
-
-        with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
-            for (src, _), res in zip(jobs, pool.map(compile_one, jobs)):
-                if res.returncode != 0:
-                    sys.stderr.write(res.stdout + res.stderr)
-                    sys.exit(f"[build] compiling {src.name} failed")
+        compile_parallel(jobs, CXXFLAGS + ["-I", py_inc, "-I", pb_inc], "")
     if jobs or not target.exists() or any(o.stat().st_mtime > target.stat().st_mtime for o in objects):
         log(f"linking {target.relative_to(ROOT)}")
         run(["g++", "-shared", "-o", target, *objects, *LIBS])
@@ -391,17 +394,7 @@ def build_sanitized():
             jobs.append((src, obj))
     if jobs:
         log(f"compiling {len(jobs)} native source file(s) with ASan and UBSan")
-
-        def compile_one(job):
-            src, obj = job
-            return subprocess.run(["g++", *flags, "-I", py_inc, "-I", pb_inc, "-c", str(src), "-o", str(obj)],
-                                  capture_output=True, text=True)
-
-        with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
-            for (src, _), res in zip(jobs, pool.map(compile_one, jobs)):
-                if res.returncode != 0:
-                    sys.stderr.write(res.stdout + res.stderr)
-                    sys.exit(f"[build] compiling {src.name} (sanitized) failed")
+        compile_parallel(jobs, flags + ["-I", py_inc, "-I", pb_inc], " (sanitized)")
     flags_file.write_text(stamp)
     # The package's Python files, fresh each time (they are small).
     for path in sorted(PACKAGE.rglob("*")):
