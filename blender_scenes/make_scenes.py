@@ -9,6 +9,8 @@ Scenes:
   chromatic_small  the same cloud with non-grey Color and Absorption Color, orthographic camera
   chromatic_cloud  the default cloud with a chromatic material (benchmark)
   fog              sparse fog around a dense core (benchmark)
+  fog_box          a mesh-derived fog: constant density inside a rounded box, as Mesh to Volume
+                   makes it (a two-voxel falloff at the surface; the interior stored as tiles)
   fire             an emissive plume: smoke whose blackbody emission comes from a temperature grid
                    (benchmark)
   plume_sequence   animation: a rising plume as a 4-frame VDB sequence (plume_0001.vdb ...) and a
@@ -22,52 +24,69 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "generated"
 sys.path.insert(0, str(HERE.parent / "addon"))
-VERSION = "10"  # bump when the scenes change
+VERSION = "11"  # bump when the scenes change
 
 
 # ---------------------------------------------------------------- procedural density
 
-def _upsample(lattice, shape):
-    """Trilinear upsampling of a coarse lattice to `shape` (separable)."""
+def _upsample(lattice, shape, x_range=None):
+    """Trilinear upsampling of a coarse lattice to `shape` (separable); with x_range=(a, b),
+    only the planes a..b-1 of the first axis (exactly those of the full result)."""
     out = lattice
     for axis, n in enumerate(shape):
         m = out.shape[axis]
         x = np.linspace(0, m - 1, n)
+        if axis == 0 and x_range is not None:
+            x = x[x_range[0]:x_range[1]]
         i0 = np.clip(np.floor(x).astype(int), 0, m - 2)
         f = (x - i0).reshape([-1 if a == axis else 1 for a in range(3)])
         out = np.take(out, i0, axis=axis) * (1 - f) + np.take(out, i0 + 1, axis=axis) * f
     return out
 
 
-def fbm(shape, rng, base_cells=4, octaves=4):
-    total = np.zeros(shape)
+def _slab_shape(shape, x_range):
+    return shape if x_range is None else (x_range[1] - x_range[0],) + tuple(shape[1:])
+
+
+def fbm(shape, rng, base_cells=4, octaves=4, x_range=None):
+    total = np.zeros(_slab_shape(shape, x_range))
     amp, norm = 1.0, 0.0
     for o in range(octaves):
         cells = base_cells * 2 ** o
         lattice = rng.random([cells + 2] * 3)
-        total += amp * _upsample(lattice, shape)
+        total += amp * _upsample(lattice, shape, x_range)
         norm += amp
         amp *= 0.5
     return total / norm
 
 
-def cumulus(shape, seed, blobs):
-    """Union of soft ellipsoids (flat-bottomed) eroded by fractal noise; zero at the borders."""
+def cumulus(shape, seed, blobs, x_range=None):
+    """Union of soft ellipsoids (flat-bottomed) eroded by fractal noise; zero at the borders.
+    x_range=(a, b): only the planes a..b-1 along x, equal to that slab of the whole cloud
+    (blender_scenes/make_production_cloud.py builds a large cloud slab by slab)."""
     rng = np.random.default_rng(seed)
     axes = [np.linspace(-1, 1, n) for n in shape]
+    a, b = x_range if x_range is not None else (0, shape[0])
+    axes[0] = axes[0][a:b]
     X, Y, Z = np.meshgrid(*axes, indexing="ij")
-    field = np.zeros(shape)
+    field = np.zeros(X.shape)
     for (cx, cy, cz, r) in blobs:
         d = np.sqrt(((X - cx) / r) ** 2 + ((Y - cy) / r) ** 2 + ((Z - cz) / (0.8 * r)) ** 2)
         field = np.maximum(field, 1.0 - d)
+    del X, Y
     field *= np.clip((Z + 0.55) * 6.0, 0, 1)  # flat base
-    noise = fbm(shape, rng)
+    del Z
+    noise = fbm(shape, rng, x_range=x_range)
     dens = np.clip((field - 0.35 * noise) * 4.0, 0.0, 1.0)  # noise erodes the edges: wisps
+    del field, noise
     # Inside, density still varies (between 0.6 and 1): real clouds are never flat,
     # and it is where a control (the local minimum) pays off.
-    dens *= 0.6 + 0.4 * fbm(shape, rng, base_cells=8, octaves=3)
+    dens *= 0.6 + 0.4 * fbm(shape, rng, base_cells=8, octaves=3, x_range=x_range)
     border = 2
-    dens[:border], dens[-border:] = 0, 0
+    lo, hi = max(0, border - a), max(0, min(b, shape[0]) - max(a, shape[0] - border))
+    dens[:lo] = 0
+    if hi:
+        dens[-hi:] = 0
     dens[:, :border], dens[:, -border:] = 0, 0
     dens[:, :, :border], dens[:, :, -border:] = 0, 0
     return dens.astype(np.float32)
@@ -84,6 +103,20 @@ def fog_with_core(shape, seed):
     dens = np.maximum(fog, core)
     dens[:1], dens[-1:], dens[:, :1], dens[:, -1:], dens[:, :, :1], dens[:, :, -1:] = 0, 0, 0, 0, 0, 0
     return dens.astype(np.float32)
+
+
+def fog_box(shape, half, radius, falloff=2.0):
+    """Constant-density fog inside a rounded box, as Blender's Mesh to Volume makes it from a
+    mesh: density 1 inside, a linear falloff over `falloff` voxels across the surface, zero
+    outside. `half` (the box's half sizes) and `radius` (its rounded edges) are in voxels,
+    the box centred in the grid. The interior is exactly 1, so the writer stores it as tiles."""
+    axes = [np.arange(n) - 0.5 * (n - 1) for n in shape]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    q = [np.abs(c) - (h - radius) for c, h in zip((X, Y, Z), half)]
+    outside = np.sqrt(sum(np.maximum(c, 0.0) ** 2 for c in q))
+    inside = np.minimum(np.maximum(np.maximum(q[0], q[1]), q[2]), 0.0)
+    sd = outside + inside - radius  # signed distance to the surface, voxels
+    return np.clip(0.5 - sd / falloff, 0.0, 1.0).astype(np.float32)
 
 
 def write_vdb(path, dens, voxel, **more_grids):
@@ -270,6 +303,13 @@ def build_all():
                 {"density": 4.0, "color": (0.9, 0.9, 0.9), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.2},
                 {"location": (0.0, -7.0, 0.3), "rotation": (np.radians(88), 0, 0), "data": {"lens": 40}},
                 (320, 180), SUN, SKY, samples=64, bounces=8)
+    # A mesh-derived fog (Mesh to Volume of a rounded box): constant interior, a two-voxel
+    # falloff at the surface; the interior is where a control (decomposition) must pay off.
+    write_vdb(OUT / "fog_box.vdb", fog_box((96, 72, 64), half=(38, 28, 24), radius=6), 0.04)
+    build_blend(OUT / "fog_box.blend", "fog_box.vdb",
+                {"density": 2.0, "color": (0.9, 0.9, 0.9), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.3},
+                {"location": (4.2, -7.4, 2.4), "rotation": (np.radians(74.3), 0, np.radians(29.6)), "data": {"lens": 45}},
+                (320, 180), SUN, SKY, samples=64, bounces=8)
     dens, temp = fire((48, 48, 72), seed=9)
     write_vdb(OUT / "fire.vdb", dens, 0.04, temperature=temp)
     build_blend(OUT / "fire.blend", "fire.vdb",
@@ -290,7 +330,7 @@ def is_stale():
     newest = Path(__file__).stat().st_mtime
     return any(not (OUT / f).is_file() or (OUT / f).stat().st_mtime < newest
                for f in ("cloud.blend", "grey_small.blend", "chromatic_small.blend", "chromatic_cloud.blend",
-                         "fog.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb", "plume_sequence.blend", "fire.blend", "fire.vdb",
+                         "fog.blend", "fog_box.blend", "fog_box.vdb", "cloud.vdb", "small_cloud.vdb", "fog.vdb", "plume_sequence.blend", "fire.blend", "fire.vdb",
                          "plume_0001.vdb"))
 
 
