@@ -1,6 +1,7 @@
 """Speed against accuracy, side by side in one process (python3 build.py bench).
 
-    python -m nimbus.bench [--quick] [--scenes a,b] [--threads T] [--out DIR]
+    python -m nimbus.bench [--quick] [--scenes a,b] [--sections a,b] [--scale-dims XxYxZ]
+                           [--threads T] [--out DIR]
 
 Writes DIR/report.md (default bench/results/<date>[-quick]/), PNG charts and
 results.json. Timings are ratios measured in this one run on this machine.
@@ -10,8 +11,12 @@ import datetime
 import hashlib
 import json
 import math
+import os
+import resource
+import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -40,11 +45,26 @@ METHODS = [
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6, 1.2], "ref_spp": 256, "cycles_ref_spp": 128,
               "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000,
-              "cancel_after": 0.2, "renders": 6, "engine_renders": 4, "load_grid": 96},
+              "cancel_after": 0.2, "renders": 6, "engine_renders": 4, "load_grid": 96,
+              "lookup_spp": 2, "scale_dims": (64, 32, 64), "scale_res": (96, 54), "unit_cost_n": 500_000},
     "full": {"res": (160, 90), "budgets": [0.5, 1.0, 2.0, 4.0, 8.0], "ref_spp": 2048, "cycles_ref_spp": 512,
              "depth_spp": 16, "throughput_spp": 32, "stress_n": 20000,
-             "cancel_after": 0.5, "renders": 50, "engine_renders": 50, "load_grid": 320},
+             "cancel_after": 0.5, "renders": 50, "engine_renders": 50, "load_grid": 320,
+             "lookup_spp": 16, "scale_dims": (1024, 512, 1024), "scale_res": (320, 180), "unit_cost_n": 2_000_000},
 }
+# What `--sections` selects (all by default): the per-scene convergence and equal-time
+# runs, the cloud's throughput and unit costs, the seed's depth table, lookups per
+# collision (cloud, fog_box), the production-size Scale section, cancel latency, cancel
+# while loading, consecutive renders and the stress media.
+SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "cancel", "load_cancel", "renders", "stability"]
+LOOKUP_SCENES = ["cloud", "fog_box"]  # lookups per collision; decomposition against delta
+SCALE_SPP = 1
+# Acceptance of issue #10 (benchmark figures, not timed tests)
+FREE_PATH_LOOKUPS_TARGET = 1.5  # free-path lookups per real collision, delta
+SHADOW_LOOKUPS_TARGET = 2.0  # lookups per shadow ray, delta (ratio tracking)
+NATIVE_MEMORY_TARGET = 1.25  # grids + hierarchy against the NanoVDB grids' bytes
+STEP_NS_TARGET = 10.0  # one node/cell step
+RAY_LOOKUP_NS_TARGET = 40.0  # a lookup along rays on the production cloud
 CANCEL_SPP = 1_000_000
 CANCEL_TARGET_S = 0.2
 LOAD_CANCEL_TARGET_S = 1.0  # loading and building check for cancel at least once a second
@@ -182,19 +202,27 @@ def wall_at_budget(rows, method, budget):
     return next(r["seconds"] for r in rows if r["method"] == method and r["budget"] == budget)
 
 
+def settings_keys(b):
+    return {d["key"] for d in b.core.native.schema() if d["kind"] == "settings"}
+
+
 def depth_table(b, desc, costs):
     rows = []
+    keys = settings_keys(b)
     for depth in (1, 4, 8, 16):
         for method in ("delta", "decomposition"):
-            # Cheap node visits in the build's cost model, so that the depth cap (not the
-            # cost model) limits refinement, as in the seed's table.
-            _, st, plan, wall, _ = b.nimbus(desc, {"method": method, "octree_depth": depth, "spp": b.p["depth_spp"],
-                                                  "octree_visit_cost": 0.25,
-                                                  "shadow": "ratio" if method == "delta" else "residual-ratio"})
+            s = {"method": method, "octree_depth": depth, "spp": b.p["depth_spp"],
+                 "shadow": "ratio" if method == "delta" else "residual-ratio"}
+            if "octree_visit_cost" in keys:
+                # Cheap node visits in the build's cost model, so that the depth cap (not the
+                # cost model) limits refinement, as in the seed's table.
+                s["octree_visit_cost"] = 0.25
+            _, st, plan, wall, _ = b.nimbus(desc, s)
+            visits = st.get("node_visits")
             t_lookup = st["lookups"] * costs["lookup_ns"] * 1e-9
-            t_visit = st["node_visits"] * costs["visit_ns"] * 1e-9
+            t_visit = (visits or 0) * (costs.get("visit_ns") or 0.0) * 1e-9
             busy = st["render_seconds"] * max(1, b.threads or 2)  # thread-seconds
-            rows.append({"depth": depth, "method": method, "node_visits": st["node_visits"],
+            rows.append({"depth": depth, "method": method, "node_visits": visits,
                          "lookups": st["lookups"], "seconds": st["render_seconds"],
                          "t_lookups": t_lookup, "t_traversal": t_visit,
                          "t_rest": max(0.0, busy - t_lookup - t_visit)})
@@ -214,12 +242,268 @@ def throughput(b, desc, costs):
         "samples_per_s_1_thread": out[1][0]["paths"] / out[1][0]["render_seconds"],
         "scaling_2_over_1": (st["paths"] / st["render_seconds"]) / (out[1][0]["paths"] / out[1][0]["render_seconds"]),
         "lookups_per_s": st["lookups"] / st["render_seconds"],
-        "ns_per_lookup": costs["lookup_ns"], "ns_per_node_visit": costs["visit_ns"],
+        "ns_per_lookup": costs["lookup_ns"], "ns_per_lookup_along_rays": costs.get("lookup_ray_ns"),
+        "ns_per_node_visit": costs.get("visit_ns"),
         "lookups_per_real_collision": st["lookups"] / max(1, st["real_collisions"]),
-        "grid_bytes": plan["grid_bytes"], "octree_bytes": plan["octree_bytes"], "vdb_bytes": plan["vdb_bytes"],
+        "grid_bytes": plan.get("grid_bytes", 0), "octree_bytes": plan.get("majorant_bytes", plan.get("octree_bytes", 0)),
+        "vdb_bytes": plan.get("vdb_bytes", 0),
         "image_bytes": image_bytes,
-        "memory_ratio": (plan["grid_bytes"] + plan["octree_bytes"]) / max(1, plan["vdb_bytes"]),
+        "memory_ratio": per(plan.get("grid_bytes", 0) + plan.get("majorant_bytes", plan.get("octree_bytes", 0)),
+                            plan.get("vdb_bytes", 0)),
     }
+
+
+def per(num, den):
+    """num / den, or None where the core does not count num (an older core) or den is 0."""
+    return None if num is None or not den else num / den
+
+
+def collision_counts(st):
+    """Lookups per real collision and per shadow ray from a render's counters. Free-path and
+    shadow lookups are counted apart by cores that report `free_path_lookups` and
+    `shadow_lookups`; with an older core those ratios are None (all lookups together stay)."""
+    return {"lookups": st["lookups"], "free_path_lookups": st.get("free_path_lookups"),
+            "shadow_lookups": st.get("shadow_lookups"), "real_collisions": st["real_collisions"],
+            "shadow_rays": st["shadow_rays"], "paths": st["paths"],
+            "lookups_per_real_collision": per(st["lookups"], st["real_collisions"]),
+            "free_path_lookups_per_real_collision": per(st.get("free_path_lookups"), st["real_collisions"]),
+            "lookups_per_shadow_ray": per(st.get("shadow_lookups"), st["shadow_rays"])}
+
+
+def lookups_section(b, descs):
+    """Per scene (the shipped cloud, the mesh-derived fog box): delta, decomposition and
+    auto at the default settings, the same samples and seed; lookups per collision and
+    decomposition's lookups against delta's."""
+    out = {}
+    for scene, desc in descs.items():
+        rows = {}
+        for method in ("delta", "decomposition", "auto"):
+            _, st, plan, wall, spp = b.nimbus(desc, {"method": method, "spp": b.p["lookup_spp"]})
+            rows[method] = dict(collision_counts(st), chosen=plan["method"], shadow=plan["shadow"],
+                                volumes=plan["volumes"], seconds=wall)
+        rows["decomposition_over_delta"] = rows["decomposition"]["lookups"] / max(1, rows["delta"]["lookups"])
+        out[scene] = rows
+        log(f"lookups: {scene} done")
+    return out
+
+
+# ---------------------------------------------------------------- the Scale section
+
+def _addon_env():
+    """The environment of a worker process: this add-on first on the path."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO / "addon"), env.get("PYTHONPATH")]))
+    return env
+
+
+def production_cloud(dims, log_to=None):
+    """Writes (or finds cached) the generated production cloud: its info dict (paths,
+    active voxels, sizes; see blender_scenes/make_production_cloud.py)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, str(REPO / "blender_scenes" / "make_production_cloud.py"),
+                           "--dims", "x".join(map(str, dims)), "--out", str(CACHE)],
+                          stdout=subprocess.PIPE, stderr=log_to, text=True, env=_addon_env(), cwd=REPO)
+    if proc.returncode != 0:
+        raise RuntimeError(f"make_production_cloud.py failed with status {proc.returncode}")
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    info["wall_seconds"] = time.perf_counter() - t0
+    return info
+
+
+def _tree_rss(pid):
+    """Resident bytes of a process and all its descendants now (/proc), or 0 once gone."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/status") as f:
+                for line in f:
+                    if line.startswith("VmRSS:"):
+                        total += int(line.split()[1]) * 1024
+                        break
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    todo.extend(int(c) for c in f.read().split())
+        except (OSError, ValueError):
+            pass
+    return total
+
+
+def run_worker(cfg, timeout=3600):
+    """Runs one scale worker (a fresh process: python -m nimbus.bench --scale-worker CFG) and
+    returns what it measured, plus the peak of its process tree's summed resident memory,
+    sampled every 20 ms, and the largest peak of any process in the tree (wait4)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        res_path = Path(tmp) / "worker.json"
+        cfg = dict(cfg, result=str(res_path))
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "nimbus.bench", "--scale-worker", json.dumps(cfg)],
+                                env=_addon_env(), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True)
+        peak = [0]
+        stop = threading.Event()
+
+        def sample():
+            while not stop.wait(0.02):
+                peak[0] = max(peak[0], _tree_rss(proc.pid))
+        th = threading.Thread(target=sample, daemon=True)
+        th.start()
+        out_text = []
+        reader = threading.Thread(target=lambda: out_text.append(proc.stdout.read()), daemon=True)
+        reader.start()
+        deadline = time.monotonic() + timeout
+        while True:  # wait4 for the tree's largest resident set (the worker and every child it waited for)
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.monotonic() > deadline:
+                proc.kill()
+            time.sleep(0.01)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        wall = time.perf_counter() - t0
+        stop.set()
+        th.join()
+        reader.join()
+        if proc.returncode != 0 or not res_path.is_file():
+            tail = (out_text[0] if out_text else "")[-3000:]
+            raise RuntimeError(f"scale worker {cfg['mode']} failed (status {proc.returncode}):\n{tail}")
+        r = json.loads(res_path.read_text())
+    r["process_wall_seconds"] = wall
+    r["tree_peak_rss_sampled"] = peak[0]
+    r["tree_max_rss"] = usage.ru_maxrss * 1024
+    # The honest peak: the largest of the renderer's own, the reader's, and the sampled sum
+    # of the tree while both lived.
+    r["peak_rss"] = max(r["self_max_rss"], r["children_max_rss"], r["tree_peak_rss_sampled"], r["tree_max_rss"])
+    return r
+
+
+def scale_worker(cfg):
+    """In a fresh process: open the .blend and render it once.
+    mode "nimbus" / "cycles": through bpy.ops.render.render, as a user renders, timing the
+    phases (Nimbus: the engine's export, load + build (core.load_scene) and its first finished
+    tile; Cycles: from render start to its first sample, which is its sync and build).
+    mode "probe": Nimbus' core directly, with settings (delta): the counters, then the
+    unit-cost probe on the same scene. Writes its results to cfg["result"] (JSON)."""
+    marks = {}
+    now = time.perf_counter
+    import bpy
+    import nimbus
+    nimbus.register()
+    from nimbus import core
+    from nimbus import engine as nimbus_engine
+    bpy.ops.wm.open_mainfile(filepath=cfg["blend"])
+    s = bpy.context.scene
+    w, h = cfg["res"]
+    s.render.resolution_x, s.render.resolution_y, s.render.resolution_percentage = w, h, 100
+    threads = cfg.get("threads") or 0
+    s.render.threads_mode = "FIXED" if threads else "AUTO"
+    if threads:
+        s.render.threads = threads
+    ns = s.nimbus
+    ns.samples, ns.time_limit, ns.max_bounces = cfg["spp"], 0.0, BOUNCES
+    for k, v in cfg.get("settings", {}).items():
+        setattr(ns, k, v)
+    out = {"mode": cfg["mode"], "res": [w, h], "spp": cfg["spp"]}
+    if cfg["mode"] == "probe":
+        from nimbus.export import export_scene
+        desc, _ = export_scene(bpy.context.evaluated_depsgraph_get(), nimbus_engine.render_settings(s))
+        t0 = now()
+        loader = core.SceneLoader(desc)
+        while not loader.wait(0.01):
+            pass
+        sess = core.Session(loader.scene())
+        t1 = now()
+        sess.start()
+        sess.wait()
+        t2 = now()
+        st = sess.stats()
+        out.update(stats=st, plan=sess.plan, load_seconds=t1 - t0, render_seconds=t2 - t1)
+        del sess, loader
+        out["unit_costs"] = dict(core.native.unit_costs(dict(desc, settings={}), cfg["unit_cost_n"]))
+    elif cfg["mode"] == "nimbus":
+        s.render.engine = "NIMBUS"
+        load = core.load_scene
+
+        def timed_load(*a, **k):
+            marks["load_start"] = now()
+            try:
+                return load(*a, **k)
+            finally:
+                marks["load_end"] = now()
+        core.load_scene = timed_load
+        cls = nimbus_engine.NimbusRenderEngine
+        write_rect = cls._write_rect
+
+        def first_tile(self, *a, **k):
+            marks.setdefault("first_tile", now())
+            return write_rect(self, *a, **k)
+        cls._write_rect = first_tile
+    else:
+        from nimbus.cli import configure_cycles
+        configure_cycles(s, cfg["spp"], 0, BOUNCES, threads)
+
+        def stats(*a):
+            text = str(a[0]) if a else ""
+            if "Sample 0/" in text:
+                marks.setdefault("first_sample_start", now())
+            if "Sample 1/" in text:
+                marks.setdefault("first_sample", now())
+        bpy.app.handlers.render_stats.append(stats)
+    if cfg["mode"] != "probe":
+        t0 = now()
+        bpy.ops.render.render()
+        t1 = now()
+        out["render_call_seconds"] = t1 - t0
+        rel = {k: v - t0 for k, v in marks.items()}
+        out["marks"] = rel
+        if cfg["mode"] == "nimbus":
+            info = dict(nimbus_engine.LAST_RENDER)
+            out.update(stats=info.get("stats", {}), plan=info.get("plan", {}), errors=info.get("errors", []),
+                       method=info.get("method"))
+            out["export_seconds"] = rel.get("load_start")
+            out["setup_seconds"] = rel["load_end"] - rel["load_start"] if "load_end" in rel else None
+            out["first_tile_seconds"] = rel.get("first_tile")
+        else:
+            out["setup_seconds"] = rel.get("first_sample_start")  # sync, octree build, kernels
+            out["first_tile_seconds"] = rel.get("first_sample", t1 - t0)  # one full-frame sample
+    out["self_max_rss"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    out["children_max_rss"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024  # the VDB reader
+    Path(cfg["result"]).write_text(json.dumps(out, default=float))
+    return 0
+
+
+def native_memory(plan):
+    """(native volume bytes: grids + hierarchy, the grids' own bytes, what the grids are).
+    A sparse core reports grid_bytes (its NanoVDB grids) and majorant_bytes; an older core
+    reports a dense grid_bytes and octree_bytes, and its VDB's in-core bytes stand in for
+    NanoVDB's."""
+    if "majorant_bytes" in plan:
+        grids = plan.get("nanovdb_bytes", plan["grid_bytes"])
+        return plan["grid_bytes"] + plan["majorant_bytes"], grids, "NanoVDB grids"
+    return (plan.get("grid_bytes", 0) + plan.get("octree_bytes", 0), plan.get("vdb_bytes", 0),
+            "OpenVDB in-core bytes (this core has no NanoVDB grids)")
+
+
+def scale_section(b, dims, res):
+    """The production cloud rendered by Nimbus and by Cycles, each in its own fresh process
+    (1 spp), then a probe process: delta's counters and the unit costs on that grid."""
+    log(f"scale: production cloud {dims[0]}x{dims[1]}x{dims[2]}")
+    info = production_cloud(dims)
+    log(f"scale: {info['active_voxels']:,} active voxels ({info['wall_seconds']:.1f} s to generate or find)")
+    base = {"blend": info["blend"], "res": list(res), "spp": SCALE_SPP, "threads": b.threads}
+    out = {"cloud": info, "spp": SCALE_SPP, "res": list(res)}
+    for mode in ("nimbus", "cycles"):
+        out[mode] = run_worker(dict(base, mode=mode))
+        log(f"scale: {mode} peak {out[mode]['peak_rss'] / 1e9:.2f} GB, {out[mode]['render_call_seconds']:.1f} s")
+    probe = run_worker(dict(base, mode="probe", settings={"method": "delta"}, unit_cost_n=b.p["unit_cost_n"]))
+    out["probe"] = probe
+    out["delta"] = collision_counts(probe["stats"])
+    n = out["nimbus"]
+    native, grids, what = native_memory(n["plan"])
+    out["memory"] = {"native_bytes": native, "grid_bytes": grids, "grids_are": what,
+                     "ratio": native / grids if grids else None}
+    log("scale: done")
+    return out
 
 
 def cancel_latency(b, descs):
@@ -351,52 +635,60 @@ def charts(out, results, cmd):
         fig.savefig(out / f, dpi=110)
         plt.close(fig)
         figs[scene] = f
-    # Equal-time bars
-    fig, ax = plt.subplots(figsize=(7.5, 4))
-    names = [m for m, _ in METHODS] + ["cycles"]
-    width = 0.8 / max(1, len(results["scenes"]))
-    for i, (scene, res) in enumerate(results["scenes"].items()):
-        vals = [res["equal_time"][n] for n in names]
-        ax.bar(np.arange(len(names)) + i * width, vals, width, label=scene)
-    ax.set_yscale("log")
-    ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, rotation=35, ha="right", fontsize=8)
-    ax.set_ylabel(f"relative MSE at {results['equal_time_budget']} s")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "equal_time.png", dpi=110)
-    plt.close(fig)
-    figs["equal_time"] = "equal_time.png"
-    # Stability
-    rows = results["stability"]
-    media = sorted({r["medium"] for r in rows})
-    methods = [m for m in dict.fromkeys(r["method"] for r in rows)]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for k, (key, label) in enumerate((("max_weight", "largest |weight|"), ("variance", "variance (max over channels)"))):
-        ax = axes[k]
-        w = 0.8 / len(media)
-        for i, m in enumerate(media):
-            vals = []
-            for meth in methods:
-                r = next(r for r in rows if r["medium"] == m and r["method"] == meth)
-                v = r[key] if key == "max_weight" else max(r[key])
-                vals.append(max(v, 1e-12))
-            ax.bar(np.arange(len(methods)) + i * w, vals, w, label=m)
+    if results["scenes"]:
+        # Equal-time bars
+        fig, ax = plt.subplots(figsize=(7.5, 4))
+        names = [m for m, _ in METHODS] + ["cycles"]
+        width = 0.8 / max(1, len(results["scenes"]))
+        for i, (scene, res) in enumerate(results["scenes"].items()):
+            vals = [res["equal_time"][n] for n in names]
+            ax.bar(np.arange(len(names)) + i * width, vals, width, label=scene)
         ax.set_yscale("log")
-        ax.set_xticks(np.arange(len(methods)) + 0.4 - w / 2, methods, rotation=45, ha="right", fontsize=7)
-        ax.set_title(label)
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "stability.png", dpi=110)
-    plt.close(fig)
-    figs["stability"] = "stability.png"
+        ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, rotation=35, ha="right", fontsize=8)
+        ax.set_ylabel(f"relative MSE at {results['equal_time_budget']} s")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "equal_time.png", dpi=110)
+        plt.close(fig)
+        figs["equal_time"] = "equal_time.png"
+    if results.get("stability"):
+        # Stability
+        rows = results["stability"]
+        media = sorted({r["medium"] for r in rows})
+        methods = [m for m in dict.fromkeys(r["method"] for r in rows)]
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        for k, (key, label) in enumerate((("max_weight", "largest |weight|"), ("variance", "variance (max over channels)"))):
+            ax = axes[k]
+            w = 0.8 / len(media)
+            for i, m in enumerate(media):
+                vals = []
+                for meth in methods:
+                    r = next(r for r in rows if r["medium"] == m and r["method"] == meth)
+                    v = r[key] if key == "max_weight" else max(r[key])
+                    vals.append(max(v, 1e-12))
+                ax.bar(np.arange(len(methods)) + i * w, vals, w, label=m)
+            ax.set_yscale("log")
+            ax.set_xticks(np.arange(len(methods)) + 0.4 - w / 2, methods, rotation=45, ha="right", fontsize=7)
+            ax.set_title(label)
+        axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "stability.png", dpi=110)
+        plt.close(fig)
+        figs["stability"] = "stability.png"
     return figs
 
 
+def _fmt(v, spec=".2f"):
+    return "n/a" if v is None else format(v, spec)
+
+
 def targets(results):
+    """(text, ok) per target; ok is None where this core does not report what it needs."""
     t = []
     scenes = results["scenes"]
-    ok = all(r["equal_time"]["auto"] <= 0.5 * r["equal_time"]["cycles"] for r in scenes.values())
-    t.append(("Equal-time relative MSE of auto at most half of Cycles' on every benchmark scene", ok))
+    if scenes:
+        ok = all(r["equal_time"]["auto"] <= 0.5 * r["equal_time"]["cycles"] for r in scenes.values())
+        t.append(("Equal-time relative MSE of auto at most half of Cycles' on every benchmark scene", ok))
     if "chromatic_cloud" in scenes:
         e = scenes["chromatic_cloud"]["equal_time"]
         t.append(("Chromatic cloud: spectral-decomposition at most 1/3.5 of delta's equal-time MSE",
@@ -407,11 +699,51 @@ def targets(results):
         ok = all(next(x[2] for x in deep if x[0] == d and x[1] == "decomposition")
                  <= 0.5 * next(x[2] for x in deep if x[0] == d and x[1] == "delta") for d in {x[0] for x in deep})
         t.append(("Cloud, depth >= 8: decomposition at most half the lookups of delta", ok))
-    tp = results["throughput"]
-    t.append(("Average density lookup <= 25 ns", tp["ns_per_lookup"] <= 25.0))
-    t.append(("2 threads at least 1.8x the throughput of 1", tp["scaling_2_over_1"] >= 1.8))
-    t.append(("Peak memory at most twice the VDB's in-core size plus image buffers",
-              tp["grid_bytes"] + tp["octree_bytes"] + tp["image_bytes"] <= 2 * tp["vdb_bytes"] + tp["image_bytes"]))
+    tp = results.get("throughput")
+    if tp:
+        t.append(("Average density lookup <= 25 ns", tp["ns_per_lookup"] <= 25.0))
+        v = tp.get("ns_per_node_visit")
+        t.append((f"A node/cell step <= {STEP_NS_TARGET:g} ns (unit costs, cloud; measured {_fmt(v, '.1f')} ns)",
+                  None if v is None else v <= STEP_NS_TARGET))
+        t.append(("2 threads at least 1.8x the throughput of 1", tp["scaling_2_over_1"] >= 1.8))
+        t.append(("Peak memory at most twice the VDB's in-core size plus image buffers",
+                  tp["grid_bytes"] + tp["octree_bytes"] + tp["image_bytes"] <= 2 * tp["vdb_bytes"] + tp["image_bytes"]))
+    lk = results.get("lookups") or {}
+    sc = results.get("scale")
+    delta_rows = [(name, r["delta"]) for name, r in lk.items() if name == "cloud"]
+    if sc:
+        delta_rows.append(("production cloud", sc["delta"]))
+    for name, d in delta_rows:
+        v = d["free_path_lookups_per_real_collision"]
+        t.append((f"Delta, {name}: free-path lookups per real collision <= {FREE_PATH_LOOKUPS_TARGET:g} "
+                  f"(measured {_fmt(v)}; all lookups together {_fmt(d['lookups_per_real_collision'])})",
+                  None if v is None else v <= FREE_PATH_LOOKUPS_TARGET))
+        v = d["lookups_per_shadow_ray"]
+        t.append((f"Delta, {name}: lookups per shadow ray <= {SHADOW_LOOKUPS_TARGET:g} (measured {_fmt(v)})",
+                  None if v is None else v <= SHADOW_LOOKUPS_TARGET))
+    for name, r in lk.items():
+        ratio = r["decomposition_over_delta"]
+        t.append((f"{name}, default settings: decomposition at most 1/2 the lookups of delta (measured {ratio:.3f})",
+                  ratio <= 0.5))
+        t.append((f"{name}: auto uses decomposition (it chose {r['auto']['chosen']})",
+                  r["auto"]["chosen"] == "decomposition"))
+    if sc:
+        n, c = sc["nimbus"], sc["cycles"]
+        t.append((f"Production cloud: Nimbus peak RSS <= Cycles' (measured {n['peak_rss'] / 1e9:.2f} GB against "
+                  f"{c['peak_rss'] / 1e9:.2f} GB)", n["peak_rss"] <= c["peak_rss"]))
+        m = sc["memory"]
+        t.append((f"Production cloud: native volume memory (grids + hierarchy) <= {NATIVE_MEMORY_TARGET:g}x the "
+                  f"grids' own bytes (measured {_fmt(m['ratio'])}x the {m['grids_are']})",
+                  None if m["ratio"] is None else m["ratio"] <= NATIVE_MEMORY_TARGET))
+        setup = n["setup_seconds"]
+        t.append((f"Production cloud: set-up (load + build) <= Cycles' 1-sample wall time (measured "
+                  f"{_fmt(setup)} s against {c['render_call_seconds']:.2f} s)",
+                  None if setup is None else setup <= c["render_call_seconds"]))
+        uc = sc["probe"]["unit_costs"]
+        v = uc.get("lookup_ray_ns")
+        t.append((f"Production cloud: a lookup inside a render (along rays) <= {RAY_LOOKUP_NS_TARGET:g} ns (measured "
+                  f"{_fmt(v, '.1f')} ns; at random points {uc['lookup_ns']:.1f} ns)",
+                  None if v is None else v <= RAY_LOOKUP_NS_TARGET))
     if results.get("cancel"):
         worst = max(r["seconds"] for r in results["cancel"].values())
         t.append((f"Cancel latency at {CANCEL_SPP:.0e} spp, worst over the benchmark scenes, <= {CANCEL_TARGET_S} s "
@@ -429,6 +761,50 @@ def targets(results):
     return t
 
 
+def scale_report(sc, base):
+    ci, n, c, pr = sc["cloud"], sc["nimbus"], sc["cycles"], sc["probe"]
+    d, uc, m = sc["delta"], pr["unit_costs"], sc["memory"]
+    dims = "x".join(map(str, ci["dims"]))
+    gb = lambda v: "n/a" if v is None else f"{v / 1e9:.2f} GB" if v >= 1e9 else f"{v / 1e6:.1f} MB"  # noqa: E731
+    sec = lambda v: "n/a" if v is None else f"{v:.2f} s"  # noqa: E731
+    L = ["## Scale: a production-size cloud", "",
+         f"Command: `{base} --sections scale` (the cloud: `.venv/bin/python "
+         f"blender_scenes/make_production_cloud.py --dims {dims}`)", "",
+         f"A generated cumulus of {dims} voxels ({ci['voxel_size'] * 1e3:.2f} mm voxels), {ci['active_voxels']:,} "
+         f"active voxels ({ci['active_voxels'] / ci['box_voxels']:.1%} of its box); the VDB file is "
+         f"{gb(ci['vdb_file_bytes'])}. Each renderer renders it once at {sc['spp']} spp, "
+         f"{sc['res'][0]}x{sc['res'][1]}, {BOUNCES} bounces, in a fresh process of its own "
+         "(bpy.ops.render.render, as a user renders), one after the other in this run.", "",
+         "| | Nimbus (auto) | Cycles |", "|---|---|---|",
+         f"| peak RSS, the process tree (the largest of the rows below) | {gb(n['peak_rss'])} | {gb(c['peak_rss'])} |",
+         f"| peak RSS, the renderer's own process | {gb(n['self_max_rss'])} | {gb(c['self_max_rss'])} |",
+         f"| peak RSS, the largest of its child processes (Nimbus: the VDB reader among them) | {gb(n['children_max_rss'])} | "
+         f"{gb(c['children_max_rss'])} |",
+         f"| peak of the tree's summed RSS, sampled every 20 ms | {gb(n['tree_peak_rss_sampled'])} | "
+         f"{gb(c['tree_peak_rss_sampled'])} |",
+         f"| set-up (Nimbus: load + build; Cycles: sync and build, up to its first sample) | "
+         f"{sec(n['setup_seconds'])} | {sec(c['setup_seconds'])} |",
+         f"| Nimbus: export from Blender before the load | {sec(n.get('export_seconds'))} | |",
+         f"| first finished tile (Cycles: its one full-frame sample), from the render's start | "
+         f"{sec(n['first_tile_seconds'])} | {sec(c['first_tile_seconds'])} |",
+         f"| render wall time (bpy.ops.render.render) | {sec(n['render_call_seconds'])} | "
+         f"{sec(c['render_call_seconds'])} |",
+         f"| process wall time (Python, bpy and the file included) | {sec(n['process_wall_seconds'])} | "
+         f"{sec(c['process_wall_seconds'])} |",
+         f"| native volume memory (grids + hierarchy) | {gb(m['native_bytes'])}, {_fmt(m['ratio'])}x the "
+         f"{m['grids_are']} ({gb(m['grid_bytes'])}) | |", "",
+         f"Delta tracking on this cloud (a separate process, the core directly, {sc['spp']} spp): "
+         f"{d['lookups']:,} lookups, {d['real_collisions']:,} real collisions, {d['shadow_rays']:,} shadow rays; "
+         f"free-path lookups per real collision {_fmt(d['free_path_lookups_per_real_collision'])}, lookups per "
+         f"shadow ray {_fmt(d['lookups_per_shadow_ray'])}, all lookups per real collision "
+         f"{_fmt(d['lookups_per_real_collision'])}. Loading took {pr['load_seconds']:.2f} s, rendering "
+         f"{pr['render_seconds']:.2f} s.", "",
+         f"Unit costs on this grid (`unit_costs`): a lookup at random points (out of cache, the worst case) "
+         f"{uc['lookup_ns']:.1f} ns; along rays {_fmt(uc.get('lookup_ray_ns'), '.1f')} ns; a node/cell step "
+         f"{_fmt(uc.get('visit_ns'), '.1f')} ns.", ""]
+    return L
+
+
 def report(out, results, figs, cmd):
     L = [f"# Nimbus benchmark ({results['profile']})", "",
          f"Reproduce everything below: `{cmd}`", "",
@@ -437,57 +813,82 @@ def report(out, results, figs, cmd):
          "Nimbus and Cycles side by side in one process; compare ratios, not absolute numbers.", "",
          "## Targets", ""]
     for text, ok in targets(results):
-        L.append(f"- {'**met**' if ok else '**not met**'}: {text}")
-    L += ["", "## References", "",
-          "| scene | reference | Cycles cross-check: relative MSE | channel means (Nimbus / Cycles) |",
-          "|---|---|---|---|"]
-    for scene, r in results["scenes"].items():
-        a = r["reference"]
-        L.append(f"| {scene} | auto, {results['ref_spp']} spp ({a['seconds']:.1f} s) | {a['rel_mse_vs_cycles']:.2e} "
-                 f"(Cycles at {results['cycles_ref_spp']} spp) | "
-                 f"{' '.join(f'{m:.4f}' for m in a['mean_nimbus'])} / {' '.join(f'{m:.4f}' for m in a['mean_cycles'])} |")
-    L += ["", f"## Equal time ({results['equal_time_budget']} s of sampling)", "",
-          f"Command: `{cmd}`", "", f"![equal time]({figs['equal_time']})", "",
-          "Relative MSE against the reference when both renderers sample for the same time limit; ratios per scene "
-          f"in the order {', '.join(results['scenes'])}. Wall time adds scene set-up (Nimbus: VDB load and octree; "
-          "Cycles: scene sync), shown in the last column.", "",
-          "| method | " + " | ".join(results["scenes"]) + " | ratio to Cycles | ratio to delta | wall seconds |",
-          "|---|" + "---|" * (len(results["scenes"]) + 3)]
-    for name in [m for m, _ in METHODS] + ["cycles"]:
-        vals = [r["equal_time"][name] for r in results["scenes"].values()]
-        rc = [r["equal_time"][name] / r["equal_time"]["cycles"] for r in results["scenes"].values()]
-        rd = [r["equal_time"][name] / r["equal_time"]["delta"] for r in results["scenes"].values()]
-        wall = [r["wall_at_equal_time"][name] for r in results["scenes"].values()]
-        L.append(f"| {name} | " + " | ".join(f"{v:.2e}" for v in vals) + " | " + ", ".join(f"{x:.3g}" for x in rc)
-                 + " | " + ", ".join(f"{x:.3g}" for x in rd) + " | " + ", ".join(f"{x:.1f}" for x in wall) + " |")
-    L += ["", "## Convergence", ""]
-    for scene in results["scenes"]:
-        L += [f"Command: `{cmd.split(' --scenes')[0]} --scenes {scene}`", "", f"![{scene}]({figs[scene]})", ""]
+        L.append(f"- {'**not measured**' if ok is None else '**met**' if ok else '**not met**'}: {text}")
+    L.append("")
+    if results["scenes"]:
+        L += ["## References", "",
+              "| scene | reference | Cycles cross-check: relative MSE | channel means (Nimbus / Cycles) |",
+              "|---|---|---|---|"]
+        for scene, r in results["scenes"].items():
+            a = r["reference"]
+            L.append(f"| {scene} | auto, {results['ref_spp']} spp ({a['seconds']:.1f} s) | {a['rel_mse_vs_cycles']:.2e} "
+                     f"(Cycles at {results['cycles_ref_spp']} spp) | "
+                     f"{' '.join(f'{m:.4f}' for m in a['mean_nimbus'])} / {' '.join(f'{m:.4f}' for m in a['mean_cycles'])} |")
+        L += ["", f"## Equal time ({results['equal_time_budget']} s of sampling)", "",
+              f"Command: `{cmd}`", "", f"![equal time]({figs['equal_time']})", "",
+              "Relative MSE against the reference when both renderers sample for the same time limit; ratios per scene "
+              f"in the order {', '.join(results['scenes'])}. Wall time adds scene set-up (Nimbus: VDB load and octree; "
+              "Cycles: scene sync), shown in the last column.", "",
+              "| method | " + " | ".join(results["scenes"]) + " | ratio to Cycles | ratio to delta | wall seconds |",
+              "|---|" + "---|" * (len(results["scenes"]) + 3)]
+        for name in [m for m, _ in METHODS] + ["cycles"]:
+            vals = [r["equal_time"][name] for r in results["scenes"].values()]
+            rc = [r["equal_time"][name] / r["equal_time"]["cycles"] for r in results["scenes"].values()]
+            rd = [r["equal_time"][name] / r["equal_time"]["delta"] for r in results["scenes"].values()]
+            wall = [r["wall_at_equal_time"][name] for r in results["scenes"].values()]
+            L.append(f"| {name} | " + " | ".join(f"{v:.2e}" for v in vals) + " | " + ", ".join(f"{x:.3g}" for x in rc)
+                     + " | " + ", ".join(f"{x:.3g}" for x in rd) + " | " + ", ".join(f"{x:.1f}" for x in wall) + " |")
+        L += ["", "## Convergence", ""]
+        for scene in results["scenes"]:
+            L += [f"Command: `{cmd.split(' --scenes')[0]} --scenes {scene}`", "", f"![{scene}]({figs[scene]})", ""]
     if results.get("depth_table"):
         L += ["## Octree depth on the cloud (the seed's table)", "",
               f"Command: `{cmd.split(' --scenes')[0]} --scenes cloud`", "",
               "The octree is built with a node-visit cost of 0.25 lookups here, so that the depth cap rather than "
               "the cost model limits refinement. Time split estimated from the counters times the measured unit costs "
-              f"({results['throughput']['ns_per_lookup']:.1f} ns per lookup, "
-              f"{results['throughput']['ns_per_node_visit']:.1f} ns per node visit), in thread-seconds.", "",
+              f"({results['unit_costs']['lookup_ns']:.1f} ns per lookup, "
+              f"{_fmt(results['unit_costs'].get('visit_ns'), '.1f')} ns per node visit), in thread-seconds.", "",
               "| depth | node visits (delta / decomp) | lookups delta | lookups decomposition | time lookups d / dc | "
               "time traversal d / dc | rest d / dc |", "|---|---|---|---|---|---|---|"]
         for depth in (1, 4, 8, 16):
             d = next(r for r in results["depth_table"] if r["depth"] == depth and r["method"] == "delta")
             c = next(r for r in results["depth_table"] if r["depth"] == depth and r["method"] == "decomposition")
-            L.append(f"| {depth} | {d['node_visits']:,} / {c['node_visits']:,} | {d['lookups']:,} | {c['lookups']:,} | "
+            L.append(f"| {depth} | {_fmt(d['node_visits'], ',')} / {_fmt(c['node_visits'], ',')} | {d['lookups']:,} | {c['lookups']:,} | "
                      f"{d['t_lookups']:.3f} / {c['t_lookups']:.3f} s | {d['t_traversal']:.3f} / {c['t_traversal']:.3f} s"
                      f" | {d['t_rest']:.3f} / {c['t_rest']:.3f} s |")
-    tp = results["throughput"]
-    L += ["", "## Throughput (cloud, auto)", "", f"Command: `{cmd.split(' --scenes')[0]} --scenes cloud`", "",
-          f"- samples/s: {tp['samples_per_s']:,.0f} (1 thread: {tp['samples_per_s_1_thread']:,.0f}; "
-          f"2 threads / 1 thread = {tp['scaling_2_over_1']:.2f})",
-          f"- lookups/s: {tp['lookups_per_s']:,.0f}; {tp['ns_per_lookup']:.1f} ns per lookup at random points; "
-          f"{tp['ns_per_node_visit']:.1f} ns per node visit",
-          f"- lookups per real collision: {tp['lookups_per_real_collision']:.2f}",
-          f"- memory: dense grid {tp['grid_bytes'] / 1e6:.2f} MB + octree {tp['octree_bytes'] / 1e6:.2f} MB vs the "
-          f"VDB's in-core size {tp['vdb_bytes'] / 1e6:.2f} MB (ratio {tp['memory_ratio']:.2f}); image buffers "
-          f"{tp['image_bytes'] / 1e6:.2f} MB", ""]
+        L.append("")
+    tp = results.get("throughput")
+    if tp:
+        L += ["## Throughput (cloud, auto)", "", f"Command: `{cmd.split(' --scenes')[0]} --scenes cloud`", "",
+              f"- samples/s: {tp['samples_per_s']:,.0f} (1 thread: {tp['samples_per_s_1_thread']:,.0f}; "
+              f"2 threads / 1 thread = {tp['scaling_2_over_1']:.2f})",
+              f"- lookups/s: {tp['lookups_per_s']:,.0f}; {tp['ns_per_lookup']:.1f} ns per lookup at random points"
+              f" ({_fmt(tp.get('ns_per_lookup_along_rays'), '.1f')} along rays); "
+              f"{_fmt(tp['ns_per_node_visit'], '.1f')} ns per node visit",
+              f"- lookups per real collision: {tp['lookups_per_real_collision']:.2f}",
+              f"- memory: grid {tp['grid_bytes'] / 1e6:.2f} MB + hierarchy {tp['octree_bytes'] / 1e6:.2f} MB vs the "
+              f"VDB's in-core size {tp['vdb_bytes'] / 1e6:.2f} MB (ratio {_fmt(tp['memory_ratio'])}); image buffers "
+              f"{tp['image_bytes'] / 1e6:.2f} MB", ""]
+    lk = results.get("lookups")
+    if lk:
+        L += ["## Lookups per collision (default settings)", "", f"Command: `{results.get('base_cmd', cmd)} --sections lookups`",
+              "", f"{results['lookup_spp']} spp at {results['res'][0]}x{results['res'][1]}, the same seed for every "
+              "method; delta's shadow rays are ratio-tracked, decomposition's residual-ratio-tracked (auto). A lookup is "
+              "one evaluation of one grid at one point; free-path and shadow lookups are counted apart where the core "
+              "reports them (n/a: it does not).", "",
+              "| scene | method (chosen) | lookups | free-path lookups / real collision | shadow lookups / shadow ray | "
+              "all lookups / real collision | lookups / delta's |", "|---|---|---|---|---|---|---|"]
+        for scene, r in lk.items():
+            for method in ("delta", "decomposition", "auto"):
+                m = r[method]
+                L.append(f"| {scene} | {method} ({m['chosen']}) | {m['lookups']:,} | "
+                         f"{_fmt(m['free_path_lookups_per_real_collision'])} | {_fmt(m['lookups_per_shadow_ray'])} | "
+                         f"{_fmt(m['lookups_per_real_collision'])} | {m['lookups'] / max(1, r['delta']['lookups']):.3f} |")
+        L += ["", "Models chosen by auto: " + "; ".join(f"{scene}: {', '.join(r['auto']['volumes'])}"
+                                                        for scene, r in lk.items()), ""]
+    sc = results.get("scale")
+    if sc:
+        L += scale_report(sc, results.get("base_cmd", cmd))
     if results.get("cancel"):
         L += ["## Cancel latency", "", f"Command: `{cmd}`", "",
               f"Each scene renders at {CANCEL_SPP:,} spp; after some seconds of sampling, `cancel()`; the time is from "
@@ -516,19 +917,37 @@ def report(out, results, figs, cmd):
               f"growth after the second {rr['core_growth_bytes'] / 1e6:.3f} MB",
               f"- engine: first {rr['engine_rss'][0] / 1e6:.1f} MB, after the second {rr['engine_rss'][1] / 1e6:.1f} "
               f"MB, growth after the second {rr['engine_growth_bytes'] / 1e6:.3f} MB", ""]
-    L += ["## Stability on stress media", "", f"Command: `{cmd}`", "", f"![stability]({figs['stability']})", "",
-          "| medium | method | mean (R G B) | exact | largest weight | NaN/Inf | diverged |", "|---|---|---|---|---|---|---|"]
-    for r in results["stability"]:
-        L.append(f"| {r['medium']} | {r['method']} | {' '.join(f'{v:.4f}' for v in r['mean'])} | "
-                 f"{' '.join(f'{v:.4f}' for v in r['exact'])} | {r['max_weight']:.3g} | {r['nonfinite']} | "
-                 f"{r['diverged']} |")
+    if results.get("stability"):
+        L += ["## Stability on stress media", "", f"Command: `{cmd}`", "", f"![stability]({figs['stability']})", "",
+              "| medium | method | mean (R G B) | exact | largest weight | NaN/Inf | diverged |",
+              "|---|---|---|---|---|---|---|"]
+        for r in results["stability"]:
+            L.append(f"| {r['medium']} | {r['method']} | {' '.join(f'{v:.4f}' for v in r['mean'])} | "
+                     f"{' '.join(f'{v:.4f}' for v in r['exact'])} | {r['max_weight']:.3g} | {r['nonfinite']} | "
+                     f"{r['diverged']} |")
     (out / "report.md").write_text("\n".join(L) + "\n")
 
 
+def parse_dims(text):
+    try:
+        dims = tuple(int(v) for v in text.lower().split("x"))
+    except ValueError:
+        dims = ()
+    if len(dims) != 3 or min(dims) < 8:
+        raise argparse.ArgumentTypeError(f"expected XxYxZ with every side >= 8, not '{text}'")
+    return dims
+
+
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--scale-worker"]:  # one render of the Scale section, in its own process
+        return scale_worker(json.loads(argv[1]))
     ap = argparse.ArgumentParser(prog="build.py bench")
     ap.add_argument("--quick", action="store_true", help="small images and budgets (a smoke run, < 5 minutes)")
     ap.add_argument("--scenes", default=",".join(SCENES), help="comma-separated: " + ", ".join(SCENES))
+    ap.add_argument("--sections", default=",".join(SECTIONS), help="comma-separated: " + ", ".join(SECTIONS))
+    ap.add_argument("--scale-dims", type=parse_dims,
+                    help="the Scale section's generated cloud, XxYxZ voxels (default 1024x512x1024; --quick: 64x32x64)")
     ap.add_argument("--threads", type=int, default=0, help="render threads (0 = all cores)")
     ap.add_argument("--out", help="output folder (default bench/results/<date>[-quick])")
     args = ap.parse_args(argv)
@@ -536,22 +955,35 @@ def main(argv=None):
     for s in scenes:
         if s not in SCENES:
             raise SystemExit(f"bench: unknown scene '{s}' (available: {', '.join(SCENES)})")
+    sections = [s for s in args.sections.split(",") if s]
+    for s in sections:
+        if s not in SECTIONS:
+            raise SystemExit(f"bench: unknown section '{s}' (available: {', '.join(SECTIONS)})")
     profile = "quick" if args.quick else "full"
     p = PROFILES[profile]
+    scale_dims = args.scale_dims or p["scale_dims"]
     date = datetime.date.today().isoformat()
     out = Path(args.out) if args.out else REPO / "bench" / "results" / (date + ("-quick" if args.quick else ""))
     out.mkdir(parents=True, exist_ok=True)
     cmd = "python3 build.py bench" + (" --quick" if args.quick else "") + \
         (f" --scenes {','.join(scenes)}" if scenes != list(SCENES) else "") + \
+        (f" --sections {','.join(sections)}" if sections != SECTIONS else "") + \
+        (f" --scale-dims {'x'.join(map(str, scale_dims))}" if args.scale_dims else "") + \
         (f" --threads {args.threads}" if args.threads else "")
 
+    base_cmd = "python3 build.py bench" + (" --quick" if args.quick else "") + \
+        (f" --threads {args.threads}" if args.threads else "")
     b = Bench(p, args.threads)
-    results = {"profile": profile, "date": date, "code": code_version(), "threads": args.threads or "all",
+    results = {"base_cmd": base_cmd, "profile": profile, "date": date, "code": code_version(), "threads": args.threads or "all",
                "res": p["res"], "ref_spp": p["ref_spp"], "cycles_ref_spp": p["cycles_ref_spp"],
-               "equal_time_budget": p["budgets"][-1], "scenes": {}}
+               "lookup_spp": p["lookup_spp"], "equal_time_budget": p["budgets"][-1], "sections": sections,
+               "scenes": {}}
     descs = {}
     for scene in scenes:
-        desc = descs[scene] = b.export(scene)
+        descs[scene] = b.export(scene)
+        if "scenes" not in sections:
+            continue
+        desc = descs[scene]
         ref, cyc, secs, cached = reference(b, scene, desc)
         conv = convergence(b, scene, desc, ref)
         names = [m for m, _ in METHODS] + ["cycles"]
@@ -564,17 +996,29 @@ def main(argv=None):
             "wall_at_equal_time": {n: wall_at_budget(conv, n, p["budgets"][-1]) for n in names},
         }
     cloud = b.export("cloud")
-    costs = b.core.native.unit_costs(dict(cloud, settings={}), 2_000_000 if not args.quick else 500_000)
-    results["throughput"] = throughput(b, cloud, costs)
-    results["depth_table"] = depth_table(b, cloud, costs) if "cloud" in scenes else []
-    log("cancel latency")
-    results["cancel"] = cancel_latency(b, descs)
-    log("cancel while loading")
-    results["load_cancel"] = load_cancel(b, descs)
-    log("consecutive renders")
-    results["renders"] = repeated_renders(b, "cloud", cloud)
-    log("stability")
-    results["stability"] = stability(p["stress_n"])
+    if {"throughput", "depth"} & set(sections):
+        costs = b.core.native.unit_costs(dict(cloud, settings={}), p["unit_cost_n"])
+        results["unit_costs"] = dict(costs)
+    if "throughput" in sections:
+        results["throughput"] = throughput(b, cloud, costs)
+    results["depth_table"] = depth_table(b, cloud, costs) if "depth" in sections and "cloud" in scenes else []
+    if "lookups" in sections:
+        log("lookups per collision")
+        results["lookups"] = lookups_section(b, {s: (cloud if s == "cloud" else b.export(s)) for s in LOOKUP_SCENES})
+    if "scale" in sections:
+        results["scale"] = scale_section(b, scale_dims, p["scale_res"])
+    if "cancel" in sections and descs:
+        log("cancel latency")
+        results["cancel"] = cancel_latency(b, descs)
+    if "load_cancel" in sections and descs:
+        log("cancel while loading")
+        results["load_cancel"] = load_cancel(b, descs)
+    if "renders" in sections:
+        log("consecutive renders")
+        results["renders"] = repeated_renders(b, "cloud", cloud)
+    if "stability" in sections:
+        log("stability")
+        results["stability"] = stability(p["stress_n"])
     (out / "results.json").write_text(json.dumps(results, indent=1))
     figs = charts(out, results, cmd)
     report(out, results, figs, cmd)
