@@ -104,6 +104,7 @@ def generate(dims=DEFAULT_DIMS, out=DEFAULT_OUT, workers=None, force=False, log=
     info = None if force else _info(dims, out)
     if info is not None:
         return info if cached(dims, out) else write_blend(dims, out, info)
+    key = vdb_key(dims)  # before the minutes of work: the sources it hashes could change meanwhile
     p = paths(dims, out)
     p["dir"].mkdir(parents=True, exist_ok=True)
     p["info"].unlink(missing_ok=True)
@@ -130,7 +131,7 @@ def generate(dims=DEFAULT_DIMS, out=DEFAULT_OUT, workers=None, force=False, log=
     del dens
     t2 = time.perf_counter()
     grids = core.native.list_grids(str(p["vdb"]))
-    info = {"vdb_key": vdb_key(dims), "version": VERSION, "dims": list(dims), "voxel_size": voxel,
+    info = {"vdb_key": key, "version": VERSION, "dims": list(dims), "voxel_size": voxel,
             "active_voxels": int(grids[0]["active_voxels"]), "nonzero_voxels": nonzero,
             "box_voxels": int(np.prod(dims)), "vdb_file_bytes": p["vdb"].stat().st_size,
             "dense_array_bytes": dense_bytes, "generate_seconds": t1 - t0, "write_seconds": t2 - t1,

@@ -35,3 +35,39 @@ def test_quick_benchmark(tmp_path):
     for scene in results["scenes"].values():
         assert {"cycles", "auto", "delta", "spectral-decomposition"} <= set(scene["equal_time"])
     assert "met" in report and len(results["depth_table"]) == 8
+    # Lookups per collision on the shipped cloud and the mesh-derived fog box
+    assert set(results["lookups"]) == {"cloud", "fog_box"}
+    for r in results["lookups"].values():
+        assert r["delta"]["chosen"] == "delta" and r["decomposition"]["chosen"] == "decomposition"
+        assert r["delta"]["real_collisions"] > 0 and r["delta"]["shadow_rays"] > 0
+    assert "fog_box, default settings: decomposition at most 1/2 the lookups of delta" in report
+    # The Scale section runs on a tiny generated cloud in --quick (never the production size)
+    sc = results["scale"]
+    assert sc["cloud"]["dims"] == [64, 32, 64]
+    assert sc["cloud"]["active_voxels"] == sc["cloud"]["nonzero_voxels"] > 0  # zero voxels stay inactive
+    assert sc["cloud"]["active_voxels"] < sc["cloud"]["box_voxels"]
+    for engine in ("nimbus", "cycles"):
+        e = sc[engine]
+        assert e["peak_rss"] >= e["self_max_rss"] > 50e6
+        assert 0 < e["setup_seconds"] <= e["render_call_seconds"] <= e["process_wall_seconds"]
+        assert 0 < e["first_tile_seconds"] <= e["render_call_seconds"]
+    assert sc["nimbus"]["stats"]["lookups"] > 0 and sc["delta"]["real_collisions"] > 0
+    assert sc["probe"]["unit_costs"]["lookup_ns"] > 0
+    assert "## Scale: a production-size cloud" in report
+    for text in ("Production cloud: Nimbus peak RSS <= Cycles'", "Production cloud: set-up (load + build)",
+                 "Production cloud: native volume memory", "Delta, production cloud: lookups per shadow ray",
+                 "a lookup inside a render (along rays) <= 40 ns"):
+        assert text in report, text
+
+
+def test_sections(tmp_path):
+    """--sections runs only what it names; an unknown one is an error."""
+    out = tmp_path / "bench"
+    run_python(["-m", "nimbus.bench", "--quick", "--sections", "lookups", "--out", str(out)], timeout=600)
+    report = (out / "report.md").read_text()
+    results = json.loads((out / "results.json").read_text())
+    assert "--sections lookups" in report and "## Lookups per collision" in report
+    assert "## Equal time" not in report and "## Scale" not in report and "## Stability" not in report
+    assert results["scenes"] == {} and "scale" not in results and set(results["lookups"]) == {"cloud", "fog_box"}
+    proc = run_python(["-m", "nimbus.bench", "--quick", "--sections", "nope", "--out", str(out)], check=False)
+    assert proc.returncode != 0 and "unknown section 'nope'" in proc.stderr
