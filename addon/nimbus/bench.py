@@ -462,7 +462,9 @@ def scale_worker(cfg):
                        method=info.get("method"))
             out["export_seconds"] = rel.get("load_start")
             out["setup_seconds"] = rel["load_end"] - rel["load_start"] if "load_end" in rel else None
-            out["first_tile_seconds"] = rel.get("first_tile")
+            out["first_tile_seconds"] = rel.get("first_tile")  # the engine's first tile written to Blender
+            # The core's own count, where it keeps one (seconds from the session's start).
+            out["core_first_tile_seconds"] = out["stats"].get("first_tile_seconds")
         else:
             out["setup_seconds"] = rel.get("first_sample_start")  # sync, octree build, kernels
             out["first_tile_seconds"] = rel.get("first_sample", t1 - t0)  # one full-frame sample
@@ -787,6 +789,8 @@ def scale_report(sc, base):
          f"| Nimbus: export from Blender before the load | {sec(n.get('export_seconds'))} | |",
          f"| first finished tile (Cycles: its one full-frame sample), from the render's start | "
          f"{sec(n['first_tile_seconds'])} | {sec(c['first_tile_seconds'])} |",
+         f"| the core's first finished tile, from the session's start (stats `first_tile_seconds`) | "
+         f"{sec(n.get('core_first_tile_seconds'))} | |",
          f"| render wall time (bpy.ops.render.render) | {sec(n['render_call_seconds'])} | "
          f"{sec(c['render_call_seconds'])} |",
          f"| process wall time (Python, bpy and the file included) | {sec(n['process_wall_seconds'])} | "
