@@ -48,7 +48,7 @@ PACKAGE_DEV_ONLY = ("cli.py", "bench.py")
 PACKAGE_PLATFORM = "linux-x64"
 
 # Debian packages whose headers OpenVDB's C++ headers include.
-APT_PACKAGES = ["g++", "libopenvdb-dev", "libboost-dev", "libtbb-dev", "libblosc-dev", "libimath-dev"]
+APT_PACKAGES = ["g++", "libopenvdb-dev", "libnanovdb-dev", "libboost-dev", "libtbb-dev", "libblosc-dev", "libimath-dev"]
 # Only `fuzz` (clang's libFuzzer and ASan runtimes) needs these; installed on demand.
 FUZZ_APT_PACKAGES = ["clang", "libclang-rt-14-dev"]
 PY_REQUIREMENTS = [

@@ -1,11 +1,12 @@
 // libFuzzer harness for Nimbus' VDB loader (python3 build.py fuzz). Each input is
 // written to a file and goes the way load_vdb_grid takes it: the layout scan, then,
-// for a file the scan accepts, OpenVDB's read of each listed grid of a usable type
-// and the dense conversion. The read runs in this process (not forked), so that the
+// for a file the scan accepts, OpenVDB's read of each listed grid of a usable type,
+// its conversion to NanoVDB, the checks of the result and the statistics over it. The read runs in this process (not forked), so that the
 // fuzzer sees coverage and faults; OpenVDB itself is not instrumented.
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
+#include <memory>
 #include <new>
 #include <stdexcept>
 #include <string>
@@ -46,6 +47,26 @@ bool write_input(const uint8_t* data, size_t size) {
     return std::fclose(f) == 0 && ok;
 }
 
+// The NanoVDB grid's bytes, 32-byte aligned, as the loader's GridBytes.
+class HeapBytes : public nimbus::GridBytes {
+public:
+    void* allocate(size_t n) {
+        data_.reset(static_cast<char*>(std::aligned_alloc(32, (n + 31) / 32 * 32)));
+        if (!data_) throw std::bad_alloc();
+        size_ = n;
+        return data_.get();
+    }
+    const void* data() const override { return data_.get(); }
+    size_t size() const override { return size_; }
+
+private:
+    struct Free {
+        void operator()(char* p) const { std::free(p); }
+    };
+    std::unique_ptr<char, Free> data_;
+    size_t size_ = 0;
+};
+
 }  // namespace
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
@@ -61,24 +82,26 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     if (!layout.has_offsets) return 0;  // load_vdb_grid refuses these too
     for (size_t i = 0; i < layout.grids.size() && i < 4; ++i) {
         const nimbus::VdbGridEntry& g = layout.grids[i];
-        for (int component : {-1, 1}) {
-            if (!nimbus::vdb_value_type_usable(g.value_type, component >= 0)) continue;
-            std::vector<float> dense;
-            try {
-                // 4M voxels (16 MB) keeps executions fast; the loader allows 2e9.
-                nimbus::VdbDenseInfo info = nimbus::read_vdb_grid_in_process(
-                    path, g.name, component, double(1 << 22), [&](const nimbus::VdbDenseInfo& d) {
-                        dense.resize(size_t(d.n[0]) * d.n[1] * d.n[2]);
-                        return dense.data();
-                    });
-                if (info.n[0] > 0) {
-                    nimbus::DenseGrid grid;
-                    grid.assign(info.lo, info.n, dense.data(), 1, size_t(info.n[0]),
-                                size_t(info.n[0]) * size_t(info.n[1]));
-                }
-            } catch (const std::exception&) {
-                // OpenVDB's own errors (and Nimbus' refusals) become messages.
+        if (!nimbus::vdb_value_type_usable(g.value_type, true)) continue;
+        try {
+            auto bytes = std::make_shared<HeapBytes>();
+            const nimbus::VdbGridHeader h = nimbus::read_vdb_grid_in_process(path, g.name, [&](uint64_t n) {
+                // 64 MB keeps executions fast; the loader takes what the grid needs.
+                if (n > (uint64_t(64) << 20)) throw std::bad_alloc();
+                return bytes->allocate(size_t(n));
+            });
+            nimbus::GridPtr grid = nimbus::grid_from_nano(bytes, h, g.name, "grid '" + g.name + "'");
+            (void)grid->max_abs();
+            (void)grid->box_above(0.0f);
+            if (grid->scalar) {
+                nimbus::ScalarReader r(*grid->scalar);
+                (void)r.trilinear(nimbus::Vec3(0.5f, 0.5f, 0.5f));
+            } else {
+                nimbus::VectorReader r(*grid->vector);
+                (void)r.trilinear(nimbus::Vec3(0.5f, 0.5f, 0.5f));
             }
+        } catch (const std::exception&) {
+            // OpenVDB's own errors (and Nimbus' refusals) become messages.
         }
     }
     return 0;

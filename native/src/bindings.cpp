@@ -9,6 +9,7 @@
 #include <algorithm>
 #include <array>
 #include <cstring>
+#include <set>
 #include <stdexcept>
 #include "probes.h"
 #include "scene_desc.h"
@@ -170,6 +171,8 @@ py::dict stats_dict(const Stats& s) {
     py::dict d;
     d["max_weight"] = s.max_weight;
     d["lookups"] = s.lookups;
+    d["free_path_lookups"] = s.lookups - s.shadow_lookups;
+    d["shadow_lookups"] = s.shadow_lookups;
     d["node_visits"] = s.node_visits;
     d["real_collisions"] = s.real_collisions;
     d["null_collisions"] = s.null_collisions;
@@ -246,14 +249,23 @@ py::dict plan_dict(const Scene& s) {
     d["octree_visit_cost"] = s.settings.octree_visit_cost;
     d["volumes"] = s.plan.volume_models;
     d["build_seconds"] = s.build_seconds;
-    size_t grid_bytes = 0, octree_bytes = 0, vdb_bytes = 0;
+    d["load_seconds"] = s.load_seconds;
+    // Memory of what the volumes hold, each shared grid and structure counted once.
+    std::set<const void*> seen;
+    size_t grid_bytes = 0, majorant_bytes = 0, vdb_bytes = 0, grids = 0;
     for (const Volume& v : s.volumes) {
-        grid_bytes += v.grid.bytes();
-        octree_bytes += v.octree.nodes().size() * sizeof(OctreeNode);
-        vdb_bytes += v.grid.vdb_bytes;
+        for (const Grid* g : {v.grid.get(), v.colour.get()})
+            if (g && seen.insert(g).second) {
+                grid_bytes += g->bytes();
+                vdb_bytes += g->vdb_bytes;
+                ++grids;
+            }
+        if (v.majorants && seen.insert(v.majorants.get()).second) majorant_bytes += v.majorants->bytes();
     }
+    d["grids"] = grids;
     d["grid_bytes"] = grid_bytes;
-    d["octree_bytes"] = octree_bytes;
+    d["majorant_bytes"] = majorant_bytes;
+    d["volume_bytes"] = grid_bytes + majorant_bytes;
     d["vdb_bytes"] = vdb_bytes;
     return d;
 }
@@ -268,6 +280,7 @@ py::dict py_unit_costs(py::handle scene_dict, int n, uint64_t seed) {
     py::dict d;
     d["lookup_ns"] = c.lookup_ns;
     d["visit_ns"] = c.visit_ns;
+    d["lookup_ray_ns"] = c.lookup_ray_ns;
     d["visits_measured"] = c.visits;
     return d;
 }
@@ -379,6 +392,16 @@ PYBIND11_MODULE(_nimbus_core, m) {
         .def_property_readonly("warnings", [](const Session& s) { return s.scene().warnings; })
         .def_property_readonly("errors", [](const Session& s) { return s.scene().errors; });
 
+    m.def("grid_cache", [] {
+        // Grids alive in this process (shared by every scene holding them) and the cache's counters.
+        const GridCacheStats c = grid_cache_stats();
+        py::dict d;
+        d["grids"] = c.grids;
+        d["bytes"] = c.bytes;
+        d["loads"] = c.loads;
+        d["hits"] = c.hits;
+        return d;
+    });
     m.def("list_grids", [](const std::string& path) {
         py::list out;
         for (const GridInfo& g : list_vdb_grids(path)) {
@@ -428,11 +451,11 @@ PYBIND11_MODULE(_nimbus_core, m) {
     m.def("sample_free_paths", &py_sample_free_paths, py::arg("scene"), py::arg("origin"), py::arg("direction"),
           py::arg("tmin"), py::arg("tmax"), py::arg("n") = 10000, py::arg("seed") = 0);
     m.def(
-        "octree_leaves",
+        "majorant_cells",
         [](py::handle scene_dict, int volume) {
             auto scene = build(scene_dict);
             if (volume < 0 || volume >= int(scene->volumes.size())) fail("no such volume");
-            auto leaves = scene->volumes[volume].octree.leaf_list();
+            auto leaves = scene->volumes[volume].maj().leaf_list();
             py::array_t<float> out({int(leaves.size()), 8});
             float* o = out.mutable_data();
             for (size_t i = 0; i < leaves.size(); ++i) {
@@ -449,13 +472,14 @@ PYBIND11_MODULE(_nimbus_core, m) {
     m.def(
         "lookup",
         [](py::handle scene_dict, int volume, py::array_t<float, py::array::c_style | py::array::forcecast> pts) {
-            // Density at points given in the volume's array coordinates (octree space).
+            // Density at points given in the volume's index coordinates (where its majorant cells are).
             auto scene = build(scene_dict);
             if (volume < 0 || volume >= int(scene->volumes.size())) fail("no such volume");
             if (pts.ndim() != 2 || pts.shape(1) != 3) fail("points must be an n x 3 array");
             py::array_t<float> out(pts.shape(0));
+            VolumeReader rd(scene->volumes[volume]);
             for (ssize_t i = 0; i < pts.shape(0); ++i)
-                out.mutable_data()[i] = scene->volumes[volume].density(Vec3(pts.at(i, 0), pts.at(i, 1), pts.at(i, 2)));
+                out.mutable_data()[i] = rd.density(Vec3(pts.at(i, 0), pts.at(i, 1), pts.at(i, 2)));
             return out;
         },
         py::arg("scene"), py::arg("volume"), py::arg("points"));

@@ -1,57 +1,133 @@
+// Grid statistics and boxes over the NanoVDB tree (no OpenVDB here: the reader process and
+// the fuzz harness link this too).
 #include "grid.h"
+#include <algorithm>
+#include <climits>
+#include <cmath>
 #include <cstring>
 #include <stdexcept>
 
 namespace nimbus {
+namespace {
 
-void DenseGrid::assign(const int lo[3], const int n[3], const float* values, size_t sx, size_t sy, size_t sz) {
-    for (int a = 0; a < 3; ++a) {
-        origin[a] = lo[a] - 1;
-        dims[a] = n[a] + 2;
+// |value| as box_above tests it: vectors by their largest component.
+float magnitude(float v) { return std::abs(v); }
+float magnitude(const nanovdb::Vec3f& v) { return std::max(std::abs(v[0]), std::max(std::abs(v[1]), std::abs(v[2]))); }
+// A bound of magnitude() over a node from its statistics: NanoVDB's extrema of vectors are
+// the vectors of least and greatest length, and a length bounds every component.
+float stat_bound(float lo, float hi) { return std::max(std::abs(lo), std::abs(hi)); }
+float stat_bound(const nanovdb::Vec3f&, const nanovdb::Vec3f& hi) { return hi.length(); }
+
+struct BoxAcc {
+    int lo[3] = {INT_MAX, INT_MAX, INT_MAX}, hi[3] = {INT_MIN, INT_MIN, INT_MIN};
+    void add(const nanovdb::Coord& a, const nanovdb::Coord& b) {
+        for (int k = 0; k < 3; ++k) {
+            lo[k] = std::min(lo[k], a[k]);
+            hi[k] = std::max(hi[k], b[k]);
+        }
     }
-    data.assign(size_t(dims[0]) * dims[1] * dims[2], 0.0f);
-    for (int k = 0; k < n[2]; ++k)
-        for (int j = 0; j < n[1]; ++j)
-            for (int i = 0; i < n[0]; ++i) {
-                float v = values[i * sx + j * sy + k * sz];
-                if (!std::isfinite(v)) {
-                    ++nonfinite_replaced;
-                    v = 0.0f;
-                } else if (v < 0.0f) {
-                    // Cycles reads grids with one-tap stochastic trilinear lookups and
-                    // clamps each value: in expectation, the voxels are clamped.
-                    ++negative_voxels;
-                    v = 0.0f;
-                }
-                data[index(i + 1, j + 1, k + 1)] = v;
-            }
+    void add(const nanovdb::Coord& a) { add(a, a); }
+    IndexBox box() const {
+        IndexBox b;
+        if (lo[0] > hi[0]) return b;
+        for (int k = 0; k < 3; ++k) b.lo[k] = lo[k], b.hi[k] = hi[k];
+        return b;
+    }
+};
+
+// Active tiles of the internal nodes at one level whose value exceeds `clipping`, as whole boxes.
+template <class NodeT>
+void add_tiles(const NodeT* nodes, uint32_t count, float clipping, BoxAcc& acc, const BuildProgress* progress) {
+    constexpr int dim = int(NodeT::ChildNodeType::DIM);
+    for (uint32_t i = 0; i < count; ++i) {
+        if (progress && (i & 255) == 255) progress->check();
+        const NodeT& node = nodes[i];
+        const auto* data = node.data();
+        for (auto it = node.valueMask().beginOn(); it; ++it) {
+            const uint32_t n = *it;
+            if (node.childMask().isOn(n)) continue;
+            if (!(magnitude(data->getValue(n)) > clipping)) continue;
+            const nanovdb::Coord o = node.offsetToGlobalCoord(n);
+            acc.add(o, o + nanovdb::Coord(dim - 1));
+        }
+    }
 }
 
-DenseGrid domain_mask(const std::vector<PlacedGrid>& grids, const Affine& mask_index_to_world, float clipping,
-                      int padding, const BuildProgress* progress) {
+template <class BuildT>
+IndexBox box_above_of(const nanovdb::NanoGrid<BuildT>& grid, float clipping, const BuildProgress* progress) {
+    using TreeT = typename nanovdb::NanoGrid<BuildT>::TreeType;
+    using RootT = typename TreeT::RootType;
+    using UpperT = typename RootT::ChildNodeType;
+    const TreeT& tree = grid.tree();
+    BoxAcc acc;
+    // Leaves: skipped where their statistics say nothing exceeds the clipping value; taken
+    // whole (their active bbox) where everything does; scanned otherwise.
+    if (const auto* leaves = tree.getFirstLeaf()) {
+        const uint32_t count = tree.nodeCount(0);
+        for (uint32_t i = 0; i < count; ++i) {
+            if (progress && (i & 4095) == 4095) progress->check();
+            const auto& leaf = leaves[i];
+            if (leaf.valueMask().isOff()) continue;
+            if (!(stat_bound(leaf.minimum(), leaf.maximum()) > clipping)) continue;
+            if constexpr (std::is_same<BuildT, float>::value) {
+                if (std::min(std::abs(leaf.minimum()), std::abs(leaf.maximum())) > clipping &&
+                    (leaf.minimum() >= 0.0f) == (leaf.maximum() >= 0.0f)) {
+                    const auto b = leaf.bbox();
+                    acc.add(b.min(), b.max());
+                    continue;
+                }
+            }
+            const nanovdb::Coord o = leaf.origin();
+            for (auto it = leaf.valueMask().beginOn(); it; ++it) {
+                const uint32_t n = *it;
+                if (magnitude(leaf.getValue(n)) > clipping)
+                    acc.add(nanovdb::Coord(o[0] + int(n >> 6), o[1] + int((n >> 3) & 7), o[2] + int(n & 7)));
+            }
+        }
+    }
+    if (const auto* lower = tree.getFirstLower()) add_tiles(lower, tree.nodeCount(1), clipping, acc, progress);
+    if (const auto* upper = tree.getFirstUpper()) add_tiles(upper, tree.nodeCount(2), clipping, acc, progress);
+    const RootT& root = tree.root();
+    for (uint32_t i = 0; i < root.tileCount(); ++i) {
+        const auto* tile = root.data()->tile(i);
+        if (!tile->isActive() || !(magnitude(tile->value) > clipping)) continue;
+        const nanovdb::Coord o = tile->origin();
+        acc.add(o, o + nanovdb::Coord(int(UpperT::DIM) - 1));
+    }
+    return acc.box();
+}
+
+}  // namespace
+
+float Grid::max_abs() const {
+    if (active.empty()) return 0.0f;  // an empty tree has no statistics
+    if (scalar) return stat_bound(scalar->tree().root().minimum(), scalar->tree().root().maximum());
+    if (vector) return stat_bound(vector->tree().root().minimum(), vector->tree().root().maximum());
+    return 0.0f;
+}
+
+IndexBox Grid::box_above(float clipping, const BuildProgress* progress) const {
+    if (active.empty()) return IndexBox();
+    if (scalar) return box_above_of(*scalar, clipping, progress);
+    if (vector) return box_above_of(*vector, clipping, progress);
+    return IndexBox();
+}
+
+IndexBox domain_box(const std::vector<PlacedGrid>& grids, const Affine& mask_index_to_world, float clipping,
+                    int padding, const BuildProgress* progress) {
     // Cells [lo, hi] (inclusive) of the mask, in its index space.
     double lo[3] = {1e300, 1e300, 1e300}, hi[3] = {-1e300, -1e300, -1e300};
     const Affine world_to_mask = mask_index_to_world.inverse();
     for (const PlacedGrid& pg : grids) {
-        const DenseGrid* g = pg.grid;
-        int glo[3] = {INT32_MAX, INT32_MAX, INT32_MAX}, ghi[3] = {INT32_MIN, INT32_MIN, INT32_MIN};
-        for (int k = 0; k < g->dims[2]; ++k) {
-            if (progress) progress->check();
-            for (int j = 0; j < g->dims[1]; ++j)
-                for (int i = 0; i < g->dims[0]; ++i) {
-                    if (!(std::abs(g->at(i, j, k)) > clipping)) continue;
-                    const int idx[3] = {g->origin[0] + i, g->origin[1] + j, g->origin[2] + k};
-                    for (int a = 0; a < 3; ++a) {
-                        glo[a] = std::min(glo[a], idx[a]);
-                        ghi[a] = std::max(ghi[a], idx[a]);
-                    }
-                }
-        }
-        if (glo[0] > ghi[0]) continue;  // nothing above the clipping value
+        if (progress) progress->check();
+        const IndexBox b = pg.grid->box_above(clipping, progress);
+        if (b.empty()) continue;  // nothing above the clipping value
+        const int* glo = b.lo;
+        const int* ghi = b.hi;
         if (std::memcmp(pg.index_to_world.m, mask_index_to_world.m, sizeof pg.index_to_world.m) == 0) {
             for (int a = 0; a < 3; ++a) {
-                lo[a] = std::min(lo[a], double(glo[a] - padding));
-                hi[a] = std::max(hi[a], double(ghi[a] + padding));
+                lo[a] = std::min(lo[a], double(glo[a]) - padding);
+                hi[a] = std::max(hi[a], double(ghi[a]) + padding);
             }
             continue;
         }
@@ -60,9 +136,9 @@ DenseGrid domain_mask(const std::vector<PlacedGrid>& grids, const Affine& mask_i
         const Affine to_mask = world_to_mask * pg.index_to_world;
         double clo[3] = {1e300, 1e300, 1e300}, chi[3] = {-1e300, -1e300, -1e300};
         for (int c = 0; c < 8; ++c) {
-            Vec3 p(float((c & 1) ? ghi[0] + padding + 1 : glo[0] - padding),
-                   float((c & 2) ? ghi[1] + padding + 1 : glo[1] - padding),
-                   float((c & 4) ? ghi[2] + padding + 1 : glo[2] - padding));
+            Vec3 p(float((c & 1) ? double(ghi[0]) + padding + 1 : double(glo[0]) - padding),
+                   float((c & 2) ? double(ghi[1]) + padding + 1 : double(glo[1]) - padding),
+                   float((c & 4) ? double(ghi[2]) + padding + 1 : double(glo[2]) - padding));
             const Vec3 q = to_mask.point(p);
             const double qa[3] = {q.x, q.y, q.z};
             for (int a = 0; a < 3; ++a) {
@@ -77,26 +153,15 @@ DenseGrid domain_mask(const std::vector<PlacedGrid>& grids, const Affine& mask_i
             hi[a] = std::max(hi[a], std::ceil(chi[a] - 1e-3) - 1.0);
         }
     }
-    DenseGrid m;
-    if (lo[0] > hi[0]) {  // nothing above the clipping value: an empty domain
-        const int z[3] = {0, 0, 0}, one[3] = {1, 1, 1};
-        const float zero = 0.0f;
-        m.assign(z, one, &zero, 1, 1, 1);
-        return m;
-    }
-    int start[3], n[3];
-    double cells = 1.0;
+    IndexBox out;
+    if (lo[0] > hi[0] || lo[1] > hi[1] || lo[2] > hi[2]) return out;  // nothing above the clipping value
     for (int a = 0; a < 3; ++a) {
-        start[a] = int(lo[a]);
-        n[a] = int(hi[a] - lo[a] + 1);
-        cells *= n[a];
+        if (lo[a] < double(INT_MIN) || hi[a] > double(INT_MAX))
+            throw std::runtime_error("the grids' transforms place their boxes too far apart for one domain");
+        out.lo[a] = int(lo[a]);
+        out.hi[a] = int(hi[a]);
     }
-    if (cells > 2.0e9)
-        throw std::runtime_error("its domain spans " + std::to_string(int64_t(cells)) +
-                                 " voxels, more than Nimbus can hold densely");
-    std::vector<float> ones(size_t(n[0]) * n[1] * n[2], 1.0f);
-    m.assign(start, n, ones.data(), 1, size_t(n[0]), size_t(n[0]) * n[1]);
-    return m;
+    return out;
 }
 
 }  // namespace nimbus

@@ -1,9 +1,13 @@
-// Density grid in a form the hot loop can sample quickly: a dense float array
-// over the grid's active bounding box (leaf voxels and active tiles alike), with
-// a one-voxel border of zeros so that a trilinear lookup never needs more than
-// one bounds test. Voxel centres sit at integer index coordinates (OpenVDB).
+// A grid as the hot loop reads it: one sparse NanoVDB grid (scalar float or
+// vector Vec3f), immutable and shared by everything that reads it (instances,
+// media, emitters; see GridCache). Memory follows the active voxels and tiles,
+// not the bounding box. Voxel centres sit at integer index coordinates
+// (OpenVDB's convention); lookups are in index space.
 #pragma once
+#include <nanovdb/NanoVDB.h>
 #include <cstdint>
+#include <limits>
+#include <memory>
 #include <string>
 #include <vector>
 #include "progress.h"
@@ -11,69 +15,150 @@
 
 namespace nimbus {
 
-struct DenseGrid {
-    // Index coordinate of array element (0,0,0); the array spans
-    // [origin, origin + dims) and its outermost layer is zero.
-    int origin[3] = {0, 0, 0};
-    int dims[3] = {0, 0, 0};
-    std::vector<float> data;
-    uint64_t nonfinite_replaced = 0;  // NaN/Inf voxels found on load and set to 0
+using NanoScalar = nanovdb::NanoGrid<float>;
+using NanoVector = nanovdb::NanoGrid<nanovdb::Vec3f>;
+
+// The bytes of one NanoVDB grid: a heap buffer, or the reader process' memfd mapped
+// here (no copy). Freed with the last Grid that uses it.
+class GridBytes {
+public:
+    virtual ~GridBytes() = default;
+    virtual const void* data() const = 0;
+    virtual size_t size() const = 0;
+};
+
+// An inclusive box of index coordinates; lo > hi on any axis: empty.
+struct IndexBox {
+    int lo[3] = {0, 0, 0}, hi[3] = {-1, -1, -1};
+    bool empty() const { return lo[0] > hi[0] || lo[1] > hi[1] || lo[2] > hi[2]; }
+};
+
+struct Grid {
+    std::string name;
+    std::shared_ptr<const GridBytes> bytes_;
+    const NanoScalar* scalar = nullptr;  // exactly one of scalar / vector is set
+    const NanoVector* vector = nullptr;
+    Affine index_to_file;  // index -> file (object) space; arrays: index -> world
+    uint64_t nonfinite_replaced = 0;  // NaN/Inf values found on load and set to 0
     uint64_t negative_voxels = 0;     // negative voxels, set to 0 (as Cycles' lookups clamp them)
     size_t vdb_bytes = 0;             // in-core size of the grid as OpenVDB held it (0 for arrays)
+    IndexBox active;                  // bounding box of the active values (voxels and tiles)
 
-    size_t index(int i, int j, int k) const {
-        return (size_t(k) * dims[1] + size_t(j)) * dims[0] + size_t(i);
-    }
-    float at(int i, int j, int k) const { return data[index(i, j, k)]; }
-
-    // p in array coordinates (index space minus origin).
-    float trilinear(Vec3 p) const {
-        if (!(p.x >= 0.0f && p.y >= 0.0f && p.z >= 0.0f)) return 0.0f;
-        int i = int(p.x), j = int(p.y), k = int(p.z);
-        if (i >= dims[0] - 1 || j >= dims[1] - 1 || k >= dims[2] - 1) return 0.0f;
-        float fx = p.x - i, fy = p.y - j, fz = p.z - k;
-        const size_t sx = 1, sy = size_t(dims[0]), sz = size_t(dims[0]) * dims[1];
-        const float* v = &data[index(i, j, k)];
-        float c00 = v[0] + fx * (v[sx] - v[0]);
-        float c10 = v[sy] + fx * (v[sy + sx] - v[sy]);
-        float c01 = v[sz] + fx * (v[sz + sx] - v[sz]);
-        float c11 = v[sz + sy] + fx * (v[sz + sy + sx] - v[sz + sy]);
-        float c0 = c00 + fy * (c10 - c00);
-        float c1 = c01 + fy * (c11 - c01);
-        return c0 + fz * (c1 - c0);
-    }
-
-    // Value of cell floor(p), the cell [i, i+1) that Cycles' volume mesh
-    // assigns to voxel i (for domain masks; density uses trilinear).
-    float cell(Vec3 p) const {
-        if (!(p.x >= 0.0f && p.y >= 0.0f && p.z >= 0.0f)) return 0.0f;
-        int i = int(p.x), j = int(p.y), k = int(p.z);
-        if (i >= dims[0] || j >= dims[1] || k >= dims[2]) return 0.0f;
-        return at(i, j, k);
-    }
-
-    // Fill from a dense block of index-space values starting at `lo` (x fastest),
-    // adding the zero border and replacing NaN/Inf voxels by 0.
-    void assign(const int lo[3], const int n[3], const float* values, size_t sx, size_t sy, size_t sz);
-    size_t bytes() const { return data.size() * sizeof(float); }
+    size_t bytes() const { return bytes_ ? bytes_->size() : 0; }
+    bool is_vector() const { return vector != nullptr; }
+    // Largest |value| (vectors: largest component) over the grid, from the root's statistics.
+    float max_abs() const;
+    // Box of the voxels whose |value| (any component) exceeds `clipping`: leaves are
+    // scanned only where their statistics allow it, tiles count whole. Empty if none.
+    IndexBox box_above(float clipping, const BuildProgress* progress = nullptr) const;
 };
+using GridPtr = std::shared_ptr<const Grid>;
+
+// Trilinear weights of p's cell: the cell's lower corner and its fractions.
+struct Cell {
+    nanovdb::Coord c;
+    float fx, fy, fz;
+    explicit Cell(Vec3 p) {
+        const float x = std::floor(p.x), y = std::floor(p.y), z = std::floor(p.z);
+        c = nanovdb::Coord(int(x), int(y), int(z));
+        fx = p.x - x, fy = p.y - y, fz = p.z - z;
+    }
+    template <class T>
+    T lerp(const T v[8]) const {  // v[dx*4 + dy*2 + dz]
+        const T a0 = v[0] + (v[1] - v[0]) * fz, a1 = v[2] + (v[3] - v[2]) * fz;
+        const T a2 = v[4] + (v[5] - v[4]) * fz, a3 = v[6] + (v[7] - v[6]) * fz;
+        const T b0 = a0 + (a1 - a0) * fy, b1 = a2 + (a3 - a2) * fy;
+        return b0 + (b1 - b0) * fx;
+    }
+};
+
+// Reads one grid along a ray. It holds a NanoVDB accessor, whose cached path to the
+// last leaf makes the next lookup nearby cheap, so make one per ray (or thread) and
+// reuse it: it is a few pointers, built without touching the tree.
+template <class T>
+class GridReader {
+public:
+    using NanoGridT = nanovdb::NanoGrid<T>;
+    explicit GridReader(const NanoGridT& g) : acc_(g.tree().root()) {}
+
+    T voxel(const nanovdb::Coord& ijk) const { return acc_.getValue(ijk); }
+    // The 8 voxels around p's cell, v[dx*4 + dy*2 + dz]; one leaf fetch when they share
+    // it, none when the cell is the last one read (dense media make many lookups per cell).
+    void corners(const nanovdb::Coord& c, T v[8]) const {
+        if (c == last_) {
+            for (int n = 0; n < 8; ++n) v[n] = last_v_[n];
+            return;
+        }
+        fetch(c, v);
+        last_ = c;
+        for (int n = 0; n < 8; ++n) last_v_[n] = v[n];
+    }
+    void fetch(const nanovdb::Coord& c, T v[8]) const {
+        if ((c[0] & 7) != 7 && (c[1] & 7) != 7 && (c[2] & 7) != 7) {
+            if (const auto* leaf = acc_.probeLeaf(c)) {
+                const uint32_t o = ((c[0] & 7) << 6) | ((c[1] & 7) << 3) | (c[2] & 7);
+                v[0] = leaf->getValue(o), v[1] = leaf->getValue(o + 1);
+                v[2] = leaf->getValue(o + 8), v[3] = leaf->getValue(o + 9);
+                v[4] = leaf->getValue(o + 64), v[5] = leaf->getValue(o + 65);
+                v[6] = leaf->getValue(o + 72), v[7] = leaf->getValue(o + 73);
+                return;
+            }
+        }
+        for (int n = 0; n < 8; ++n)
+            v[n] = acc_.getValue(nanovdb::Coord(c[0] + (n >> 2), c[1] + ((n >> 1) & 1), c[2] + (n & 1)));
+    }
+    T trilinear(Vec3 p) const {
+        const Cell cell(p);
+        T v[8];
+        corners(cell.c, v);
+        return cell.lerp(v);
+    }
+    // Trilinear interpolation of f(voxel): what one-tap stochastic lookups of f give in
+    // expectation (Cycles reads attributes so; f is non-linear for colour and blackbody).
+    template <class F>
+    auto trilinear_of(Vec3 p, F&& f) const -> decltype(f(T())) {
+        const Cell cell(p);
+        T v[8];
+        corners(cell.c, v);
+        decltype(f(T())) m[8];
+        for (int n = 0; n < 8; ++n) m[n] = f(v[n]);
+        return cell.lerp(m);
+    }
+    // Value of cell floor(p).
+    T nearest(Vec3 p) const { return acc_.getValue(Cell(p).c); }
+
+private:
+    nanovdb::DefaultReadAccessor<T> acc_;
+    mutable nanovdb::Coord last_{std::numeric_limits<int>::min()};
+    mutable T last_v_[8];
+};
+using ScalarReader = GridReader<float>;
+using VectorReader = GridReader<nanovdb::Vec3f>;
 
 // A grid with its own index -> world map.
 struct PlacedGrid {
-    const DenseGrid* grid;
+    const Grid* grid;
     Affine index_to_world;
 };
 
-// The region where Cycles (null scattering) shades a volume object: one box,
-// the bounding box of every grid's box, where a grid's box is the index
-// bounding box [lo, hi] of its voxels exceeding `clipping` in magnitude,
-// dilated by `padding` (1 for linear interpolation), as cells: [lo - padding,
-// hi + padding + 1) in its index space. Each grid keeps its own transform: its
-// box is carried through world space into the index space of
-// `mask_index_to_world` (where the mask lives) and rounded outwards to whole
-// cells there. 1 inside, 0 outside. `progress` (optional) is checked for cancel.
-DenseGrid domain_mask(const std::vector<PlacedGrid>& grids, const Affine& mask_index_to_world, float clipping,
-                      int padding, const BuildProgress* progress = nullptr);
+// The region where Cycles (null scattering) shades a volume object: one box, the
+// bounding box of every grid's box, where a grid's box is the index bounding box
+// [lo, hi] of its voxels exceeding `clipping` in magnitude, dilated by `padding` (1
+// for linear interpolation), as cells: [lo - padding, hi + padding + 1) in its index
+// space. Each grid keeps its own transform: its box is carried through world space
+// into the index space of `mask_index_to_world` and rounded outwards to whole cells
+// there. Returned as inclusive cells of that index space (empty if nothing exceeds
+// the clipping value). `progress` (optional) is checked for cancel.
+IndexBox domain_box(const std::vector<PlacedGrid>& grids, const Affine& mask_index_to_world, float clipping,
+                    int padding, const BuildProgress* progress = nullptr);
+
+// A grid from a dense block of index-space values starting at `lo` (x stride sx ...),
+// as the add-on's arrays give it: zero voxels stay inactive, NaN/Inf and negative
+// values are set to 0 and counted. components = 3: values are vectors (x, y, z
+// consecutive per voxel), giving a vector grid.
+GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3], const float* values, size_t sx,
+                        size_t sy, size_t sz, const Affine& index_to_world, int components = 1,
+                        const BuildProgress* progress = nullptr);
 
 struct GridInfo {
     std::string name, type;
@@ -81,20 +166,24 @@ struct GridInfo {
     int bbox_min[3] = {0, 0, 0}, bbox_max[3] = {0, 0, 0};
 };
 
-class BuildProgress;
-
 // VDB I/O (vdb_io.cpp, vdb_loader.cpp). Errors are std::runtime_error with one message
 // for the user naming the file (and grid) and the fault.
-// `index_to_file` receives the grid's index->file-space transform. Density reads scalar
-// grids (float, double, int32, int64, bool, mask) as float; component >= 0 reads that
-// component of a vector grid (a scalar grid serves every component).
-// OpenVDB reads the grid in a separate reader process (run_contained_reader), so that a fault inside OpenVDB on a
-// corrupt file becomes an error here; `progress` (optional) is polled for cancel while it
-// runs (the child is killed and Cancelled thrown). Negative voxels are set to 0 and counted
-// in DenseGrid::negative_voxels, NaN/Inf in nonfinite_replaced; a grid without active voxels
-// gives one zero voxel.
-DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, Affine& index_to_file,
-                        int component = -1, const BuildProgress* progress = nullptr);
+// A grid of a VDB file, loaded once per process: a cache keyed on the resolved path,
+// the file's size and modification time and the grid name returns the same Grid to
+// every caller while any of them holds it (a changed file is read again). Scalar grids
+// (float, double, int32, int64, bool, mask) become float grids, vector grids Vec3f
+// grids; active tiles stay tiles. OpenVDB reads the file in a separate reader process,
+// so a fault inside OpenVDB on a corrupt file becomes an error here; `progress`
+// (optional) is polled for cancel while it runs (the reader is killed and Cancelled
+// thrown). Negative scalar voxels are set to 0 and counted in Grid::negative_voxels,
+// NaN/Inf values in nonfinite_replaced; the background becomes 0.
+GridPtr load_vdb_grid(const std::string& path, const std::string& grid_name, const BuildProgress* progress = nullptr);
+// Grids loaded so far and still held (for tests and reports): count and bytes.
+struct GridCacheStats {
+    size_t grids = 0, bytes = 0;
+    uint64_t loads = 0, hits = 0;  // reads from files, and requests served from the cache
+};
+GridCacheStats grid_cache_stats();
 // Names, value types, voxel counts and bounds from the file's descriptors and metadata,
 // read by Nimbus' own bounds-checked scan (no OpenVDB).
 std::vector<GridInfo> list_vdb_grids(const std::string& path);

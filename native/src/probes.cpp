@@ -45,34 +45,66 @@ UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed) {
     const Volume& v = scene.volumes[0];
     UnitCosts out;
     Rng rng(seed, 1, 2);
-    std::vector<Vec3> pts(static_cast<size_t>(n));
-    for (auto& p : pts)
-        p = Vec3(rng.uniform() * (v.grid.dims[0] - 1), rng.uniform() * (v.grid.dims[1] - 1),
-                 rng.uniform() * (v.grid.dims[2] - 1));
+    // The box lookups and rays are drawn in: the grid's active box (index space).
+    IndexBox box = v.grid ? v.grid->active : v.box;
+    if (box.empty()) box = IndexBox{{0, 0, 0}, {1, 1, 1}};
+    float lo[3], ext[3];
+    for (int a = 0; a < 3; ++a) lo[a] = float(box.lo[a]), ext[a] = float(box.hi[a] - box.lo[a] + 1);
+    auto random_point = [&] {
+        return Vec3(lo[0] + rng.uniform() * ext[0], lo[1] + rng.uniform() * ext[1], lo[2] + rng.uniform() * ext[2]);
+    };
+    using clock = std::chrono::steady_clock;
     volatile float sink = 0;
-    auto t0 = std::chrono::steady_clock::now();
     float acc = 0;
-    for (const Vec3& p : pts) acc += v.density(p);
-    auto t1 = std::chrono::steady_clock::now();
+    {
+        // Uniformly random points: out of cache on a production grid, the honest worst case.
+        std::vector<Vec3> pts(static_cast<size_t>(n));
+        for (auto& p : pts) p = random_point();
+        VolumeReader rd(v);
+        auto t0 = clock::now();
+        for (const Vec3& p : pts) acc += rd.density(p);
+        out.lookup_ns = std::chrono::duration<double, std::nano>(clock::now() - t0).count() / n;
+    }
+    {
+        // Along random rays, one reader per ray, steps of one voxel on average (exponential):
+        // the coherent access a tracker makes.
+        const int per_ray = 256, rays = std::max(1, n / per_ray);
+        std::vector<float> steps(size_t(per_ray) * 4);
+        uint64_t count = 0;
+        double ns = 0;
+        for (int r = 0; r < rays; ++r) {
+            Vec3 o = random_point();
+            Vec3 d = normalize(Vec3(rng.uniform() - 0.5f, rng.uniform() - 0.5f, rng.uniform() - 0.5f));
+            for (float& x : steps) x = -std::log(1.0f - rng.uniform());
+            auto t0 = clock::now();
+            VolumeReader rd(v);
+            Vec3 p = o;
+            for (int i = 0; i < per_ray; ++i) {
+                p = p + d * steps[i];
+                acc += rd.density(p);
+            }
+            ns += std::chrono::duration<double, std::nano>(clock::now() - t0).count();
+            count += per_ray;
+        }
+        out.lookup_ray_ns = ns / double(std::max<uint64_t>(1, count));
+    }
     sink = acc;
     (void)sink;
-    out.lookup_ns = std::chrono::duration<double, std::nano>(t1 - t0).count() / n;
     Stats st;
     const int rays = std::max(1, n / 100);
-    const float* ext = v.octree.extent();
-    t0 = std::chrono::steady_clock::now();
+    auto t0 = clock::now();
     for (int i = 0; i < rays; ++i) {
-        Vec3 o(rng.uniform() * ext[0], rng.uniform() * ext[1], rng.uniform() * ext[2]);
+        Vec3 o = random_point();
         Vec3 d = normalize(Vec3(rng.uniform() - 0.5f, rng.uniform() - 0.5f, rng.uniform() - 0.5f));
-        OctreeWalker w(v.octree, o, d, -1e30f, 1e30f);
+        MajorantWalker w(v.maj(), o, d, -1e30f, 1e30f);
         float a, b;
         DensityBounds bb;
         while (w.next(a, b, bb, st)) {
         }
     }
-    t1 = std::chrono::steady_clock::now();
     out.visits = st.node_visits;
-    out.visit_ns = std::chrono::duration<double, std::nano>(t1 - t0).count() / std::max<uint64_t>(1, out.visits);
+    out.visit_ns =
+        std::chrono::duration<double, std::nano>(clock::now() - t0).count() / std::max<uint64_t>(1, out.visits);
     return out;
 }
 

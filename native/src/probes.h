@@ -23,10 +23,12 @@ void sample_free_paths(const Scene& scene, const Ray& ray, float tmin, float tma
 
 struct UnitCosts {
     double lookup_ns = 0, visit_ns = 0;
+    double lookup_ray_ns = 0;  // lookups along rays (coherent), as a tracker makes them
     uint64_t visits = 0;
 };
-// Nanoseconds per density lookup at random points inside volume 0, and per
-// octree node visit along random rays through it (single thread).
+// Nanoseconds per density lookup at uniformly random points in volume 0's active box
+// and along random rays through it, and per majorant cell step along random rays
+// (single thread).
 UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed);
 
 }  // namespace nimbus

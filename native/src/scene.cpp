@@ -86,8 +86,8 @@ void plan_scene(Scene& scene) {
     // large, decomposition tracking skips most lookups.
     double sum_min = 0, sum_max = 0;
     for (const Volume& v : scene.volumes) {
-        sum_min += v.octree.sum_min_volume() * v.coeff.sigma_t.max();
-        sum_max += v.octree.sum_max_volume() * v.coeff.sigma_t.max();
+        sum_min += v.maj().sum_min_volume() * v.coeff.sigma_t.max() * std::pow(double(v.voxel_length), 3);
+        sum_max += v.maj().sum_max_volume() * v.coeff.sigma_t.max() * std::pow(double(v.voxel_length), 3);
     }
     const double control_share = sum_max > 0 ? sum_min / sum_max : 0.0;
     const bool control_pays = control_share >= 0.1;
@@ -136,12 +136,12 @@ void plan_scene(Scene& scene) {
     }
 
     for (const Volume& v : scene.volumes) {
-        const double vmax = v.octree.sum_max_volume(), vmin = v.octree.sum_min_volume();
+        const double vmax = v.maj().sum_max_volume(), vmin = v.maj().sum_min_volume();
         const bool homogeneous = vmax > 0 && vmin >= 0.99 * vmax;
         std::string model = v.name + ": " + (homogeneous ? "homogeneous" : (v.coeff.grey() ? "grey" : "chromatic")) +
                             " -> " + method_name(m) + " (control " + percent(vmax > 0 ? vmin / vmax : 0) +
-                            " of majorant, " + std::to_string(v.octree.leaves()) + " leaves, depth " +
-                            std::to_string(v.octree.depth()) + ")";
+                            " of majorant, " + std::to_string(v.maj().cells()) + " cells of " +
+                            std::to_string(v.maj().cell_size()) + "^3 voxels)";
         plan.volume_models.push_back(model);
     }
 

@@ -74,7 +74,8 @@ struct Scene {
     std::vector<std::string> errors;  // one per volume left out (it could not be built), naming it and why
     bool chromatic = false;  // any volume with channel-dependent coefficients
     bool emissive = false;   // any emitter
-    double build_seconds = 0.0;
+    double build_seconds = 0.0;  // majorant structures
+    double load_seconds = 0.0;   // reading grids (files or arrays)
 };
 
 std::string method_name(Method m);

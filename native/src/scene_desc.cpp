@@ -6,6 +6,7 @@
 #include <cstdio>
 #include <map>
 #include "schema.h"
+#include "vdb_loader.h"
 
 namespace nimbus {
 namespace {
@@ -219,43 +220,60 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
 }
 
 // A grid with its own index -> world map (each grid of a VDB has its transform).
-struct PlacedDense {
-    DenseGrid grid;
+struct Placed {
+    GridPtr grid;
     Affine index_to_world;
 };
 
-// array coordinates of `g` -> world
-Affine array_to_world(const PlacedDense& g) {
-    Affine shift;
-    for (int i = 0; i < 3; ++i) shift.m[i][3] = float(g.grid.origin[i]);
-    return g.index_to_world * shift;
+// Component ranges of a colour grid (over its voxels and tiles, with the background 0):
+// the bounds the majorants use for a Color Attribute medium.
+void value_range(const Grid& g, RGB& lo, RGB& hi, BuildProgress& progress) {
+    lo = hi = RGB(0.0f);
+    auto add = [&](const RGB& a) {
+        for (int c = 0; c < 3; ++c) lo[c] = std::min(lo[c], a[c]), hi[c] = std::max(hi[c], a[c]);
+    };
+    auto scan = [&](const auto& grid, auto&& to_rgb) {
+        const auto& tree = grid.tree();
+        const auto* leaf = tree.getFirstLeaf();
+        for (uint32_t i = 0; i < tree.nodeCount(0); ++i) {
+            if ((i & 1023) == 0) progress.check();
+            for (uint32_t n = 0; n < 512; ++n) add(to_rgb(leaf[i].getValue(n)));
+        }
+        const auto* lower = tree.getFirstLower();
+        for (uint32_t i = 0; i < tree.nodeCount(1); ++i)
+            for (auto it = lower[i].beginValueOn(); it; ++it) add(to_rgb(*it));
+        const auto* upper = tree.getFirstUpper();
+        for (uint32_t i = 0; i < tree.nodeCount(2); ++i)
+            for (auto it = upper[i].beginValueOn(); it; ++it) add(to_rgb(*it));
+        const auto& root = tree.root();
+        for (uint32_t i = 0; i < root.tileCount(); ++i) {
+            const auto* tile = root.data()->tile(i);
+            if (!tile->isChild() && tile->state) add(to_rgb(tile->value));
+        }
+    };
+    if (g.vector) scan(*g.vector, [](const nanovdb::Vec3f& v) { return RGB(v[0], v[1], v[2]); });
+    else scan(*g.scalar, [](float v) { return RGB(v); });
 }
 
-// Bakes a Color Attribute medium's per-voxel S = c a and G = k - k max(1 - c a, 0)
-// (see Volume::colour) and the upper bounds the majorants use. `density_to_world`
-// maps the medium's array coordinates to the world; the colour grid has its own map.
-void set_colour(Volume& vol, const Affine& density_to_world, const std::array<PlacedDense, 3>& a, const MediumSpec& m,
+// A Color Attribute medium: the colour grid, the map into its index space and the
+// upper bounds the majorants use. `density_to_world` maps the medium's index space to
+// the world; the colour grid has its own map.
+void set_colour(Volume& vol, const Affine& density_to_world, const Placed& a, const MediumSpec& m,
                 BuildProgress& progress) {
-    vol.colour.assign(6, DenseGrid());
+    RGB lo, hi;
+    value_range(*a.grid, lo, hi, progress);
     RGB smax(0.0f), kmax(0.0f);
     for (int c = 0; c < 3; ++c) {
-        progress.check();
-        DenseGrid& S = vol.colour[c];
-        DenseGrid& G = vol.colour[3 + c];
-        S = G = a[c].grid;
-        for (size_t i = 0; i < a[c].grid.data.size(); ++i) {
-            const float ca = m.c[c] * a[c].grid.data[i];
-            S.data[i] = ca;
-            G.data[i] = m.k[c] - m.k[c] * std::max(1.0f - ca, 0.0f);
-            smax[c] = std::max(smax[c], ca);
-            kmax[c] = std::max(kmax[c], m.k[c] * std::max(1.0f - ca, 0.0f));
-        }
-        kmax[c] = std::max(kmax[c], m.k[c]);  // outside the colour grid
+        // S = c a is monotone in a, and so is k max(1 - c a, 0): the extremes of a bound both.
+        smax[c] = std::max(m.c[c] * hi[c], m.c[c] * lo[c]);
+        kmax[c] = std::max(m.k[c], m.k[c] * std::max(1.0f - m.c[c] * lo[c], 0.0f));  // m.k: outside the grid
+        smax[c] = std::max(smax[c], 0.0f);
     }
-    const Affine colour_to_world = array_to_world(a[0]);
-    if (!(std::abs(colour_to_world.det3()) > 1e-30) || !finite(colour_to_world))
+    if (!(std::abs(a.index_to_world.det3()) > 1e-30) || !finite(a.index_to_world))
         fail("colour grid '" + m.colour_grid + "' has a degenerate (zero-scale) transform");
-    vol.colour_map = colour_to_world.inverse() * density_to_world;
+    vol.colour = a.grid;
+    vol.colour_map = a.index_to_world.inverse() * density_to_world;
+    vol.colour_c = m.c;
     vol.colour_scale = m.d;
     vol.colour_k = m.k;
     vol.coeff.sigma_s = smax * m.d;
@@ -272,61 +290,47 @@ std::string quoted_list(const std::vector<std::string>& v) {
 // medium, plus emitters. Throws (with a message naming the reason) when the
 // volume cannot be built; warnings go to `warnings`.
 std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector<std::string>& warnings,
-                                  BuildProgress& progress, double f0, double f1) {
+                                  BuildProgress& progress, double f0, double f1, MajorantCache& majorants,
+                                  double& load_seconds) {
     const std::string what = "volume '" + v.name + "'";
-    std::map<std::string, PlacedDense> grids;
-    std::map<std::string, std::array<PlacedDense, 3>> colours;
+    std::map<std::string, Placed> grids;    // density, temperature and domain grids
+    std::map<std::string, Placed> colours;  // colour grids
     const bool need_domain = v.needs_domain();
     std::vector<std::string> domain_only;
     if (need_domain) domain_only = v.domain_only;
     // Progress steps: each grid read, the arrays, the domain, each tracker volume.
-    const size_t steps = v.grid_names.size() + 3 * v.colour_grids.size() + domain_only.size() + 2 +
+    const size_t steps = v.grid_names.size() + v.colour_grids.size() + domain_only.size() + 2 +
                          v.shader.media.size() + 1 + v.shader.blackbody.size();
     size_t step = 0;
     auto stage = [&](const std::string& s) {
         progress.check();
         progress.set(std::min(f1, f0 + (f1 - f0) * double(step++) / double(steps)), s);
     };
-    std::vector<std::string> vector_domain;  // domain grids that hold vectors: their components make the box
+    const auto load_t0 = std::chrono::steady_clock::now();
     if (v.from_file) {
         if (!finite(v.object_to_world)) fail("its object matrix is not finite");
+        auto load = [&](const std::string& g, const std::string& role) {
+            stage("loading '" + v.name + "' (" + role + "'" + g + "')");
+            GridPtr grid = load_vdb_grid(v.filepath, g, &progress);
+            return Placed{grid, v.object_to_world * grid->index_to_file};
+        };
         for (const std::string& g : v.grid_names) {
-            stage("loading '" + v.name + "' (grid '" + g + "')");
-            Affine index_to_file;
-            DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, -1, &progress);
-            grids[g] = {std::move(dg), v.object_to_world * index_to_file};
-        }
-        for (const std::string& g : v.colour_grids)
-            for (int c = 0; c < 3; ++c) {
-                stage("loading '" + v.name + "' (colour grid '" + g + "')");
-                Affine index_to_file;
-                DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, c, &progress);
-                colours[g][c] = {std::move(dg), v.object_to_world * index_to_file};
+            Placed p = load(g, "grid ");
+            if (!p.grid->scalar) {
+                check_vdb_grid_type(v.filepath, g, false);  // says what the grid holds
+                fail("grid '" + g + "' in '" + v.filepath + "' holds vectors; a density needs a scalar grid");
             }
-        for (const std::string& g : domain_only) {
-            stage("loading '" + v.name + "' (grid '" + g + "' for the domain)");
-            Affine index_to_file;
-            try {
-                DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, -1, &progress);
-                grids[g] = {std::move(dg), v.object_to_world * index_to_file};
-            } catch (const Cancelled&) {
-                throw;
-            } catch (const std::exception&) {
-                // Cycles' domain counts vector grids too: their components' boxes.
-                for (int c = 0; c < 3; ++c) {
-                    DenseGrid dg = load_vdb_grid(v.filepath, g, index_to_file, c, &progress);
-                    std::string key = g + "#" + std::to_string(c);
-                    grids[key] = {std::move(dg), v.object_to_world * index_to_file};
-                    vector_domain.push_back(key);
-                }
-            }
+            grids[g] = p;
         }
+        for (const std::string& g : v.colour_grids) colours[g] = load(g, "colour grid ");
+        // Cycles' domain counts vector grids too (their components' boxes).
+        for (const std::string& g : domain_only) grids[g] = load(g, "grid for the domain ");
     } else {
         if (!finite(v.index_to_world)) fail("its index_to_world matrix is not finite");
         stage("reading '" + v.name + "' (arrays)");
         std::map<std::string, const GridEntry*> given;
         for (const GridEntry& e : v.arrays) given[e.name] = &e;
-        auto grid_of = [&](const std::string& g, const char* role) -> PlacedDense {
+        auto grid_of = [&](const std::string& g, const char* role) -> Placed {
             auto it = given.find(g);
             if (it == given.end()) {
                 std::vector<std::string> names;
@@ -336,41 +340,34 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
             }
             const ArrayView& a = it->second->array;
             const int n[3] = {int(a.shape[0]), int(a.shape[1]), int(a.shape[2])};
-            if (double(n[0]) * n[1] * n[2] > 2.0e9) fail("grid '" + g + "' is too large to hold densely");
-            PlacedDense p;
-            p.grid.assign(it->second->index_min, n, a.data, size_t(n[1]) * n[2], size_t(n[2]), 1);
-            p.index_to_world = it->second->index_to_world;
-            if (!finite(p.index_to_world)) fail("grid '" + g + "' has a non-finite index_to_world matrix");
-            return p;
+            if (!finite(it->second->index_to_world)) fail("grid '" + g + "' has a non-finite index_to_world matrix");
+            GridPtr grid = grid_from_dense(g, it->second->index_min, n, a.data, size_t(n[1]) * n[2], size_t(n[2]), 1,
+                                           it->second->index_to_world, 1, &progress);
+            return Placed{grid, it->second->index_to_world};
         };
         for (const std::string& g : v.grid_names) grids[g] = grid_of(g, "grid");
         for (const std::string& g : domain_only) grids[g] = grid_of(g, "grid");
-        for (const std::string& g : v.colour_grids) {
-            PlacedDense p = grid_of(g, "colour grid");
-            for (int c = 0; c < 3; ++c) colours[g][c] = p;  // a scalar array: grey colour
-        }
+        for (const std::string& g : v.colour_grids) colours[g] = grid_of(g, "colour grid");  // scalar: grey colour
     }
-    for (auto& [name, g] : grids) {
-        const std::string shown = name.find('#') == std::string::npos ? name : name.substr(0, name.find('#'));
-        if (name.find('#') != std::string::npos && name.back() != '0') continue;  // one message per vector grid
-        if (g.grid.nonfinite_replaced > 0)
-            warnings.push_back(what + ": " + std::to_string(g.grid.nonfinite_replaced) + " NaN/Inf voxels in grid '" +
-                               shown + "' were set to 0");
-        if (g.grid.negative_voxels > 0 && name.find('#') == std::string::npos)
-            warnings.push_back(what + ": " + std::to_string(g.grid.negative_voxels) + " negative voxels in grid '" +
-                               shown + "' read as 0 (as in Cycles)");
-        if (std::none_of(g.grid.data.begin(), g.grid.data.end(), [](float x) { return x != 0.0f; }))
-            warnings.push_back(what + ": grid '" + shown + "' is empty (no non-zero voxels)" +
-                               (std::count(domain_only.begin(), domain_only.end(), shown) ? "" : "; it adds nothing"));
-    }
-    for (auto& [name, comps] : colours) {
-        uint64_t bad = 0;
-        for (const PlacedDense& p : comps) bad += p.grid.nonfinite_replaced;
-        if (bad > 0)
-            warnings.push_back(what + ": " + std::to_string(bad) + " NaN/Inf values in colour grid '" + name +
-                               "' were set to 0");
-    }
+    load_seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - load_t0).count();
+    auto report = [&](const std::string& name, const Grid& g, bool colour) {
+        const char* kind = colour ? "colour grid" : "grid";
+        if (g.nonfinite_replaced > 0)
+            warnings.push_back(what + ": " + std::to_string(g.nonfinite_replaced) + (g.vector ? " NaN/Inf values in " : " NaN/Inf voxels in ") +
+                               kind + " '" + name + "' were set to 0");
+        if (g.negative_voxels > 0 && !colour)
+            warnings.push_back(what + ": " + std::to_string(g.negative_voxels) + " negative voxels in grid '" + name +
+                               "' read as 0 (as in Cycles)");
+        if (!colour && !(g.max_abs() > 0.0f))
+            warnings.push_back(what + ": grid '" + name + "' is empty (no non-zero voxels)" +
+                               (std::count(domain_only.begin(), domain_only.end(), name) ? "" : "; it adds nothing"));
+    };
+    for (auto& [name, g] : grids) report(name, *g.grid, false);
+    for (auto& [name, g] : colours) report(name, *g.grid, true);
 
+    // The method's structure: decomposition methods (and auto, which may pick one) tune it for a control.
+    const bool control = st.method == Method::Auto || st.method == Method::Decomposition ||
+                         st.method == Method::SpectralDecomposition;
     std::vector<Volume> out;
     auto add = [&](Volume&& vol, const Affine& index_to_world) {
         stage("building '" + vol.name + "'");
@@ -378,12 +375,12 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
             fail("its extinction overflows (density x density scale is too large)");
         if (vol.emits() && !(vol.emitter.radiance.max() < 1e30f && finite(vol.emitter.radiance)))
             fail("its emission overflows");
-        finalize_volume(vol, index_to_world, st.octree_depth, st.octree_visit_cost, &progress);
+        finalize_volume(vol, index_to_world, st.octree_depth, st.octree_visit_cost, control, majorants, &progress);
         // Extinction beyond float range (sigma x density over ~1e34 per unit length) would
         // overflow inside the tracker, where clamping mu_t and mu_s apart loses the albedo.
         // Scaling both down keeps the albedo, and the medium stays as opaque: its free paths
         // are far below the float resolution of positions either way.
-        const double peak = vol.emits() ? 0.0 : double(vol.coeff.sigma_t.max()) * double(vol.octree.global().dmax);
+        const double peak = vol.emits() ? 0.0 : double(vol.coeff.sigma_t.max()) * double(vol.maj().global().dmax);
         if (peak > kMaxExtinction) {
             const float f = float(kMaxExtinction / peak);
             vol.coeff.sigma_t *= f;
@@ -398,44 +395,44 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
         out.push_back(std::move(vol));
     };
     const ShaderSpec& sh = v.shader;
-    PlacedDense mask;
+    IndexBox domain;
+    Affine domain_to_world;
     if (need_domain) {
         std::vector<PlacedGrid> all;
-        for (auto& [name, g] : grids) all.push_back({&g.grid, g.index_to_world});
-        for (auto& [name, comps] : colours)
-            for (const PlacedDense& g : comps) all.push_back({&g.grid, g.index_to_world});
-        // The mask lives in the index space of the first grid the shader names (any would do).
-        const std::string ref = !v.grid_names.empty() ? v.grid_names[0]
-                                : !domain_only.empty()
-                                    ? (grids.count(domain_only[0]) ? domain_only[0] : vector_domain.at(0))
-                                    : std::string();
-        mask.index_to_world = !ref.empty() ? grids.at(ref).index_to_world : colours.begin()->second[0].index_to_world;
+        for (auto& [name, g] : grids) all.push_back({g.grid.get(), g.index_to_world});
+        for (auto& [name, g] : colours) all.push_back({g.grid.get(), g.index_to_world});
+        // The domain lives in the index space of the first grid the shader names (any would do).
+        const std::string ref = !v.grid_names.empty() ? v.grid_names[0] : !domain_only.empty() ? domain_only[0] : "";
+        domain_to_world = !ref.empty() ? grids.at(ref).index_to_world : colours.begin()->second.index_to_world;
         stage("building the domain of '" + v.name + "'");
-        mask.grid = domain_mask(all, mask.index_to_world, v.clipping, v.padding, &progress);
+        domain = domain_box(all, domain_to_world, v.clipping, v.padding, &progress);
     }
     for (size_t i = 0; i < sh.media.size(); ++i) {
         const MediumSpec& m = sh.media[i];
-        const PlacedDense& src = m.grid.empty() ? mask : grids.at(m.grid);
         Volume vol;
         vol.name = sh.media.size() > 1 ? v.name + " [" + std::to_string(i + 1) + "]" : v.name;
-        vol.grid = src.grid;
-        vol.nearest = m.grid.empty();
+        Affine to_world = domain_to_world;
+        if (m.grid.empty()) {
+            vol.box = domain;
+        } else {
+            vol.grid = grids.at(m.grid).grid;
+            to_world = grids.at(m.grid).index_to_world;
+        }
         vol.coeff = m.coeff;
-        if (!m.colour_grid.empty()) set_colour(vol, array_to_world(src), colours.at(m.colour_grid), m, progress);
-        add(std::move(vol), src.index_to_world);
+        if (!m.colour_grid.empty()) set_colour(vol, to_world, colours.at(m.colour_grid), m, progress);
+        add(std::move(vol), to_world);
     }
     if (!sh.domain_emission.is_zero()) {
         Volume vol;
         vol.name = v.name + " (emission)";
-        vol.grid = mask.grid;
+        vol.box = domain;
         vol.emitter.kind = Emitter::Domain;
         vol.emitter.radiance = sh.domain_emission;
-        vol.nearest = true;
         vol.emitter.rate = v.emission_rate;
-        add(std::move(vol), mask.index_to_world);
+        add(std::move(vol), domain_to_world);
     }
     for (const BlackbodySpec& b : sh.blackbody) {
-        const PlacedDense& src = grids.at(b.grid);
+        const Placed& src = grids.at(b.grid);
         Volume vol;
         vol.name = v.name + " (blackbody '" + b.grid + "')";
         vol.grid = src.grid;
@@ -576,13 +573,15 @@ std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress_in
         for (const Obj& v : d.children("volumes")) descs.push_back(parse_volume(v, i++));
     }
     const Settings& st = scene->settings;
+    MajorantCache majorants;  // instances of one grid share its structure
     for (size_t i = 0; i < descs.size(); ++i) {
         progress.check();
         const double f0 = double(i) / descs.size(), f1 = double(i + 1) / descs.size();
         // One bad volume never blanks the frame: it is left out with one message.
         std::vector<std::string> warnings;
         try {
-            std::vector<Volume> built = build_volumes(descs[i], st, warnings, progress, f0, f1);
+            std::vector<Volume> built =
+                build_volumes(descs[i], st, warnings, progress, f0, f1, majorants, scene->load_seconds);
             for (Volume& v : built) {
                 scene->build_seconds += v.build_seconds;
                 scene->volumes.push_back(std::move(v));

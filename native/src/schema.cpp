@@ -92,8 +92,11 @@ std::vector<KindSpec> make_schema() {
         integer("seed", 0, -9.2e18, 9.2e18, "random seed (streams are per pixel and sample)"),
         integer("threads", 0, 0, 4096, "worker threads; 0 uses all cores", "threads"),
         integer("tile_size", 32, 8, 4096, "tile edge in pixels", "tile size"),
-        integer("octree_depth", 12, 1, 16, "majorant octree depth (1 = one node per volume)", "octree depth"),
-        num("octree_visit_cost", 4, 0.01, 1000, "node visit cost in lookups, for the octree's split decisions",
+        integer("octree_depth", 12, 1, 16,
+                "how fine majorant cells may get: at least the grid's power-of-two extent / 2^(depth - 1) "
+                "voxels (1 = one cell per volume)",
+                "octree depth"),
+        num("octree_visit_cost", 0.5, 0.01, 1000, "majorant cell step cost in lookups, for the choice of cell size",
             "octree visit cost"),
         choice("method", "auto", method_choices(), "free-path sampling method", "method"),
         choice("spectral_scheme", "history", {"max", "average", "history"},

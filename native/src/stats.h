@@ -8,7 +8,8 @@
 namespace nimbus {
 
 struct Stats {
-    uint64_t lookups = 0;          // density evaluations (one trilinear sample each)
+    uint64_t lookups = 0;          // grid evaluations: one grid at one point (a vector read counts once)
+    uint64_t shadow_lookups = 0;   // the part of `lookups` made by transmittance estimates
     uint64_t node_visits = 0;      // majorant cells entered by the traversal
     uint64_t real_collisions = 0;  // tentative collisions accepted as real
     uint64_t null_collisions = 0;  // tentative collisions rejected (fictitious)
@@ -22,6 +23,7 @@ struct Stats {
 
     void add(const Stats& o) {
         lookups += o.lookups;
+        shadow_lookups += o.shadow_lookups;
         node_visits += o.node_visits;
         real_collisions += o.real_collisions;
         null_collisions += o.null_collisions;

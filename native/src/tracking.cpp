@@ -6,34 +6,46 @@ namespace nimbus {
 
 SegmentStream::SegmentStream(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, bool emitters)
     : t_(tmin) {
-    tracks_.reserve(vols.size());
+    if (vols.size() <= size_t(kInlineTracks)) {
+        tracks_ = reinterpret_cast<Track*>(local_);
+    } else {
+        heap_.reset(new unsigned char[vols.size() * sizeof(Track) + alignof(Track)]);
+        void* p = heap_.get();
+        size_t space = vols.size() * sizeof(Track) + alignof(Track);
+        tracks_ = static_cast<Track*>(std::align(alignof(Track), vols.size() * sizeof(Track), p, space));
+    }
     for (size_t i = 0; i < vols.size(); ++i) {
         const Volume& v = vols[i];
         if (v.emits() && !emitters) continue;
-        VolumeRay r(v, ray);
-        tracks_.push_back(Track{&v, int(i), r, OctreeWalker(v.octree, r.o, r.d, tmin, tmax), 0, 0, {}, true});
+        const VolumeRay r(v, ray);
+        new (&tracks_[n_++]) Track{&v, int(i), r, VolumeReader(v), MajorantWalker(v.maj(), r.o, r.d, tmin, tmax), 0, 0,
+                                   {}, true};
     }
+}
+
+SegmentStream::~SegmentStream() {
+    for (int i = 0; i < n_; ++i) tracks_[i].~Track();
 }
 
 bool SegmentStream::next(Segment& seg, Stats& stats) {
     for (;;) {
         // Fetch a current segment for every track that needs one.
         float start = kInf;
-        for (Track& tr : tracks_) {
+        for (Track& tr : tracks()) {
             while (tr.alive && tr.s1 <= t_) tr.alive = tr.walker.next(tr.s0, tr.s1, tr.b, stats);
             if (tr.alive) start = std::min(start, std::max(tr.s0, t_));
         }
         if (start == kInf) return false;
         float end = kInf;
         seg.part.clear();
-        for (Track& tr : tracks_) {
+        for (Track& tr : tracks()) {
             if (!tr.alive) continue;
             if (tr.s0 > start) {
                 end = std::min(end, tr.s0);
                 continue;
             }
             end = std::min(end, tr.s1);
-            if (tr.b.dmax > 0.0f) seg.part.push_back(Segment::Part{tr.vol, tr.index, &tr.ray, tr.b});
+            if (tr.b.dmax > 0.0f) seg.part.push_back(Segment::Part{tr.vol, tr.index, &tr.ray, &tr.reader, tr.b});
         }
         seg.t0 = start;
         seg.t1 = end;
@@ -108,11 +120,12 @@ FreePath march_free_path(const std::vector<Volume>& vols, const FreePathConfig& 
             for (int i = 0; i < n; ++i) {
                 Mix::Entry& e = mix.e[i];
                 e.vol = seg.part[i].vol;
+                e.rd = seg.part[i].rd;
                 e.index = seg.part[i].index;
                 const Volume& v = *e.vol;
                 const Vec3 pa = seg.part[i].ray->at(tm);
-                e.x = v.emits() ? 0.0f : mix.read(i, pa);
-                if (v.emits()) e.em = v.emission(pa);
+                e.x = v.emits() ? 0.0f : mix.read(i, pa, stats);
+                if (v.emits()) e.em = e.rd->emission(pa);
                 ++stats.lookups;
             }
             const RGB mu_t = mix.mu_t();
@@ -433,10 +446,14 @@ RGB march_transmittance(const std::vector<Volume>& vols, float step, const Ray& 
             const float tm = float(a + double(jitter) * (b - a));
             for (int i = 0; i < n; ++i) {
                 const Volume& v = *seg.part[i].vol;
+                const VolumeReader& rd = *seg.part[i].rd;
                 const Vec3 pa = seg.part[i].ray->at(tm);
                 RGB st = v.coeff.sigma_t, ss;
-                if (v.colored()) v.colour_at(pa, st, ss);
-                tau += clamp_rate(st * v.density(pa)) * float(b - a);
+                if (v.colored()) {
+                    rd.colour_at(pa, st, ss);
+                    ++stats.lookups;
+                }
+                tau += clamp_rate(st * rd.density(pa)) * float(b - a);
                 ++stats.lookups;
             }
         }
@@ -547,7 +564,9 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
 RGB transmittance(const std::vector<Volume>& vols, ShadowEstimator est, float majorant_scale, float step,
                   const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats) {
     ++stats.shadow_rays;
+    const uint64_t lookups0 = stats.lookups;
     RGB T = transmittance_all(vols, est, majorant_scale, step, ray, tmin, tmax, c, rng, stats);
+    stats.shadow_lookups += stats.lookups - lookups0;
     // Tracking one channel, the others were stepped with its majorant and mean
     // nothing: the tracked channel stands for all (grey) or is the only one used.
     return c >= 0 ? RGB(T[c]) : T;

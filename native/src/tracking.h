@@ -6,8 +6,10 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <memory>
+#include <new>
 #include <vector>
-#include "octree.h"
+#include "majorant.h"
 #include "rng.h"
 #include "stats.h"
 #include "volume.h"
@@ -18,11 +20,16 @@ struct Ray {
     Vec3 o, d;  // d is unit length in world space; t is world distance
 };
 
-// A ray expressed in one volume's array coordinates (t is still world distance).
+// A ray expressed in one volume's index coordinates (t is still world distance).
 struct VolumeRay {
     Vec3 o, d;
+    double o_max = 0, inv_d_max = 0;  // max |o_i| and 1 / max |d_i| (see track's float resolution)
     VolumeRay() = default;
-    VolumeRay(const Volume& v, const Ray& r) : o(v.world_to_array.point(r.o)), d(v.world_to_array.vector(r.d)) {}
+    VolumeRay(const Volume& v, const Ray& r) : o(v.world_to_index.point(r.o)), d(v.world_to_index.vector(r.d)) {
+        o_max = std::max(std::abs(o.x), std::max(std::abs(o.y), std::abs(o.z)));
+        const double dm = std::max(std::abs(d.x), std::max(std::abs(d.y), std::abs(d.z)));
+        inv_d_max = dm > 0.0 ? 1.0 / dm : 0.0;
+    }
     Vec3 at(float t) const { return o + d * t; }
 };
 
@@ -88,18 +95,22 @@ struct Segment {
         const Volume* vol;
         int index;
         const VolumeRay* ray;
+        const VolumeReader* rd;  // the ray's accessors into the volume's grids
         DensityBounds b;
     };
     SmallVec<Part, kInlineOverlap> part;
     int size() const { return part.size(); }
 };
 
-// Merges the octree walkers of every volume the ray meets into one front-to-back
+// Merges the majorant walkers of every volume the ray meets into one front-to-back
 // stream of segments (overlapping volumes add their coefficients).
 class SegmentStream {
 public:
     // Emitters take part only if `emitters` (free paths collect emission, shadow rays do not).
     SegmentStream(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, bool emitters = false);
+    ~SegmentStream();
+    SegmentStream(const SegmentStream&) = delete;
+    SegmentStream& operator=(const SegmentStream&) = delete;
     bool next(Segment& seg, Stats& stats);
 
 private:
@@ -107,12 +118,25 @@ private:
         const Volume* vol;
         int index;
         VolumeRay ray;
-        OctreeWalker walker;
+        VolumeReader reader;
+        MajorantWalker walker;
         float s0, s1;
         DensityBounds b;
         bool alive;
     };
-    std::vector<Track> tracks_;
+    // The tracks live in place (segments point into them): inline for a few volumes,
+    // so that a ray costs no heap allocation, else in a heap block sized once.
+    static constexpr int kInlineTracks = 4;
+    alignas(Track) unsigned char local_[kInlineTracks * sizeof(Track)];
+    std::unique_ptr<unsigned char[]> heap_;
+    Track* tracks_ = nullptr;
+    int n_ = 0;
+    struct Range {
+        Track *b, *e;
+        Track* begin() const { return b; }
+        Track* end() const { return e; }
+    };
+    Range tracks() { return {tracks_, tracks_ + n_}; }
     float t_;
 };
 
@@ -132,6 +156,7 @@ inline RGB clamp_rate(RGB v) {
 struct Mix {
     struct Entry {
         const Volume* vol;
+        const VolumeReader* rd;
         int index;
         float x;
         RGB ct, cs;  // coefficients at the point, for volumes with a colour grid
@@ -154,10 +179,14 @@ struct Mix {
         return clamp ? clamp_rate(r) : r;
     }
     RGB mu_s_of(int i) const { return clamp ? clamp_rate(sig_s(i) * e[i].x) : sig_s(i) * e[i].x; }
-    // Reads part i at pa: its coefficients there if they vary, and returns the density.
-    NIMBUS_INLINE float read(int i, Vec3 pa) {
-        if (e[i].vol->colored()) e[i].vol->colour_at(pa, e[i].ct, e[i].cs);
-        return e[i].vol->density(pa);
+    // Reads part i at pa: its coefficients there if they vary (a colour grid lookup,
+    // counted), and returns the density (one lookup, counted by the caller).
+    NIMBUS_INLINE float read(int i, Vec3 pa, Stats& stats) {
+        if (e[i].vol->colored()) {
+            e[i].rd->colour_at(pa, e[i].ct, e[i].cs);
+            ++stats.lookups;
+        }
+        return e[i].rd->density(pa);
     }
     RGB emission() const {
         RGB r(0.0f);
@@ -195,8 +224,9 @@ inline double sample_exp_d(Rng& rng, double rate) {
 inline double expected_length(double rate, double len) { return rate > 0.0 ? -std::expm1(-rate * len) / rate : len; }
 
 // The loop shared by every estimator. Walks the segments, draws exponential
-// tentative collisions with each segment's majorant(s) (restarting at segment
-// borders, which is exact because the exponential is memoryless), evaluates the
+// tentative collisions with each segment's majorant(s) (the optical depth left to
+// the next event is carried across segment borders, so a border costs no new draw),
+// evaluates the
 // coefficients there and calls collide(t, mix, mu_bar). With a control,
 // control collisions need no lookup, and parts whose bounds are equal (constant
 // density) are never looked up either. With `emitters`, emitting parts raise the
@@ -219,6 +249,9 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
     Segment seg;
     Mix control, residual;
     control.control = true;
+    // Optical depth to the next residual and control event (exponential draws).
+    double depth_r = -std::log(1.0 - double(rng.uniform()));
+    double depth_c = cm == ControlMode::Tracked ? -std::log(1.0 - double(rng.uniform())) : 0.0;
     while (stream.next(seg, stats)) {
         const bool use_control = cm != ControlMode::None;
         RGB bound(0.0f), ctl(0.0f);
@@ -231,6 +264,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             Mix::Entry& ce = control.e[i];
             Mix::Entry& re = residual.e[i];
             ce.vol = re.vol = p.vol;
+            ce.rd = re.rd = p.rd;
             ce.index = re.index = p.index;
             // Defined coefficients for colour-grid parts at control collisions (x = 0 there).
             ce.ct = p.vol->coeff.sigma_t;
@@ -264,8 +298,8 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                 const float base = use_control && !p.vol->emits() && !p.vol->colored() ? p.b.dmin : 0.0f;
                 if (p.b.dmax > p.b.dmin || p.vol->colored()) {
                     const Vec3 pa = p.ray->at(t);
-                    if (p.vol->emits()) re.em = p.vol->emission(pa);
-                    else re.x = residual.read(i, pa) - base;
+                    if (p.vol->emits()) re.em = p.rd->emission(pa);
+                    else re.x = residual.read(i, pa, stats) - base;
                     ++stats.lookups;
                 } else {  // constant here: no lookup needed
                     if (p.vol->emits()) re.em = p.vol->emitter.at(p.b.dmax);
@@ -276,19 +310,18 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
 
         // Event positions in double (absolute t: one add and one conversion on the critical path).
         const double t0 = seg.t0, t1 = seg.t1;
-        double sr = mu_r > 0.0f ? t0 + double(sample_exp(rng, mu_r)) : double(kInf);
-        double sc = mu_c > 0.0f ? t0 + double(sample_exp(rng, mu_c)) : double(kInf);
+        double sr = mu_r > 0.0f ? t0 + depth_r / double(mu_r) : double(kInf);
+        double sc = mu_c > 0.0f ? t0 + depth_c / double(mu_c) : double(kInf);
         // The float resolution of the lookups along this segment, as a length of ray: within
         // it the points o + d t (array space, float) of every part round to within about one
         // ulp of each other, so the stretch reads one medium. It is at least the float
         // resolution of t itself (two events with the same float t are always within it).
-        double res = double(std::nextafter(float(t1), kInf)) - double(float(t1));
+        const double tabs = std::max(std::abs(t0), std::abs(t1));
+        double res = std::ldexp(tabs, -23);  // at least the float resolution of t itself
         for (int i = 0; i < n; ++i) {
             const VolumeRay& r = *seg.part[i].ray;
-            const double dm = std::max(std::abs(r.d.x), std::max(std::abs(r.d.y), std::abs(r.d.z)));
-            const double om = std::max(std::abs(r.o.x), std::max(std::abs(r.o.y), std::abs(r.o.z))) +
-                              dm * std::max(std::abs(t0), std::abs(t1));
-            if (dm > 0.0) res = std::max(res, std::ldexp(om, -24) / dm);
+            // |o + d t| <= max|o| + max|d| |t| per axis; one part in 2^24 of that, as ray length.
+            res = std::max(res, (r.o_max * r.inv_d_max + tabs) * 0x1p-24);
         }
         if (!(res < t1 - t0)) res = 0.0;  // an unbounded or tiny segment: no stretches
         double last_s = -double(kInf);
@@ -310,7 +343,12 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         for (;;) {
             const bool is_residual = sr <= sc;
             const double s = is_residual ? sr : sc;
-            if (!(s < t1)) break;
+            if (!(s < t1)) {
+                // The optical depth left to each next event carries into the next segment.
+                if (mu_r > 0.0f) depth_r = (sr - t1) * double(mu_r);
+                if (mu_c > 0.0f) depth_c = (sc - t1) * double(mu_c);
+                break;
+            }
             const float t = float(s);
             if (s - last_s < res) {
                 double end;

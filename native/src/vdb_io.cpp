@@ -1,8 +1,13 @@
 // The only translation unit that includes OpenVDB (its headers are slow to compile):
-// the in-process read, the contained load built on it, and writing.
+// the in-process read into NanoVDB (the reader process' work), grids from arrays, and writing.
 #include <openvdb/openvdb.h>
 #include <openvdb/tools/Dense.h>
-#include <openvdb/tools/Count.h>
+#include <openvdb/tools/Prune.h>
+#include <openvdb/tree/LeafManager.h>
+#include <nanovdb/util/OpenToNanoVDB.h>
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+#include <atomic>
 #include <cerrno>
 #include <cstring>
 #include <mutex>
@@ -21,40 +26,187 @@ void init_openvdb() {
     std::call_once(once, [] { openvdb::initialize(); });
 }
 
-// Names in a file are made unique with a suffix after this separator (io::GridDescriptor).
-std::string plain_name(const std::string& name) {
-    const size_t sep = name.find('\x1e');
-    return sep == std::string::npos ? name : name.substr(0, sep);
-}
-
-std::string grid_names(const VdbLayout& layout) {
-    std::string names;
-    for (const VdbGridEntry& g : layout.grids) names += (names.empty() ? "" : ", ") + plain_name(g.name);
-    return names.empty() ? "none" : names;
-}
-
-VdbLayout scan_with_offsets(const std::string& path) {
-    VdbLayout layout = scan_vdb_file(path);
-    if (!layout.has_offsets)
-        throw std::runtime_error(vdb_file_error(path, "it was written as a stream, without grid offsets; "
-                                                      "re-save it as a VDB file"));
-    return layout;
-}
 
 }  // namespace
 
 std::vector<GridInfo> list_vdb_grids(const std::string& path) {
     // The layout scan reads the names, types and bounds itself: OpenVDB is not needed.
     std::vector<GridInfo> out;
-    for (VdbGridEntry& g : scan_with_offsets(path).grids) {
-        g.info.name = plain_name(g.name);
+    for (VdbGridEntry& g : scan_vdb_file_with_offsets(path).grids) {
+        g.info.name = vdb_plain_grid_name(g.name);
         out.push_back(g.info);
     }
     return out;
 }
 
-VdbDenseInfo read_vdb_grid_in_process(const std::string& path, const std::string& grid_name, int component,
-                                      double max_voxels, const std::function<float*(const VdbDenseInfo&)>& alloc) {
+namespace {
+
+// A NanoVDB buffer in memory the caller provides (the reader's memfd, the fuzzer's heap):
+// OpenToNanoVDB builds the grid in place, with no copy after it.
+class CallerBuffer {
+public:
+    const std::function<void*(uint64_t)>* alloc = nullptr;
+    CallerBuffer() = default;
+    explicit CallerBuffer(const std::function<void*(uint64_t)>* a) : alloc(a) {}
+    CallerBuffer(CallerBuffer&& o) noexcept { *this = std::move(o); }
+    CallerBuffer& operator=(CallerBuffer&& o) noexcept {
+        alloc = o.alloc, data_ = o.data_, size_ = o.size_;
+        o.data_ = nullptr, o.size_ = 0;
+        return *this;
+    }
+    static CallerBuffer create(uint64_t size, const CallerBuffer* context) {
+        if (!context || !context->alloc) throw std::logic_error("CallerBuffer without an allocator");
+        CallerBuffer b(context->alloc);
+        b.data_ = static_cast<uint8_t*>((*context->alloc)(size));
+        if (!b.data_) throw std::bad_alloc();
+        if (uintptr_t(b.data_) % NANOVDB_DATA_ALIGNMENT != 0) throw std::logic_error("misaligned NanoVDB buffer");
+        b.size_ = size;
+        return b;
+    }
+    uint8_t* data() const { return data_; }
+    uint64_t size() const { return size_; }
+    bool isEmpty() const { return !data_; }
+    void clear() { data_ = nullptr, size_ = 0; }  // the memory is the caller's
+
+private:
+    uint8_t* data_ = nullptr;
+    uint64_t size_ = 0;
+};
+
+// A NanoVDB grid on the heap (grid_from_dense).
+class HeapBytes : public GridBytes {
+public:
+    explicit HeapBytes(nanovdb::GridHandle<nanovdb::HostBuffer>&& h) : handle_(std::move(h)) {}
+    const void* data() const override { return handle_.data(); }
+    size_t size() const override { return size_t(handle_.size()); }
+
+private:
+    nanovdb::GridHandle<nanovdb::HostBuffer> handle_;
+};
+
+template <class GridT>
+struct NanoBuild;
+template <>
+struct NanoBuild<openvdb::FloatGrid> {
+    using type = float;
+};
+template <>
+struct NanoBuild<openvdb::Vec3SGrid> {
+    using type = nanovdb::Vec3f;
+};
+
+// OpenVDB grid -> NanoVDB in a buffer of BufferT (statistics for majorants, no checksum).
+template <class BufferT, class GridT>
+nanovdb::GridHandle<BufferT> to_nano(const GridT& grid, const BufferT& allocator) {
+    using OpenBuildT = typename GridT::ValueType;
+    using NanoBuildT = typename NanoBuild<GridT>::type;
+    nanovdb::OpenToNanoVDB<OpenBuildT, NanoBuildT, nanovdb::AbsDiff, BufferT> convert;
+    // An empty tree has no statistics (and NanoVDB warns on stderr about one).
+    const nanovdb::StatsMode stats = grid.tree().hasActiveTiles() || grid.tree().activeLeafVoxelCount() > 0
+                                         ? nanovdb::StatsMode::All
+                                         : nanovdb::StatsMode::Disable;
+    return convert(grid, stats, nanovdb::ChecksumMode::Disable, 0, allocator);
+}
+
+bool finite_value(float v) { return std::isfinite(v); }
+bool finite_value(const openvdb::Vec3s& v) {
+    return std::isfinite(v[0]) && std::isfinite(v[1]) && std::isfinite(v[2]);
+}
+
+// Nimbus' rules for values, in place over a tree: NaN/Inf (any component) -> 0 and counted,
+// negative scalars -> 0 and counted, over active voxels and active tiles (a tile counts
+// once); every inactive value and the background become 0, so the grid reads 0 wherever
+// nothing is active and NanoVDB's node statistics (of active values) bound every value.
+// Tiles stay tiles.
+template <class TreeT>
+void clean_tree(TreeT& tree, uint64_t& nonfinite, uint64_t& negative) {
+    using V = typename TreeT::ValueType;
+    constexpr bool scalar = std::is_same<V, float>::value;
+    const V zero = openvdb::zeroVal<V>();
+    auto fix = [&](V& v, bool active, uint64_t& nf, uint64_t& neg) {
+        if (!active) {
+            v = zero;
+            return;
+        }
+        if (!finite_value(v)) {
+            ++nf;
+            v = zero;
+        } else if constexpr (scalar) {
+            if (v < 0.0f) {
+                ++neg;
+                v = zero;
+            }
+        }
+    };
+    openvdb::tree::LeafManager<TreeT> leaves(tree);
+    std::atomic<uint64_t> nf_total{0}, neg_total{0};
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, leaves.leafCount(), 64), [&](const tbb::blocked_range<size_t>& r) {
+        uint64_t nf = 0, neg = 0;
+        for (size_t i = r.begin(); i != r.end(); ++i) {
+            auto& leaf = leaves.leaf(i);
+            V* data = leaf.buffer().data();
+            const auto& mask = leaf.getValueMask();
+            for (openvdb::Index n = 0; n < TreeT::LeafNodeType::SIZE; ++n) fix(data[n], mask.isOn(n), nf, neg);
+        }
+        nf_total += nf;
+        neg_total += neg;
+    });
+    nonfinite += nf_total;
+    negative += neg_total;
+    // Tiles of the root and the internal nodes (not the leaves' voxels).
+    auto it = tree.beginValueAll();
+    it.setMaxDepth(it.getLeafDepth() - 1);
+    for (; it; ++it) {
+        V v = it.getValue();
+        const V before = v;
+        fix(v, it.isValueOn(), nonfinite, negative);
+        if (!(v == before) || !finite_value(before)) it.setValue(v);
+    }
+    tree.root().setBackground(zero, false);
+}
+
+// A copy of `src` with the same topology (tiles stay tiles) and values f(value), for value
+// types OpenVDB's converting copy does not take (Vec3d, Vec3i -> Vec3s).
+template <class DstTreeT, class SrcTreeT, class F>
+typename DstTreeT::Ptr convert_tree(const SrcTreeT& src, F f) {
+    using V = typename DstTreeT::ValueType;
+    auto dst = std::make_shared<DstTreeT>(src, openvdb::zeroVal<V>(), openvdb::TopologyCopy());
+    openvdb::tree::LeafManager<DstTreeT> leaves(*dst);
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, leaves.leafCount(), 64), [&](const tbb::blocked_range<size_t>& r) {
+        for (size_t i = r.begin(); i != r.end(); ++i) {
+            auto& leaf = leaves.leaf(i);
+            const auto* from = src.probeConstLeaf(leaf.origin());
+            if (!from) continue;
+            for (openvdb::Index n = 0; n < DstTreeT::LeafNodeType::SIZE; ++n) leaf.setValueOnly(n, f(from->getValue(n)));
+        }
+    });
+    openvdb::tree::ValueAccessor<const SrcTreeT> acc(src);
+    auto it = dst->beginValueAll();
+    it.setMaxDepth(it.getLeafDepth() - 1);
+    for (; it; ++it) it.setValue(f(acc.getValue(it.getCoord())));
+    return dst;
+}
+
+void affine_of(const openvdb::math::Transform& xf, double out[12]) {
+    // OpenVDB uses row vectors (p' = p M); transpose into our column convention.
+    const openvdb::Mat4d m = xf.baseMap()->getAffineMap()->getMat4();
+    for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j) out[4 * i + j] = m(j, i);
+        out[4 * i + 3] = m(3, i);
+    }
+}
+
+template <class TreeT>
+void active_box(const TreeT& tree, int32_t lo[3], int32_t hi[3]) {
+    openvdb::CoordBBox bbox;
+    if (!tree.evalActiveVoxelBoundingBox(bbox) || bbox.empty()) return;  // lo > hi stays
+    for (int a = 0; a < 3; ++a) lo[a] = bbox.min()[a], hi[a] = bbox.max()[a];
+}
+
+}  // namespace
+
+VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::string& grid_name,
+                                       const std::function<void*(uint64_t bytes)>& alloc) {
     init_openvdb();
     const std::string what = "grid '" + grid_name + "' in '" + path + "'";
     openvdb::GridBase::Ptr base;
@@ -69,145 +221,173 @@ VdbDenseInfo read_vdb_grid_in_process(const std::string& path, const std::string
     } catch (const std::exception& e) {
         throw std::runtime_error("cannot read grid '" + grid_name + "' from '" + path + "': " + e.what());
     }
+    if (!base->transform().isLinear())
+        throw std::runtime_error(what + " has a non-linear (frustum) transform, which Nimbus does not support");
 
-    openvdb::FloatGrid::Ptr grid;
-    // Copies the active values (voxels and tiles) of another grid type, as floats.
-    auto convert = [&](const auto& src, auto value) {
-        grid = openvdb::FloatGrid::create(0.0f);
-        grid->setTransform(src->transform().copy());
-        for (auto it = src->cbeginValueOn(); it; ++it) {
-            openvdb::CoordBBox box;
-            it.getBoundingBox(box);
-            grid->fill(box, value(*it), true);
-        }
+    VdbGridHeader h;
+    h.magic = kVdbHeaderMagic;
+    affine_of(base->transform(), h.index_to_file);
+    h.vdb_bytes = uint64_t(base->memUsage());
+
+    // Scalars as Cycles reads them: every numeric type as float, bool and mask as 0 or 1;
+    // vectors as Vec3f. Value-converting tree copies keep the topology, tiles included.
+    openvdb::FloatGrid::Ptr scalar;
+    openvdb::Vec3SGrid::Ptr vector;
+    auto scalar_from = [&](openvdb::FloatTree::Ptr tree) {
+        scalar = openvdb::FloatGrid::create(tree);
     };
-    if (component >= 0 && component < 3) {
-        if (auto v = openvdb::gridPtrCast<openvdb::Vec3SGrid>(base))
-            convert(v, [&](const openvdb::Vec3s& x) { return x[component]; });
-        else if (auto v = openvdb::gridPtrCast<openvdb::Vec3DGrid>(base))
-            convert(v, [&](const openvdb::Vec3d& x) { return float(x[component]); });
-        else if (auto v = openvdb::gridPtrCast<openvdb::Vec3IGrid>(base))
-            convert(v, [&](const openvdb::Vec3i& x) { return float(x[component]); });
-    }
-    // Scalars as Cycles reads them: every numeric type as float, bool and mask as 0 or 1.
-    if (grid) {
-    } else if (auto fg = openvdb::gridPtrCast<openvdb::FloatGrid>(base)) {
-        grid = fg;
-    } else if (auto dg = openvdb::gridPtrCast<openvdb::DoubleGrid>(base)) {
-        convert(dg, [](double v) { return float(v); });
-    } else if (auto ig = openvdb::gridPtrCast<openvdb::Int32Grid>(base)) {
-        convert(ig, [](int32_t v) { return float(v); });
-    } else if (auto lg = openvdb::gridPtrCast<openvdb::Int64Grid>(base)) {
-        convert(lg, [](int64_t v) { return float(v); });
-    } else if (auto bg = openvdb::gridPtrCast<openvdb::BoolGrid>(base)) {
-        convert(bg, [](bool v) { return v ? 1.0f : 0.0f; });
-    } else if (auto mg = openvdb::gridPtrCast<openvdb::MaskGrid>(base)) {
-        convert(mg, [](bool) { return 1.0f; });
+    auto vector_from = [&](openvdb::Vec3STree::Ptr tree) {
+        vector = openvdb::Vec3SGrid::create(tree);
+    };
+    if (auto g = openvdb::gridPtrCast<openvdb::FloatGrid>(base)) {
+        scalar = g;
+    } else if (auto g = openvdb::gridPtrCast<openvdb::DoubleGrid>(base)) {
+        scalar_from(std::make_shared<openvdb::FloatTree>(g->tree()));
+    } else if (auto g = openvdb::gridPtrCast<openvdb::Int32Grid>(base)) {
+        scalar_from(std::make_shared<openvdb::FloatTree>(g->tree()));
+    } else if (auto g = openvdb::gridPtrCast<openvdb::Int64Grid>(base)) {
+        scalar_from(std::make_shared<openvdb::FloatTree>(g->tree()));
+    } else if (auto g = openvdb::gridPtrCast<openvdb::BoolGrid>(base)) {
+        scalar_from(std::make_shared<openvdb::FloatTree>(g->tree()));
+    } else if (auto g = openvdb::gridPtrCast<openvdb::MaskGrid>(base)) {
+        // Active voxels and tiles read as 1, the rest as 0.
+        scalar_from(std::make_shared<openvdb::FloatTree>(g->tree(), 0.0f, 1.0f, openvdb::TopologyCopy()));
+    } else if (auto g = openvdb::gridPtrCast<openvdb::Vec3SGrid>(base)) {
+        vector = g;
+    } else if (auto g = openvdb::gridPtrCast<openvdb::Vec3DGrid>(base)) {
+        vector_from(convert_tree<openvdb::Vec3STree>(
+            g->tree(), [](const openvdb::Vec3d& v) { return openvdb::Vec3s(float(v[0]), float(v[1]), float(v[2])); }));
+    } else if (auto g = openvdb::gridPtrCast<openvdb::Vec3IGrid>(base)) {
+        vector_from(convert_tree<openvdb::Vec3STree>(
+            g->tree(), [](const openvdb::Vec3i& v) { return openvdb::Vec3s(float(v[0]), float(v[1]), float(v[2])); }));
     } else {
         throw std::runtime_error(what + " holds " + base->valueType() +
-                                 (component >= 0 ? " values; a colour needs a vector or scalar grid"
-                                                 : " values; a density needs a scalar grid (float, double, int32, "
-                                                   "int64, bool or mask)"));
+                                 " values; Nimbus reads scalar grids (float, double, int32, int64, bool or mask) "
+                                 "and vector grids (vec3s, vec3d or vec3i)");
     }
-
-    const openvdb::math::Transform& xf = grid->transform();
-    if (!xf.isLinear())
-        throw std::runtime_error(what + " has a non-linear (frustum) transform, which Nimbus does not support");
-    VdbDenseInfo info;
-    // OpenVDB uses row vectors (p' = p M); transpose into our column convention.
-    openvdb::Mat4d m = xf.baseMap()->getAffineMap()->getMat4();
-    for (int i = 0; i < 3; ++i) {
-        for (int j = 0; j < 3; ++j) info.index_to_file[4 * i + j] = m(j, i);
-        info.index_to_file[4 * i + 3] = m(3, i);
+    const openvdb::math::Transform::Ptr xf = base->transform().copy();
+    base.reset();  // a converted copy is all that is needed from here on
+    const std::function<void*(uint64_t)>* a = &alloc;
+    if (scalar) {
+        scalar->setTransform(xf);
+        scalar->setName(grid_name);
+        clean_tree(scalar->tree(), h.nonfinite, h.negative);
+        active_box(scalar->tree(), h.lo, h.hi);
+        h.components = 1;
+        auto handle = to_nano(*scalar, CallerBuffer(a));
+        h.nano_bytes = handle.size();
+    } else {
+        vector->setTransform(xf);
+        vector->setName(grid_name);
+        clean_tree(vector->tree(), h.nonfinite, h.negative);
+        active_box(vector->tree(), h.lo, h.hi);
+        h.components = 3;
+        auto handle = to_nano(*vector, CallerBuffer(a));
+        h.nano_bytes = handle.size();
     }
-    // Serial variants throughout: the reader process needs no thread pool for one grid.
-    info.vdb_bytes = uint64_t(openvdb::tools::memUsage(grid->tree(), false));
-    openvdb::CoordBBox bbox;
-    grid->tree().evalActiveVoxelBoundingBox(bbox);  // includes active tiles
-    if (bbox.empty()) return info;                  // n = 0: no active voxels
-    const openvdb::Coord lo = bbox.min(), hi = bbox.max();
-    const double dim[3] = {double(hi.x()) - lo.x() + 1, double(hi.y()) - lo.y() + 1, double(hi.z()) - lo.z() + 1};
-    const double voxels = dim[0] * dim[1] * dim[2];
-    if (voxels > max_voxels || dim[0] > 1e9 || dim[1] > 1e9 || dim[2] > 1e9)
-        throw std::runtime_error(what + " spans " + std::to_string(int64_t(voxels)) +
-                                 " voxels, more than Nimbus can hold densely");
-    for (int a = 0; a < 3; ++a) {
-        info.lo[a] = lo[a];
-        info.n[a] = int(dim[a]);
-    }
-    float* data = alloc(info);
-    // LayoutXYZ: x fastest, as DenseGrid stores it. copyToDense samples every voxel in
-    // the box, so active tiles expand to voxels.
-    openvdb::tools::Dense<float, openvdb::tools::LayoutXYZ> dense(bbox, data);
-    if (dense.xStride() != 1 || dense.yStride() != size_t(info.n[0]) ||
-        dense.zStride() != size_t(info.n[0]) * size_t(info.n[1]))
-        throw std::logic_error("unexpected dense layout");
-    openvdb::tools::copyToDense(*grid, dense, true);
-    return info;
+    return h;
 }
 
-void read_grid_into(int fd, const std::string& path, const std::string& grid_name, int component) {
-    VdbDenseInfo info = read_vdb_grid_in_process(path, grid_name, component, 2.0e9, [&](const VdbDenseInfo& i) {
-        const uint64_t bytes = uint64_t(i.n[0]) * uint64_t(i.n[1]) * uint64_t(i.n[2]) * sizeof(float);
+void read_grid_into(int fd, const std::string& path, const std::string& grid_name) {
+    void* mapped = nullptr;
+    uint64_t mapped_bytes = 0;
+    const VdbGridHeader h = read_vdb_grid_in_process(path, grid_name, [&](uint64_t bytes) -> void* {
+        if (mapped) throw std::logic_error("the reader allocates one NanoVDB buffer");
         if (ftruncate(fd, off_t(kContainedOffset + bytes)) != 0) throw std::bad_alloc();
         void* p = mmap(nullptr, bytes, PROT_READ | PROT_WRITE, MAP_SHARED, fd, off_t(kContainedOffset));
         if (p == MAP_FAILED) throw std::bad_alloc();
-        return static_cast<float*>(p);
+        mapped = p;
+        mapped_bytes = bytes;
+        return p;
     });
-    if (pwrite(fd, &info, sizeof info, off_t(kContainedInfo)) != ssize_t(sizeof info))
+    // The process exits next: no munmap needed, but keep it tidy.
+    if (mapped) munmap(mapped, mapped_bytes);
+    if (pwrite(fd, &h, sizeof h, off_t(kContainedInfo)) != ssize_t(sizeof h))
         throw std::runtime_error("cannot write the result");
 }
 
-DenseGrid load_vdb_grid(const std::string& path, const std::string& grid_name, Affine& index_to_file, int component,
+GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3], const float* values, size_t sx,
+                        size_t sy, size_t sz, const Affine& index_to_world, int components,
                         const BuildProgress* progress) {
-    if (progress) progress->check();
-    // What can be checked without OpenVDB is checked here, in this process.
-    const VdbLayout layout = scan_with_offsets(path);
-    const VdbGridEntry* entry = nullptr;
-    for (const VdbGridEntry& g : layout.grids)
-        if (g.name == grid_name || (!entry && plain_name(g.name) == grid_name)) entry = &g;
-    if (!entry)
-        throw std::runtime_error("grid '" + grid_name + "' not found in '" + path + "' (grids: " + grid_names(layout) +
-                                 ")");
-    if (!vdb_value_type_usable(entry->value_type, component >= 0))
-        throw std::runtime_error("grid '" + grid_name + "' in '" + path + "' holds " + entry->value_type +
-                                 (component >= 0 ? " values; a colour needs a vector or scalar grid"
-                                                 : " values; a density needs a scalar grid (float, double, int32, "
-                                                   "int64, bool or mask)"));
-
-    // OpenVDB reads the grid in a child process: a fault in it (OpenVDB trusts the
-    // sizes it reads) ends the child, not the host.
-    const std::string what = "cannot read grid '" + grid_name + "' from VDB file '" + path + "'";
-    ContainedResult res;
-    run_contained_reader(what, {path, grid_name, std::to_string(component)}, progress, res);
-    VdbDenseInfo info;
-    if (pread(res.fd, &info, sizeof info, off_t(kContainedInfo)) != ssize_t(sizeof info))
-        throw std::runtime_error(what + ": the reader returned no result");
+    if (components != 1 && components != 3)
+        throw std::invalid_argument("grid_from_dense: components must be 1 or 3");
+    for (int a = 0; a < 3; ++a)
+        if (n[a] < 0) throw std::invalid_argument("grid_from_dense: negative size");
+    init_openvdb();
+    VdbGridHeader h;
+    h.magic = kVdbHeaderMagic;
+    h.components = uint32_t(components);
     for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 4; ++j) index_to_file.m[i][j] = float(info.index_to_file[4 * i + j]);
-
-    DenseGrid out;
-    if (info.n[0] <= 0 || info.n[1] <= 0 || info.n[2] <= 0) {  // no active voxels: one zero voxel
-        int lo[3] = {0, 0, 0}, n[3] = {1, 1, 1};
-        float zero = 0.0f;
-        out.assign(lo, n, &zero, 0, 0, 0);
-        out.vdb_bytes = size_t(info.vdb_bytes);
-        return out;
+        for (int j = 0; j < 4; ++j) h.index_to_file[4 * i + j] = index_to_world.m[i][j];
+    const openvdb::Coord origin(lo[0], lo[1], lo[2]);
+    // Leaf by leaf: each 8^3 block of the array fills one leaf, kept if any voxel is non-zero.
+    auto fill = [&](auto& tree, auto read) {
+        using TreeT = std::decay_t<decltype(tree)>;
+        using LeafT = typename TreeT::LeafNodeType;
+        using V = typename TreeT::ValueType;
+        const openvdb::Coord first = origin & ~(LeafT::DIM - 1);
+        const openvdb::Coord last(lo[0] + n[0] - 1, lo[1] + n[1] - 1, lo[2] + n[2] - 1);
+        if (n[0] == 0 || n[1] == 0 || n[2] == 0) return;
+        for (int bx = first.x(); bx <= last.x(); bx += LeafT::DIM) {
+            if (progress) progress->check();
+            for (int by = first.y(); by <= last.y(); by += LeafT::DIM)
+                for (int bz = first.z(); bz <= last.z(); bz += LeafT::DIM) {
+                    std::unique_ptr<LeafT> leaf;
+                    for (int x = std::max(bx, lo[0]); x < std::min(bx + int(LeafT::DIM), lo[0] + n[0]); ++x)
+                        for (int y = std::max(by, lo[1]); y < std::min(by + int(LeafT::DIM), lo[1] + n[1]); ++y)
+                            for (int z = std::max(bz, lo[2]); z < std::min(bz + int(LeafT::DIM), lo[2] + n[2]);
+                                 ++z) {
+                                const size_t at = size_t(x - lo[0]) * sx + size_t(y - lo[1]) * sy +
+                                                  size_t(z - lo[2]) * sz;
+                                const V v = read(at);
+                                if (v == openvdb::zeroVal<V>()) continue;
+                                if (!leaf)
+                                    leaf.reset(new LeafT(openvdb::Coord(bx, by, bz), openvdb::zeroVal<V>(), false));
+                                leaf->setValueOn(openvdb::Coord(x, y, z), v);
+                            }
+                    if (leaf) tree.addLeaf(leaf.release());
+                }
+        }
+        // A constant block becomes a tile (tolerance 0: exact values only).
+        openvdb::tools::prune(tree, openvdb::zeroVal<V>());
+    };
+    std::shared_ptr<const GridBytes> bytes;
+    if (components == 1) {
+        auto grid = openvdb::FloatGrid::create(0.0f);
+        fill(grid->tree(), [&](size_t at) {
+            float v = values[at];
+            if (!std::isfinite(v)) {
+                ++h.nonfinite;
+                return 0.0f;
+            }
+            if (v < 0.0f) {  // Cycles clamps each stochastic lookup: in expectation, the voxels
+                ++h.negative;
+                return 0.0f;
+            }
+            return v;
+        });
+        if (progress) progress->check();
+        active_box(grid->tree(), h.lo, h.hi);
+        auto handle = to_nano(*grid, nanovdb::HostBuffer());
+        h.nano_bytes = handle.size();
+        bytes = std::make_shared<HeapBytes>(std::move(handle));
+    } else {
+        auto grid = openvdb::Vec3SGrid::create(openvdb::Vec3s(0.0f));
+        fill(grid->tree(), [&](size_t at) {
+            const openvdb::Vec3s v(values[at], values[at + 1], values[at + 2]);
+            if (!finite_value(v)) {
+                ++h.nonfinite;
+                return openvdb::Vec3s(0.0f);
+            }
+            return v;
+        });
+        if (progress) progress->check();
+        active_box(grid->tree(), h.lo, h.hi);
+        auto handle = to_nano(*grid, nanovdb::HostBuffer());
+        h.nano_bytes = handle.size();
+        bytes = std::make_shared<HeapBytes>(std::move(handle));
     }
-    const size_t sy = size_t(info.n[0]), sz = size_t(info.n[0]) * size_t(info.n[1]);
-    const uint64_t bytes = uint64_t(sz) * uint64_t(info.n[2]) * sizeof(float);
-    if (res.bytes < kContainedOffset + bytes) throw std::runtime_error(what + ": the reader returned a short result");
-    void* p = mmap(nullptr, bytes, PROT_READ, MAP_SHARED, res.fd, off_t(kContainedOffset));
-    if (p == MAP_FAILED) throw std::runtime_error(what + ": cannot map the result: " + std::strerror(errno));
-    try {
-        out.assign(info.lo, info.n, static_cast<const float*>(p), 1, sy, sz);
-    } catch (...) {
-        munmap(p, bytes);
-        throw;
-    }
-    munmap(p, bytes);
-    out.vdb_bytes = size_t(info.vdb_bytes);
-    return out;
+    return grid_from_nano(std::move(bytes), h, name, "grid '" + name + "'");
 }
 
 void write_vdb(const std::string& path, const std::vector<std::string>& names,
@@ -234,6 +414,7 @@ void write_vdb(const std::string& path, const std::vector<std::string>& names,
                         if (std::abs(v[0]) > tolerance || std::abs(v[1]) > tolerance || std::abs(v[2]) > tolerance)
                             acc.setValueOn(openvdb::Coord(x, y, z), openvdb::Vec3s(v[0], v[1], v[2]));
                     }
+            openvdb::tools::prune(grid->tree(), openvdb::Vec3s(0.0f));  // constant blocks as tiles
             grid->setTransform(xf);
             grid->setName(names[g]);
             grids.push_back(grid);
@@ -251,6 +432,7 @@ void write_vdb(const std::string& path, const std::vector<std::string>& names,
                 int x = int(n / (size_t(dims[1]) * dims[2])), y = int((n / dims[2]) % dims[1]), z = int(n % dims[2]);
                 acc.setValueOn(openvdb::Coord(x, y, z), arrays[g][n]);
             }
+        openvdb::tools::prune(grid->tree(), 0.0f);  // constant blocks (a uniform interior) as tiles
         grid->setTransform(xf);
         grid->setName(names[g]);
         grid->setGridClass(openvdb::GRID_FOG_VOLUME);

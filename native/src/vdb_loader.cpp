@@ -1,4 +1,5 @@
-// The VDB loader's own code: the layout scan (no OpenVDB) and the forked reader.
+// The VDB loader's own code (no OpenVDB): the layout scan, the reader process and its
+// mapped NanoVDB result.
 #include "vdb_loader.h"
 #include <cerrno>
 #include <climits>
@@ -221,6 +222,50 @@ bool vdb_value_type_usable(const std::string& t, bool colour) {
     return colour && (t == "vec3s" || t == "vec3d" || t == "vec3i");
 }
 
+VdbLayout scan_vdb_file_with_offsets(const std::string& path) {
+    VdbLayout layout = scan_vdb_file(path);
+    if (!layout.has_offsets)
+        throw std::runtime_error(vdb_file_error(path, "it was written as a stream, without grid offsets; "
+                                                      "re-save it as a VDB file"));
+    return layout;
+}
+
+std::string vdb_plain_grid_name(const std::string& name) {
+    // Names in a file are made unique with a suffix after this separator (io::GridDescriptor).
+    const size_t sep = name.find('\x1e');
+    return sep == std::string::npos ? name : name.substr(0, sep);
+}
+
+namespace {
+
+std::string grid_names(const VdbLayout& layout) {
+    std::string names;
+    for (const VdbGridEntry& g : layout.grids) names += (names.empty() ? "" : ", ") + vdb_plain_grid_name(g.name);
+    return names.empty() ? "none" : names;
+}
+
+const VdbGridEntry& find_grid(const VdbLayout& layout, const std::string& path, const std::string& grid_name) {
+    const VdbGridEntry* entry = nullptr;
+    for (const VdbGridEntry& g : layout.grids)
+        if (g.name == grid_name || (!entry && vdb_plain_grid_name(g.name) == grid_name)) entry = &g;
+    if (!entry)
+        throw std::runtime_error("grid '" + grid_name + "' not found in '" + path + "' (grids: " + grid_names(layout) +
+                                 ")");
+    return *entry;
+}
+
+}  // namespace
+
+void check_vdb_grid_type(const std::string& path, const std::string& grid_name, bool colour) {
+    const VdbLayout layout = scan_vdb_file_with_offsets(path);
+    const VdbGridEntry& entry = find_grid(layout, path, grid_name);
+    if (!vdb_value_type_usable(entry.value_type, colour))
+        throw std::runtime_error("grid '" + grid_name + "' in '" + path + "' holds " + entry.value_type +
+                                 (colour ? " values; a colour needs a vector or scalar grid"
+                                         : " values; a density needs a scalar grid (float, double, int32, "
+                                           "int64, bool or mask)"));
+}
+
 // ---------------------------------------------------------------- the forked reader
 
 ContainedResult::~ContainedResult() {
@@ -380,6 +425,119 @@ void run_contained_reader(const std::string& what, const std::vector<std::string
     posix_spawnattr_destroy(&attr);
     if (err != 0) throw std::runtime_error(what + ": cannot start the reader '" + exe + "': " + std::strerror(err));
     wait_contained(pid, what, progress, result);
+}
+
+}  // namespace nimbus
+
+// ---------------------------------------------------------------- the reader's result
+
+namespace nimbus {
+namespace {
+
+// The NanoVDB grid in the reader's memfd, mapped read-only: no copy. The mapping keeps the
+// memfd's pages alive after its descriptor is closed.
+class MappedBytes : public GridBytes {
+public:
+    MappedBytes(void* p, size_t n) : p_(p), n_(n) {}
+    ~MappedBytes() override { munmap(p_, n_); }
+    MappedBytes(const MappedBytes&) = delete;
+    MappedBytes& operator=(const MappedBytes&) = delete;
+    const void* data() const override { return p_; }
+    size_t size() const override { return n_; }
+
+private:
+    void* p_;
+    size_t n_;
+};
+
+// Offset + count * size within [0, limit), overflow-safe.
+bool within(uint64_t offset, uint64_t count, uint64_t size, uint64_t limit) {
+    if (offset > limit) return false;
+    return count == 0 || (limit - offset) / size >= count;
+}
+
+template <class NanoT>
+const NanoT* checked_grid(const void* data, uint64_t bytes, const std::string& what) {
+    using TreeT = typename NanoT::TreeType;
+    using RootT = typename TreeT::RootType;
+    using UpperT = typename RootT::ChildNodeType;
+    using LowerT = typename UpperT::ChildNodeType;
+    using LeafT = typename LowerT::ChildNodeType;
+    auto bad = [&](const std::string& why) { return std::runtime_error(what + ": the reader's grid is invalid (" + why + ")"); };
+    if (uintptr_t(data) % NANOVDB_DATA_ALIGNMENT != 0) throw bad("misaligned");
+    if (bytes < sizeof(nanovdb::GridData) + sizeof(typename TreeT::DataType) + sizeof(typename RootT::DataType))
+        throw bad("too small");
+    const auto* g = static_cast<const nanovdb::GridData*>(data);
+    if (g->mMagic != NANOVDB_MAGIC_NUMBER) throw bad("no NanoVDB magic number");
+    if (g->mVersion.getMajor() != NANOVDB_MAJOR_VERSION_NUMBER) throw bad("NanoVDB version " + std::string(g->mVersion.c_str()));
+    if (g->mGridType != nanovdb::mapToGridType<typename NanoT::ValueType>()) throw bad("unexpected value type");
+    if (g->mGridCount != 1 || g->mGridIndex != 0 || g->mGridSize != bytes) throw bad("size or count");
+    const auto* grid = static_cast<const NanoT*>(data);
+    const auto* tree = grid->tree().data();
+    const uint64_t tree_at = sizeof(nanovdb::GridData);
+    if (reinterpret_cast<const uint8_t*>(tree) != static_cast<const uint8_t*>(data) + tree_at) throw bad("tree");
+    const uint64_t left = bytes - tree_at;  // the nodes lie within the grid's bytes, after the tree
+    if (!within(tree->mNodeOffset[3], 1, sizeof(typename RootT::DataType), left)) throw bad("root");
+    const auto& root = grid->tree().root();
+    if (!within(tree->mNodeOffset[3], 1, RootT::memUsage(root.tileCount()), left)) throw bad("root tiles");
+    const uint64_t sizes[3] = {sizeof(LeafT), sizeof(LowerT), sizeof(UpperT)};
+    for (int level = 0; level < 3; ++level) {
+        const uint64_t count = tree->mNodeCount[level];
+        if (count && !within(tree->mNodeOffset[level], count, sizes[level], left)) throw bad("nodes");
+    }
+    return grid;
+}
+
+}  // namespace
+
+GridPtr grid_from_nano(std::shared_ptr<const GridBytes> bytes, const VdbGridHeader& h, const std::string& name,
+                       const std::string& what) {
+    if (h.magic != kVdbHeaderMagic) throw std::runtime_error(what + ": the reader returned no result");
+    if (!bytes || bytes->size() < h.nano_bytes) throw std::runtime_error(what + ": the reader returned a short result");
+    auto grid = std::make_shared<Grid>();
+    grid->name = name;
+    if (h.components == 1)
+        grid->scalar = checked_grid<NanoScalar>(bytes->data(), h.nano_bytes, what);
+    else if (h.components == 3)
+        grid->vector = checked_grid<NanoVector>(bytes->data(), h.nano_bytes, what);
+    else
+        throw std::runtime_error(what + ": the reader's grid is invalid (" + std::to_string(h.components) +
+                                 " components)");
+    grid->bytes_ = std::move(bytes);
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 4; ++j) grid->index_to_file.m[i][j] = float(h.index_to_file[4 * i + j]);
+    grid->nonfinite_replaced = h.nonfinite;
+    grid->negative_voxels = h.negative;
+    grid->vdb_bytes = size_t(h.vdb_bytes);
+    for (int a = 0; a < 3; ++a) grid->active.lo[a] = h.lo[a], grid->active.hi[a] = h.hi[a];
+    if (grid->active.empty()) grid->active = IndexBox();
+    return grid;
+}
+
+GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_name, const BuildProgress* progress) {
+    if (progress) progress->check();
+    // What can be checked without OpenVDB is checked here, in this process.
+    const VdbLayout layout = scan_vdb_file_with_offsets(path);
+    const VdbGridEntry& entry = find_grid(layout, path, grid_name);
+    if (!vdb_value_type_usable(entry.value_type, true))
+        throw std::runtime_error("grid '" + grid_name + "' in '" + path + "' holds " + entry.value_type +
+                                 " values; Nimbus reads scalar grids (float, double, int32, int64, bool or mask) "
+                                 "and vector grids (vec3s, vec3d or vec3i)");
+
+    // OpenVDB reads the grid in a child process: a fault in it (OpenVDB trusts the
+    // sizes it reads) ends the child, not the host.
+    const std::string what = "cannot read grid '" + grid_name + "' from VDB file '" + path + "'";
+    ContainedResult res;
+    run_contained_reader(what, {path, grid_name}, progress, res);
+    VdbGridHeader h;
+    if (pread(res.fd, &h, sizeof h, off_t(kContainedInfo)) != ssize_t(sizeof h) || h.magic != kVdbHeaderMagic)
+        throw std::runtime_error(what + ": the reader returned no result");
+    if (h.nano_bytes == 0 || res.bytes < kContainedOffset || res.bytes - kContainedOffset < h.nano_bytes)
+        throw std::runtime_error(what + ": the reader returned a short result");
+    void* p = mmap(nullptr, size_t(h.nano_bytes), PROT_READ, MAP_SHARED, res.fd, off_t(kContainedOffset));
+    if (p == MAP_FAILED) throw std::runtime_error(what + ": cannot map the result: " + std::strerror(errno));
+    auto bytes = std::make_shared<MappedBytes>(p, size_t(h.nano_bytes));  // unmaps on any throw below
+    return grid_from_nano(std::move(bytes), h, grid_name, what);
 }
 
 }  // namespace nimbus

@@ -1,11 +1,12 @@
 // The parts of the VDB loader below load_vdb_grid / list_vdb_grids (grid.h):
 // a bounds-checked scan of the file's layout that needs no OpenVDB, the in-process
-// OpenVDB read, and the reader process that contains faults inside OpenVDB (which
+// OpenVDB read into NanoVDB, and the reader process that contains faults inside OpenVDB (which
 // is not built with Nimbus' checks and trusts the sizes it reads from the file).
 // The fuzz harness (native/fuzz/vdb_fuzz.cpp) calls the same functions.
 #pragma once
 #include <cstdint>
 #include <functional>
+#include <memory>
 #include <string>
 #include <vector>
 #include "grid.h"
@@ -40,24 +41,51 @@ std::string vdb_file_error(const std::string& path, const std::string& what);
 // build reads; the grid descriptors; each grid's data within the file. Throws
 // std::runtime_error naming the file and the fault.
 VdbLayout scan_vdb_file(const std::string& path);
+// scan_vdb_file, refusing a file written as a stream (no grid offsets), which the loader cannot seek in.
+VdbLayout scan_vdb_file_with_offsets(const std::string& path);
 
 // True for value types a density grid can use (scalars); `colour` adds vectors.
 bool vdb_value_type_usable(const std::string& value_type, bool colour);
 
-// The dense block read_vdb_grid_in_process produces: index box [lo, lo + n), x fastest.
-struct VdbDenseInfo {
-    int lo[3] = {0, 0, 0}, n[3] = {0, 0, 0};  // n = 0: no active voxels
-    double index_to_file[12] = {};             // rows of the 3x4 affine map
-    uint64_t vdb_bytes = 0;
+// What the reader reports beside the NanoVDB grid (the memfd's header at kContainedInfo).
+struct VdbGridHeader {
+    uint32_t magic = 0;                 // kVdbHeaderMagic once written
+    uint32_t components = 0;            // 1: a float grid, 3: a Vec3f grid
+    double index_to_file[12] = {};      // rows of the 3x4 affine map
+    uint64_t nonfinite = 0;             // NaN/Inf values (voxels and tiles, once each) set to 0
+    uint64_t negative = 0;              // negative scalar values (voxels and tiles) set to 0
+    uint64_t vdb_bytes = 0;             // OpenVDB's in-core size of the grid as read
+    uint64_t nano_bytes = 0;            // size of the NanoVDB grid at kContainedOffset
+    int32_t lo[3] = {0, 0, 0}, hi[3] = {-1, -1, -1};  // active index bbox (voxels and tiles); lo > hi: none
 };
+constexpr uint32_t kVdbHeaderMagic = 0x4e564748;  // "NVGH"
 
-// Reads one grid with OpenVDB in this process (vdb_io.cpp) and writes its active
-// bounding box densely into the memory `alloc(info)` returns (info.n > 0), as floats
-// (component >= 0: that component of a vector grid). Throws std::runtime_error for faults
-// OpenVDB reports; a file OpenVDB does not check may crash it. Grids over `max_voxels`
-// are refused before anything is allocated.
-VdbDenseInfo read_vdb_grid_in_process(const std::string& path, const std::string& grid_name, int component,
-                                      double max_voxels, const std::function<float*(const VdbDenseInfo&)>& alloc);
+// Reads one grid with OpenVDB in this process (vdb_io.cpp) and converts it to one NanoVDB
+// grid (scalar types to float, vectors to Vec3f; NaN/Inf and negative scalars set to 0 and
+// counted; inactive values and the background 0; active tiles stay tiles), built in the
+// memory `alloc(bytes)` returns (32-byte aligned, at least `bytes`; it may throw
+// std::bad_alloc to refuse). Throws std::runtime_error for faults OpenVDB reports and for
+// value types Nimbus does not read; a file OpenVDB does not check may crash it.
+VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::string& grid_name,
+                                       const std::function<void*(uint64_t bytes)>& alloc);
+
+// The Grid over a NanoVDB buffer a reader produced (vdb_loader.cpp): checks the buffer
+// (magic, version, float or Vec3f as `header` says, sizes within `bytes`) and throws
+// std::runtime_error("<what>: ...") if it is not a grid the header describes.
+GridPtr grid_from_nano(std::shared_ptr<const GridBytes> bytes, const VdbGridHeader& header, const std::string& name,
+                       const std::string& what);
+
+// load_vdb_grid without the cache (vdb_loader.cpp): scan, reader process, mapped result.
+GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_name, const BuildProgress* progress);
+
+// Throws the message a grid of the wrong kind gives ("grid 'g' in 'p' holds vec3s values; a
+// density needs a scalar grid (...)", or "... a colour needs a vector or scalar grid"), or
+// the missing grid's message, from the layout scan alone: for callers that need a scalar
+// grid (colour = false) or a scalar or vector grid (colour = true).
+void check_vdb_grid_type(const std::string& path, const std::string& grid_name, bool colour);
+
+// "grid 'x', y" listing and the name without OpenVDB's uniqueness suffix.
+std::string vdb_plain_grid_name(const std::string& name);
 
 // (The containment tests, native/fuzz/contain_check.cpp, drive the parent side with bodies of
 // their own: this forks the caller, which only a small single-threaded program may do.)
@@ -97,8 +125,8 @@ constexpr int kReaderFd = 3;
 std::string reader_executable();
 void run_contained_reader(const std::string& what, const std::vector<std::string>& args, const BuildProgress* progress,
                           ContainedResult& result);
-// The reader's work (vdb_io.cpp): grid `grid_name` (component >= 0: of a vector grid) of
-// `path`, densely into memfd `fd` (header at kContainedInfo, voxels at kContainedOffset).
-void read_grid_into(int fd, const std::string& path, const std::string& grid_name, int component);
+// The reader's work (vdb_io.cpp): grid `grid_name` of `path` as one NanoVDB grid into memfd
+// `fd` (VdbGridHeader at kContainedInfo, the grid at kContainedOffset).
+void read_grid_into(int fd, const std::string& path, const std::string& grid_name);
 
 }  // namespace nimbus

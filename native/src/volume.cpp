@@ -1,5 +1,6 @@
 #include "volume.h"
 #include <chrono>
+#include <tuple>
 #include <stdexcept>
 
 namespace nimbus {
@@ -65,54 +66,80 @@ RGB blackbody_emission(float T, float intensity, const RGB& tint) {
     return scale > 0.0f ? tint * blackbody_rec709(T) * scale : RGB(0.0f);
 }
 
-void Volume::bake_emission(const BuildProgress* progress) {
-    emission_rgb.assign(grid.data.size() * 3, 0.0f);
-    for (size_t i = 0; i < grid.data.size(); ++i) {
-        if (progress && (i & 0xfffff) == 0) progress->check();  // ~1M voxels between checks
-        const RGB e = emitter.at(grid.data[i]);
-        for (int c = 0; c < 3; ++c) emission_rgb[i * 3 + c] = e[c];
-    }
+namespace {
+
+// The per-voxel pair a Color Attribute medium interpolates: S = c a and G = k - k max(1 - c a, 0).
+struct ColourPair {
+    RGB s, g;
+};
+inline ColourPair operator+(const ColourPair& a, const ColourPair& b) { return {a.s + b.s, a.g + b.g}; }
+inline ColourPair operator-(const ColourPair& a, const ColourPair& b) { return {a.s - b.s, a.g - b.g}; }
+inline ColourPair operator*(const ColourPair& a, float w) { return {a.s * w, a.g * w}; }
+
+}  // namespace
+
+void VolumeReader::colour_at(Vec3 p, RGB& st, RGB& ss) const {
+    const Volume& v = *v_;
+    const Vec3 q = v.colour_map.point(p);
+    auto pair = [&](const RGB& a) {
+        ColourPair r;
+        for (int c = 0; c < 3; ++c) {
+            const float ca = v.colour_c[c] * a[c];
+            r.s[c] = ca;
+            r.g[c] = v.colour_k[c] - v.colour_k[c] * std::max(1.0f - ca, 0.0f);
+        }
+        return r;
+    };
+    const ColourPair sg = cv_ ? cv_->trilinear_of(q, [&](const nanovdb::Vec3f& a) { return pair(RGB(a[0], a[1], a[2])); })
+                              : cs_->trilinear_of(q, [&](float a) { return pair(RGB(a)); });
+    ss = sg.s * v.colour_scale;
+    st = (sg.s + (v.colour_k - sg.g)) * v.colour_scale;
 }
 
-RGB Volume::trilinear_rgb(Vec3 p) const {
-    const DenseGrid& g = grid;
-    if (!(p.x >= 0.0f && p.y >= 0.0f && p.z >= 0.0f)) return RGB(0.0f);
-    const int i = int(p.x), j = int(p.y), k = int(p.z);
-    if (i >= g.dims[0] - 1 || j >= g.dims[1] - 1 || k >= g.dims[2] - 1) return RGB(0.0f);
-    const float fx = p.x - i, fy = p.y - j, fz = p.z - k;
-    RGB r(0.0f);
-    for (int c = 0; c < 8; ++c) {
-        const int dx = c & 1, dy = (c >> 1) & 1, dz = c >> 2;
-        const float w = (dx ? fx : 1.0f - fx) * (dy ? fy : 1.0f - fy) * (dz ? fz : 1.0f - fz);
-        const float* e = &emission_rgb[g.index(i + dx, j + dy, k + dz) * 3];
-        r += RGB(e[0], e[1], e[2]) * w;
-    }
-    return r;
+RGB VolumeReader::emission(Vec3 p) const {
+    const Volume& v = *v_;
+    if (v.emitter.kind == Emitter::Domain) return v.in_box(p) ? v.emitter.radiance : RGB(0.0f);
+    // Cycles reads attributes with one-tap stochastic trilinear lookups, so in
+    // expectation it interpolates the emission of the voxels, not the temperature
+    // (T^4 is far from linear): emission per voxel, interpolated.
+    return d_->trilinear_of(p, [&](float T) { return v.emitter.at(T); });
 }
 
-void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost,
-                     const BuildProgress* progress) {
-    // array coordinate a = index - origin  =>  index = a + origin
-    Affine shift;
-    for (int i = 0; i < 3; ++i) shift.m[i][3] = float(v.grid.origin[i]);
-    v.array_to_world = index_to_world * shift;
-    double det = v.array_to_world.det3();
+bool MajorantCache::Key::operator<(const Key& o) const {
+    return std::tie(source, box[0], box[1], box[2], box[3], box[4], box[5], sigma_max, world_scale, visit_cost,
+                    max_depth, control) < std::tie(o.source, o.box[0], o.box[1], o.box[2], o.box[3], o.box[4],
+                                                   o.box[5], o.sigma_max, o.world_scale, o.visit_cost, o.max_depth,
+                                                   o.control);
+}
+
+void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, float visit_cost, bool control,
+                     MajorantCache& cache, const BuildProgress* progress) {
+    v.index_to_world = index_to_world;
+    double det = v.index_to_world.det3();
     if (!(std::abs(det) > 1e-30) || !std::isfinite(det))
         throw std::runtime_error("volume '" + v.name + "' has a degenerate (zero-scale) transform");
-    v.world_to_array = v.array_to_world.inverse();
+    v.world_to_index = v.index_to_world.inverse();
     v.voxel_length = float(std::cbrt(std::abs(det)));
     if (v.emits()) v.emitter.rate /= v.voxel_length;  // given per voxel, kept per world unit
-    if (v.emitter.kind == Emitter::Temperature) v.bake_emission(progress);
-    OctreeParams p;
-    p.max_depth = octree_depth;
+    MajorantParams p;
+    p.max_depth = max_depth;
     p.visit_cost = visit_cost;
     // An emitter's "majorant" is its collision rate wherever it may emit.
     p.sigma_max = v.emits() ? v.emitter.rate : v.coeff.sigma_t.max();
     p.world_scale = v.voxel_length;
-    p.nearest = v.nearest;
-    p.progress = progress;  // the octree build checks for cancel as it goes
+    p.control = control && !v.emits() && !v.colored();
+    p.progress = progress;  // the build checks for cancel as it goes
+    MajorantCache::Key key{v.grid.get(), {v.box.lo[0], v.box.lo[1], v.box.lo[2], v.box.hi[0], v.box.hi[1], v.box.hi[2]},
+                           p.sigma_max, p.world_scale, p.visit_cost, p.max_depth, p.control};
     auto t0 = std::chrono::steady_clock::now();
-    v.octree = Octree(v.grid, p);
+    auto it = cache.built.find(key);
+    if (it != cache.built.end()) {
+        v.majorants = it->second;
+    } else {
+        v.majorants = v.grid ? std::make_shared<const Majorants>(*v.grid->scalar, p)
+                             : std::make_shared<const Majorants>(v.box, 1.0f, p);
+        cache.built[key] = v.majorants;
+    }
     v.build_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
 

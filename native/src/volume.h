@@ -2,10 +2,12 @@
 // with Principled Volume coefficients. Extinction and scattering are
 // density(x) times per-channel constants, so one scalar grid bounds every channel.
 #pragma once
+#include <map>
 #include <memory>
+#include <optional>
 #include <string>
 #include "grid.h"
-#include "octree.h"
+#include "majorant.h"
 #include "progress.h"
 #include "vecmath.h"
 
@@ -61,56 +63,77 @@ struct Emitter {
 
 struct Volume {
     std::string name;
-    DenseGrid grid;
-    Octree octree;          // majorant / control hierarchy
-    Affine world_to_array;  // world -> array coordinates of `grid`
-    Affine array_to_world;
+    GridPtr grid;    // density (or an emitter's temperatures); null for a domain (`box`)
+    IndexBox box;    // a domain's cells in its index space (nearest reads: 1 inside, 0 outside)
+    std::shared_ptr<const Majorants> majorants;  // majorant / control structure (shared by equal volumes)
+    Affine world_to_index, index_to_world;
     Coefficients coeff;
-    bool nearest = false;  // a domain mask: read cell floor(p), not trilinear
-    Emitter emitter;  // kind != None: this entry only emits (its grid is a domain mask or temperatures)
+    Emitter emitter;  // kind != None: this entry only emits (its grid is a domain or temperatures)
     float voxel_length = 1.0f;  // world length of one voxel (geometric mean over axes)
     double build_seconds = 0.0;
 
-    // Density at array coordinates (voxels are clamped to >= 0 on load, as Cycles' lookups clamp them).
-    float density(Vec3 pa) const { return nearest ? grid.cell(pa) : grid.trilinear(pa); }
+    bool nearest() const { return !grid; }
     bool emits() const { return emitter.kind != Emitter::None; }
-    // Principled Volume's Color Attribute: scattering and absorption per unit
-    // density vary with a colour grid a. In expectation over Cycles' one-tap
-    // lookups (independent for density and colour): sigma_s = d rho S, sigma_a =
-    // d rho (k - G), with S = c a and G = k - k max(1 - c a, 0) interpolated per
-    // channel (G is zero where the colour grid is, so outside it the absorption is
-    // d rho k, as Cycles reads a = 0 there). `coeff` then holds upper bounds.
-    std::vector<DenseGrid> colour;  // S r,g,b then G r,g,b (empty: constant coefficients)
-    Affine colour_map;              // array coordinates of `grid` -> of the colour grids (each grid has its transform)
-    float colour_scale = 1.0f;      // d
-    RGB colour_k{0.0f};
-    bool colored() const { return !colour.empty(); }
-    void colour_at(Vec3 pa, RGB& st, RGB& ss) const {
-        const Vec3 q = colour_map.point(pa);
-        RGB S, K;
-        for (int c = 0; c < 3; ++c) {
-            S[c] = colour[c].trilinear(q);
-            K[c] = colour_k[c] - colour[3 + c].trilinear(q);
-        }
-        ss = S * colour_scale;
-        st = (S + K) * colour_scale;
+    const Majorants& maj() const { return *majorants; }
+    // Principled Volume's Color Attribute: scattering and absorption per unit density
+    // vary with a colour grid a. In expectation over Cycles' one-tap lookups
+    // (independent for density and colour): sigma_s = d rho S, sigma_a = d rho (k - G),
+    // with S = c a and G = k - k max(1 - c a, 0) interpolated per channel from the
+    // voxels' values (G is zero outside the colour grid, so there the absorption is
+    // d rho k, as Cycles reads a = 0). Evaluated from the shared colour grid at lookup
+    // time; `coeff` then holds upper bounds.
+    GridPtr colour;      // vector grid (a scalar grid: grey colour)
+    Affine colour_map;   // index space of `grid` -> of the colour grid (each grid has its transform)
+    RGB colour_c{0.0f}, colour_k{0.0f};
+    float colour_scale = 1.0f;  // d
+    bool colored() const { return colour != nullptr; }
+    bool in_box(Vec3 p) const {
+        return p.x >= float(box.lo[0]) && p.x < float(box.hi[0] + 1) && p.y >= float(box.lo[1]) &&
+               p.y < float(box.hi[1] + 1) && p.z >= float(box.lo[2]) && p.z < float(box.hi[2] + 1);
     }
-    // Cycles reads attributes with one-tap stochastic trilinear lookups, so in
-    // expectation it interpolates the emission of the voxels, not the
-    // temperature (T^4 is far from linear): the per-voxel emission is baked.
-    std::vector<float> emission_rgb;  // Temperature emitters: emission per voxel, RGB, grid layout
-    void bake_emission(const BuildProgress* progress = nullptr);
-    RGB emission(Vec3 pa) const {
-        if (emitter.kind == Emitter::Domain) return emitter.at(grid.cell(pa));
-        return trilinear_rgb(pa);
-    }
-    RGB trilinear_rgb(Vec3 p) const;
 };
 
-// Build the derived data (hierarchy, inverse transform) once the grid, its
-// index->world map and the coefficients are set. `progress` (optional) is
-// checked for cancel during the long loops.
-void finalize_volume(Volume& v, const Affine& index_to_world, int octree_depth, float visit_cost,
-                     const BuildProgress* progress = nullptr);
+// Reads one volume's grids along a ray: NanoVDB accessors that keep their cached
+// path between lookups, so make one per ray (or thread) and reuse it.
+class VolumeReader {
+public:
+    explicit VolumeReader(const Volume& v) : v_(&v) {
+        if (v.grid && v.grid->scalar) d_.emplace(*v.grid->scalar);
+        if (v.colour && v.colour->scalar) cs_.emplace(*v.colour->scalar);
+        if (v.colour && v.colour->vector) cv_.emplace(*v.colour->vector);
+    }
+
+    // Density at index coordinates p (voxels are clamped to >= 0 on load, as Cycles' lookups clamp them).
+    float density(Vec3 p) const { return d_ ? d_->trilinear(p) : (v_->in_box(p) ? 1.0f : 0.0f); }
+    // Extinction and scattering per unit density at p (a colour grid's volume).
+    void colour_at(Vec3 p, RGB& st, RGB& ss) const;
+    RGB emission(Vec3 p) const;
+
+private:
+    const Volume* v_;
+    std::optional<ScalarReader> d_, cs_;
+    std::optional<VectorReader> cv_;
+};
+
+// Majorant structures already built in this scene, keyed on what they are built from,
+// so that instances of one grid share theirs.
+struct MajorantCache {
+    struct Key {
+        const void* source;  // the grid, or null for a box
+        int box[6];
+        float sigma_max, world_scale, visit_cost;
+        int max_depth;
+        bool control;
+        bool operator<(const Key& o) const;
+    };
+    std::map<Key, std::shared_ptr<const Majorants>> built;
+};
+
+// Build the derived data (majorants, inverse transform) once the grid, its
+// index->world map and the coefficients are set. `control`: the method uses a
+// control (decomposition), so the structure is tuned for sigma (max - min).
+// `progress` (optional) is checked for cancel during the long loops.
+void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, float visit_cost, bool control,
+                     MajorantCache& cache, const BuildProgress* progress = nullptr);
 
 }  // namespace nimbus

@@ -50,7 +50,8 @@ def test_emission_without_density(core):
     img, s = core.render(sc)
     mean, se = centre_mean(img)
     assert np.allclose(mean, E * 0.8, rtol=0, atol=4 * se.max() + 1e-6), (mean, se)
-    assert s.stats()["lookups"] > 0
+    # Tentative collisions sample it (a constant domain needs no lookups: its cells are exact).
+    assert s.stats()["null_collisions"] > 0
 
 
 def test_emission_scales_with_object_density_factor(core):

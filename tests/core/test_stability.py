@@ -47,9 +47,10 @@ def test_bounding_majorants_are_unbiased(rows):
 
 def test_non_bounding_majorant_failures_the_theory_predicts(rows):
     m = "majorant 0.5x"
-    # Analog trackers clamp the negative null probability: biased.
-    for method in ("delta", "decomposition"):
-        assert not unbiased(find(rows, m, method)), method
+    # Analog trackers clamp the negative null probability: biased. (Decomposition scales
+    # only its residual majorant; on this homogeneous medium the control is exact in
+    # every cell but the border's, so its bias is confined there.)
+    assert not unbiased(find(rows, m, "delta"))
     assert not unbiased(find(rows, m, "track-length"))
     # Weighted trackers stay unbiased; their weights leave [0, 1].
     for method in ("weighted-delta", "spectral-history"):

@@ -242,11 +242,10 @@ def test_track_length_shadows_with_a_zero_extinction_channel(core):
 
 # ---------------------------------------------------------------- mask bounds (item 6b)
 
-def test_octree_bounds_hold_for_nearest_voxel_masks(core):
-    # A medium that names no grid fills the domain mask, read as the nearest
-    # voxel. Dense enough that the octree refines below a voxel at the mask's
-    # border, where the old trilinear sub-voxel bounds fell below the voxel
-    # value that the nearest read returns.
+def test_majorant_bounds_hold_for_nearest_voxel_masks(core):
+    # A medium that names no grid fills the domain, read as the nearest voxel.
+    # Dense enough that the structure uses fine cells at the domain's border,
+    # where trilinear bounds would fall below the value the nearest read returns.
     rng = np.random.default_rng(5)
     dens = np.zeros((12, 10, 9), np.float32)
     dens[3:9, 2:8, 2:7] = 1.0
@@ -254,16 +253,16 @@ def test_octree_bounds_hold_for_nearest_voxel_masks(core):
     vol.pop("material")
     vol.update(shader=[{"type": "scatter", "color": (1, 1, 1), "density": 5000.0}], padding=0)
     sc = scene([vol], octree_depth=16, octree_visit_cost=0.25)
-    leaves = core.native.octree_leaves(sc)
+    leaves = core.native.majorant_cells(sc)
     lo, hi, dmin, dmax = leaves[:, 0:3], leaves[:, 3:6], leaves[:, 6], leaves[:, 7]
-    assert (hi - lo).min() < 1.0, "the test needs sub-voxel leaves"
+    assert (hi - lo).min() <= 2.0, "the test needs cells of a voxel or two at the border"
     pts, owner = [], []
     for i in range(len(leaves)):
         pts.append(lo[i] + rng.random((16, 3)) * (hi[i] - lo[i]) * 0.999)
         owner.append(np.full(16, i))
     pts, owner = np.concatenate(pts).astype(np.float32), np.concatenate(owner)
     v = core.native.lookup(sc, 0, pts)
-    assert v.max() == 1.0 and v.min() == 0.0  # a mask: nearest reads give 0 or 1
+    assert v.max() == 1.0 and np.all((v == 0.0) | (v == 1.0))  # a domain: nearest reads give 0 or 1
     bad = (v < dmin[owner] - 1e-6) | (v > dmax[owner] + 1e-6)
     assert not bad.any(), f"{bad.sum()} mask lookups outside their leaf's bounds"
 

@@ -111,6 +111,16 @@ def block_means(img, b=8):
     return img[:h, :w].reshape(h // b, b, w // b, b, 3).mean(axis=(1, 3))
 
 
+BLOCK_TOLERANCE = 0.05  # what compare() allows per 8x8 block
+
+
+def worst_block(a, b):
+    """Largest relative difference of a's 8x8 block means from b's (blocks of b above 0.02)."""
+    ba, bb = block_means(a), block_means(b)
+    mask = bb > 0.02
+    return float(np.abs(ba[mask] / bb[mask] - 1).max())
+
+
 def compare(nimbus, cycles, min_blocks=10):
     assert nimbus.shape == cycles.shape
     assert np.isfinite(nimbus).all()
@@ -120,4 +130,4 @@ def compare(nimbus, cycles, min_blocks=10):
     mask = bc > 0.02
     assert mask.sum() >= min_blocks, f"only {mask.sum()} blocks above 0.02"
     rel = np.abs(bn[mask] / bc[mask] - 1)
-    assert rel.max() <= 0.05, f"worst 8x8 block differs by {rel.max():.3%}"
+    assert rel.max() <= BLOCK_TOLERANCE, f"worst 8x8 block differs by {rel.max():.3%}"

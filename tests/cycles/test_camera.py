@@ -2,7 +2,7 @@
 (by focus object) with a far blob out of focus, and a polygonal aperture."""
 import numpy as np
 import pytest
-from helpers import compare, make_blend, render
+from helpers import BLOCK_TOLERANCE, compare, make_blend, render, worst_block
 
 SPP = 1024
 
@@ -34,4 +34,4 @@ def test_depth_of_field_matches_cycles(tmp_path, blades):
     sharp_blend = make_blend(tmp_path, body.replace("USE_DOF", "False").replace("BLADES", str(blades)),
                              name="sharp")
     sharp, _ = render(sharp_blend, "nimbus", 64, tmp_path)
-    assert np.abs(sharp - cyc).max() > 0.15
+    assert worst_block(sharp, cyc) > 3 * BLOCK_TOLERANCE

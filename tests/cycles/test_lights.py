@@ -58,8 +58,9 @@ def test_environment_texture_matches_cycles(tmp_path):
         w_.node_tree.links.new(env.outputs["Color"], w_.node_tree.nodes["Background"].inputs["Color"])
         w_.node_tree.nodes["Background"].inputs["Strength"].default_value = 0.8
     """)
-    cyc, _ = render(blend, "cycles", SPP, tmp_path)
-    nim, proc = render(blend, "nimbus", SPP, tmp_path)
+    # The small, very bright patch makes this image noisy: more samples keep the blocks within tolerance.
+    cyc, _ = render(blend, "cycles", 4 * SPP, tmp_path)
+    nim, proc = render(blend, "nimbus", 4 * SPP, tmp_path)
     assert "not evaluate" not in proc.stdout and "black" not in proc.stdout, proc.stdout
     # The patch lights the blob from one side: left and right halves differ.
     assert abs(cyc[:, :16].mean() / cyc[:, 16:].mean() - 1) > 0.1

@@ -1,0 +1,179 @@
+// Majorant / control structure: a two-level grid of density bounds built from the
+// sparse tree itself, and a DDA that walks it along a ray (as pbrt-v4's
+// DDAMajorantIterator, with empty and uniform blocks stepped whole).
+//
+// A cell of C^3 voxels (C a power of two) covering index-space positions
+// [o + c C, o + (c+1) C) stores the min and max density a lookup anywhere inside it
+// can return: a trilinear lookup at p reads voxels floor(p) and floor(p) + 1, so the
+// bounds are over voxels [o + c C, o + (c+1) C] inclusive (the one-voxel filter
+// border); a nearest read (domain box) reads voxel floor(p) only. Active tiles are
+// exact. Bounds are stored as 8-bit codes within their block's bound, rounded
+// outwards, so they stay conservative; a cell of one value (dmin == dmax) decodes
+// exactly (the tracker then makes no lookups there), through a per-block exact value.
+// Cells are grouped in blocks of 8^3 cells; a block whose cells all share one bound
+// (empty space, tile interiors, a mesh-derived fog's constant inside) stores only
+// that bound. Nothing is kept per voxel: memory is per cell, and the cell size is
+// chosen (see MajorantParams) so that the structure stays a fraction of the grid.
+// Cells are aligned to multiples of C, so coarse cells stick out of the data: walkers
+// are clipped to the data box (where lookups may be non-zero) and the cost model
+// counts only cell volume inside it.
+#pragma once
+#include <cstdint>
+#include <vector>
+#include "grid.h"
+#include "progress.h"
+#include "stats.h"
+
+namespace nimbus {
+
+struct DensityBounds {
+    float dmin = 0, dmax = 0;
+};
+
+struct MajorantParams {
+    // Finest cell allowed: no smaller than (power-of-two extent of the grid) / 2^(max_depth - 1)
+    // voxels, and never below one voxel (1 = one cell for the whole volume).
+    int max_depth = 12;
+    float sigma_max = 1.0f;    // largest per-unit-density extinction of any channel (per world unit)
+    float world_scale = 1.0f;  // world length of one voxel (geometric mean)
+    float visit_cost = 0.5f;   // cost of one cell step, in lookups (the benchmark measures both)
+    bool control = false;      // decomposition: lookups pay for sigma (max - min), else sigma max
+    int cell_size = 0;         // > 0: force this cell size in voxels (a power of two), for tests and the bench
+    float memory_fraction = 0.25f;  // the cells may take at most this fraction of the grid's bytes
+    const BuildProgress* progress = nullptr;  // checked for cancel while building
+};
+
+class Majorants {
+public:
+    static constexpr int kMaxDepth = 16;
+
+    Majorants() = default;
+    // Bounds of trilinear lookups of `grid` (values are >= 0; lookups are clamped at 0).
+    Majorants(const NanoScalar& grid, const MajorantParams& p);
+    // A domain: `value` on the cells of `box` (nearest reads), 0 elsewhere.
+    Majorants(const IndexBox& box, float value, const MajorantParams& p);
+
+    DensityBounds global() const { return global_; }
+    int cell_size() const { return cell_; }
+    int depth() const { return depth_; }  // log2(root extent / cell size) + 1, for reports
+    size_t bytes() const;                 // memory of the structure
+    size_t cells() const { return cells_; }  // cells with dmax > 0
+    size_t blocks() const;                   // blocks that store cells
+    // Volume-weighted sums over cells (how much of the majorant a control covers).
+    double sum_min_volume() const { return sum_min_; }
+    double sum_max_volume() const { return sum_max_; }
+
+    // Every cell with dmax > 0: its index-space box and bounds (for tests and reports).
+    struct Leaf {
+        float lo[3], hi[3];
+        DensityBounds b;
+    };
+    std::vector<Leaf> leaf_list() const;
+
+    // The data box: index-space positions where a lookup may be non-zero ([support lo - 1,
+    // hi + 1) for trilinear reads, [lo, hi + 1) for a box). Every lookup outside it is 0:
+    // walkers are clipped to it and the cost model counts cell volume inside it only.
+    const float* data_lo() const { return box_lo_; }
+    const float* data_hi() const { return box_hi_; }
+
+    // (Layout, for the walker.)
+    struct Block {
+        DensityBounds b;      // the block's bound (exact if uniform)
+        int32_t cells = -1;   // offset of its 512 codes in codes_ (a multiple of 512), or -1: uniform
+    };
+    // A stored cell: lo | hi << 8, 8-bit fixed point within its block's bound [b.dmin,
+    // b.dmax] (dmin rounded down, dmax up; code 255 is b.dmax exactly, 0 b.dmin), or
+    // kExact: the block's exact constant (a value some cells hold exactly, dmin == dmax).
+    // Decoded bounds with dmin == dmax are always exact. Cells are in bricked order
+    // (see cell_index).
+    using Code = uint16_t;
+    static constexpr Code kExact = 0xFEFF;  // lo 255 > hi 254: never a bound
+    static DensityBounds decode(float bmin, float bmax, float exact, Code c) {
+        if (c == kExact) return {exact, exact};
+        const float s = (bmax - bmin) * (1.0f / 255.0f);
+        const unsigned lo = c & 255u, hi = c >> 8;
+        return {lo == 255 ? bmax : bmin + float(lo) * s, hi == 255 ? bmax : bmin + float(hi) * s};
+    }
+    // Cell (x, y, z) of a block (each 0..7) in two levels of 4^3 bricks: a brick of
+    // 8-bit codes is 128 bytes, two cache lines.
+    static int cell_index(int x, int y, int z) {
+        return ((x & 4) << 6) | ((y & 4) << 5) | ((z & 4) << 4) | ((x & 3) << 4) | ((y & 3) << 2) | (z & 3);
+    }
+    const Block* block(int bx, int by, int bz) const;  // null outside the block grid
+    const int* origin() const { return origin_; }    // index coordinate of block (0,0,0)'s lower corner
+    const int* block_dims() const { return nblocks_; }
+
+private:
+    friend class MajorantWalker;
+    template <class Source>
+    void build(const Source& src, int cell, const BuildProgress* progress);
+    void finish_stats();
+    DensityBounds cell_bounds(const Block& blk, int c) const {
+        return decode(blk.b.dmin, blk.b.dmax, exact_[size_t(blk.cells) >> 9], codes_[size_t(blk.cells) + c]);
+    }
+
+    int origin_[3] = {0, 0, 0};
+    int nblocks_[3] = {0, 0, 0};
+    int nsupers_[3] = {0, 0, 0};  // super-blocks of 8^3 blocks (64^3 cells)
+    int ncell_[3] = {0, 0, 0};    // cells per axis (nblocks_ * 8)
+    int cell_ = 1, depth_ = 1;
+    // For the walker: origin_ as float, 1 / cell_ (exact: a power of two), the data box as floats.
+    float origin_f_[3] = {0, 0, 0}, inv_cell_ = 1;
+    float box_lo_[3] = {0, 0, 0}, box_hi_[3] = {0, 0, 0};
+    int64_t data_lo_[3] = {0, 0, 0}, data_hi_[3] = {0, 0, 0};  // the data box, exact (integers)
+    size_t cells_ = 0, stored_blocks_ = 0;
+    DensityBounds global_;
+    // Super-blocks, x-major: cells = -1: uniform (every block inside has bound b), else
+    // the offset of its 512 blocks in blocks_ (block (x, y, z) of the super at x*64 + y*8 + z).
+    std::vector<Block> supers_;
+    std::vector<Block> blocks_;
+    std::vector<Code> codes_;    // 512 per stored block, cell (x, y, z) at cell_index(x, y, z)
+    std::vector<float> exact_;   // per stored block: the value kExact stands for
+    double sum_min_ = 0, sum_max_ = 0;
+};
+
+// Walks the cells a ray crosses, front to back; cells with equal bounds in a row are
+// merged into one segment, uniform blocks are stepped whole. Resumable, so several
+// volumes' walkers merge into one stream of segments (SegmentStream).
+class MajorantWalker {
+public:
+    // Ray p(t) = o + t d in the grid's index space (t in world units).
+    MajorantWalker(const Majorants& m, Vec3 o, Vec3 d, float tmin, float tmax);
+    // Next segment [t0, t1) with its bounds; false when the ray has left the structure.
+    // Counts one node visit per cell or block entered.
+    bool next(float& t0, float& t1, DensityBounds& b, Stats& stats);
+
+private:
+    // One stored block's cells (from cell_ on), or one uniform unit; true if a segment
+    // was closed into (t0, t1, b).
+    bool walk_block(float& t0, float& t1, DensityBounds& b, uint64_t& visits);
+    bool step_unit(float& t0, float& t1, DensityBounds& b, uint64_t& visits);
+    // A unit [t_, te) with bounds ub: extends, closes (true) or opens the segment.
+    bool account(DensityBounds ub, float te, float& t0, float& t1, DensityBounds& b) {
+        bool got = false;
+        if (te > t_) {
+            if (open_ && !(ub.dmin == sb_.dmin && ub.dmax == sb_.dmax)) t0 = s0_, t1 = t_, b = sb_, open_ = false, got = true;
+            if (!open_ && ub.dmax > 0) open_ = true, s0_ = t_, sb_ = ub;
+        }
+        t_ = te;
+        return got;
+    }
+
+    const Majorants* m_ = nullptr;
+    // DDA state (see majorant.cpp): the ray in cell units relative to the block grid's
+    // origin, the current cell (integer, the walker's only position) and the entry t.
+    float oc_[3] = {0, 0, 0}, dc_[3] = {0, 0, 0};  // origin and direction in cells
+    float inv_[3] = {0, 0, 0}, add_[3] = {0, 0, 0};  // t per cell along each axis (0 and +inf where d = 0)
+    float tdelta_[3] = {0, 0, 0}, tnext_[3] = {0, 0, 0};  // inside a stored block: incremental DDA
+    float t_ = 0, tend_ = -1;
+    int cell_[3] = {0, 0, 0}, step_[3] = {0, 0, 0};
+    bool done_ = true;
+    bool tvalid_ = false;  // tnext_ holds the current cell's exits
+    bool open_ = false;    // a segment [s0_, t_) with bounds sb_ is being extended
+    const Majorants::Block* blk_ = nullptr;  // the stored block holding cell_, if known (resume here)
+    uint32_t code_ = ~0u;  // inside blk_: the code of the last cell accounted (sb_ if open), else ~0
+    float s0_ = 0;
+    DensityBounds sb_;
+};
+
+}  // namespace nimbus
