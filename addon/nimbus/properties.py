@@ -48,12 +48,12 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                                   description="How spectral tracking picks event probabilities")
     shadow: EnumProperty(name="Shadow Rays", items=SHADOW_ITEMS, default="auto",
                          description="Transmittance estimator for shadow rays")
-    octree_depth: IntProperty(name="Octree Depth", description="Largest depth of the adaptive majorant octree "
-                              "(1 = one node per volume)", default=12, min=LIMITS["octree_depth"][0],
+    octree_depth: IntProperty(name="Octree Depth", description="How fine majorant cells may get: at least the "
+                              "grid's extent / 2^(depth - 1) voxels (1 = one cell per volume)", default=12, min=LIMITS["octree_depth"][0],
                               max=LIMITS["octree_depth"][1])
-    octree_visit_cost: FloatProperty(name="Octree Visit Cost", description="Cost of a node visit in density "
-                                     "lookups for the octree's split decisions (smaller: finer trees)",
-                                     default=4.0, min=LIMITS["octree_visit_cost"][0],
+    octree_visit_cost: FloatProperty(name="Octree Visit Cost", description="Cost of a majorant cell step in "
+                                     "grid lookups, for the choice of cell size (smaller: finer cells)",
+                                     default=0.5, min=LIMITS["octree_visit_cost"][0],
                                      max=LIMITS["octree_visit_cost"][1])
     majorant_scale: FloatProperty(name="Majorant Scale", description="Multiplies every majorant; below 1 they "
                                   "no longer bound the medium (for stability studies)", default=1.0,
