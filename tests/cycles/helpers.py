@@ -114,13 +114,6 @@ def block_means(img, b=8):
 BLOCK_TOLERANCE = 0.05  # what compare() allows per 8x8 block
 
 
-def worst_block(a, b):
-    """Largest relative difference of a's 8x8 block means from b's (blocks of b above 0.02)."""
-    ba, bb = block_means(a), block_means(b)
-    mask = bb > 0.02
-    return float(np.abs(ba[mask] / bb[mask] - 1).max())
-
-
 def compare(nimbus, cycles, min_blocks=10):
     assert nimbus.shape == cycles.shape
     assert np.isfinite(nimbus).all()

@@ -2,7 +2,7 @@
 (by focus object) with a far blob out of focus, and a polygonal aperture."""
 import numpy as np
 import pytest
-from helpers import BLOCK_TOLERANCE, compare, make_blend, render, worst_block
+from helpers import compare, make_blend, render
 
 SPP = 1024
 
@@ -30,8 +30,9 @@ def test_depth_of_field_matches_cycles(tmp_path, blades):
     cyc, _ = render(blend, "cycles", SPP, tmp_path)
     nim, _ = render(blend, "nimbus", SPP, tmp_path)
     compare(nim, cyc)
-    # The aperture matters: without depth of field the image differs beyond the tolerance.
+    # The aperture matters: at the same sample count, the image without depth of field
+    # is much further from Cycles' than the one with it (noise alone sets the latter).
     sharp_blend = make_blend(tmp_path, body.replace("USE_DOF", "False").replace("BLADES", str(blades)),
                              name="sharp")
-    sharp, _ = render(sharp_blend, "nimbus", 64, tmp_path)
-    assert worst_block(sharp, cyc) > 3 * BLOCK_TOLERANCE
+    sharp, _ = render(sharp_blend, "nimbus", SPP, tmp_path)
+    assert np.mean((sharp - cyc) ** 2) > 4 * np.mean((nim - cyc) ** 2)
