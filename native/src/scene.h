@@ -42,8 +42,8 @@ struct Settings {
     uint64_t seed = 0;
     int threads = 0;  // 0: all cores
     int tile_size = 32;
-    int octree_depth = 12;  // 1 = one node per volume, at most 16
-    float octree_visit_cost = 4.0f;  // node visit cost in lookups, for the octree's split decisions
+    int octree_depth = 12;  // caps how fine majorant cells get (1 = one cell per volume), at most 16
+    float octree_visit_cost = 0.5f;  // majorant cell step cost in lookups, for the choice of cell size
     Method method = Method::Auto;
     SpectralScheme scheme = SpectralScheme::History;
     ShadowChoice shadow = ShadowChoice::Auto;

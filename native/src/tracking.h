@@ -231,7 +231,7 @@ inline double expected_length(double rate, double len) { return rate > 0.0 ? -st
 // control collisions need no lookup, and parts whose bounds are equal (constant
 // density) are never looked up either. With `emitters`, emitting parts raise the
 // residual majorant to their rate and are read at residual collisions (their
-// value is the mask or temperature; they add no extinction).
+// value is the domain or temperature; they add no extinction).
 //
 // Positions along the segment are kept in double. Where the majorant is so
 // large that tentative steps fall below the float resolution of t (a dense

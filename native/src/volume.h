@@ -53,7 +53,7 @@ struct Emitter {
     float weight = 1.0f;  // Cycles' object density factor, which scales emission too
     float rate = 1.0f;    // tentative collisions, at least, where it may emit: per voxel until
                           // finalize_volume, per world unit after
-    // Emission where the mask or every voxel around has this value.
+    // Emission where the domain or every voxel around has this value.
     RGB at(float value) const {
         if (kind == Domain) return value > 0.5f ? radiance : RGB(0.0f);
         const float T = temperature * std::max(value, 0.0f);
