@@ -268,23 +268,18 @@ VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::strin
     const openvdb::math::Transform::Ptr xf = base->transform().copy();
     base.reset();  // a converted copy is all that is needed from here on
     const std::function<void*(uint64_t)>* a = &alloc;
-    if (scalar) {
-        scalar->setTransform(xf);
-        scalar->setName(grid_name);
-        clean_tree(scalar->tree(), h.nonfinite, h.negative);
-        active_box(scalar->tree(), h.lo, h.hi);
-        h.components = 1;
-        auto handle = to_nano(*scalar, CallerBuffer(a));
+    // The same steps for a scalar and a vector grid.
+    auto finish = [&](auto& grid, int components) {
+        grid.setTransform(xf);
+        grid.setName(grid_name);
+        clean_tree(grid.tree(), h.nonfinite, h.negative);
+        active_box(grid.tree(), h.lo, h.hi);
+        h.components = components;
+        auto handle = to_nano(grid, CallerBuffer(a));
         h.nano_bytes = handle.size();
-    } else {
-        vector->setTransform(xf);
-        vector->setName(grid_name);
-        clean_tree(vector->tree(), h.nonfinite, h.negative);
-        active_box(vector->tree(), h.lo, h.hi);
-        h.components = 3;
-        auto handle = to_nano(*vector, CallerBuffer(a));
-        h.nano_bytes = handle.size();
-    }
+    };
+    if (scalar) finish(*scalar, 1);
+    else finish(*vector, 3);
     return h;
 }
 
