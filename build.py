@@ -62,6 +62,10 @@ PY_REQUIREMENTS = [
 ]
 CXXFLAGS = ["-std=c++17", "-O3", "-fPIC", "-Wall", "-Wno-deprecated-declarations",
             "-fno-math-errno", "-DNDEBUG", "-pthread"]
+# For the module's sources that do not use OpenVDB: calls inside the module bind locally
+# and inline (no PLT hop per lookup). Sources that use OpenVDB keep default visibility:
+# OpenVDB compares type info across its library boundary.
+LOCAL_FLAGS = ["-fvisibility=hidden", "-fno-semantic-interposition"]
 LIBS = ["-lopenvdb", "-ltbb", "-pthread"]
 
 
@@ -134,7 +138,8 @@ def compile_parallel(jobs, flags, what):
     """g++ -c for each (source, object) in `jobs`, on all cores; stops at the first failure."""
     def compile_one(job):
         src, obj = job
-        return subprocess.run(["g++", *flags, "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
+        local = [] if "openvdb/" in Path(src).read_text() else LOCAL_FLAGS
+        return subprocess.run(["g++", *flags, *local, "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
 
     with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
         for (src, _), res in zip(jobs, pool.map(compile_one, jobs)):
@@ -150,7 +155,7 @@ def build_native():
     headers = sorted(NATIVE_SRC.glob("*.h"))
     newest_header = max((h.stat().st_mtime for h in headers), default=0)
     flags_file = NATIVE_BUILD / "flags"
-    flags = " ".join(CXXFLAGS + LIBS + [py_inc, pb_inc])
+    flags = " ".join(CXXFLAGS + LOCAL_FLAGS + LIBS + [py_inc, pb_inc])
     flags_changed = not flags_file.exists() or flags_file.read_text() != flags
     jobs = []
     objects = []

@@ -94,18 +94,27 @@ public:
         for (int n = 0; n < 8; ++n) last_v_[n] = v[n];
     }
     void fetch(const nanovdb::Coord& c, T v[8]) const {
-        if ((c[0] & 7) != 7 && (c[1] & 7) != 7 && (c[2] & 7) != 7) {
-            if (const auto* leaf = acc_.probeLeaf(c)) {
-                const uint32_t o = ((c[0] & 7) << 6) | ((c[1] & 7) << 3) | (c[2] & 7);
-                v[0] = leaf->getValue(o), v[1] = leaf->getValue(o + 1);
-                v[2] = leaf->getValue(o + 8), v[3] = leaf->getValue(o + 9);
-                v[4] = leaf->getValue(o + 64), v[5] = leaf->getValue(o + 65);
-                v[6] = leaf->getValue(o + 72), v[7] = leaf->getValue(o + 73);
-                return;
-            }
+        // Corners in c's 8^3 block come from its leaf, or are all the block's tile value
+        // (no leaf: one value for the whole block); only corners past a face at 7 read
+        // through the accessor (another leaf or tile).
+        const auto* leaf = acc_.probeLeaf(c);
+        const uint32_t o = ((c[0] & 7) << 6) | ((c[1] & 7) << 3) | (c[2] & 7);
+        const int ex = (c[0] & 7) == 7, ey = (c[1] & 7) == 7, ez = (c[2] & 7) == 7;
+        if (leaf && !(ex | ey | ez)) {
+            v[0] = leaf->getValue(o), v[1] = leaf->getValue(o + 1);
+            v[2] = leaf->getValue(o + 8), v[3] = leaf->getValue(o + 9);
+            v[4] = leaf->getValue(o + 64), v[5] = leaf->getValue(o + 65);
+            v[6] = leaf->getValue(o + 72), v[7] = leaf->getValue(o + 73);
+            return;
         }
-        for (int n = 0; n < 8; ++n)
-            v[n] = acc_.getValue(nanovdb::Coord(c[0] + (n >> 2), c[1] + ((n >> 1) & 1), c[2] + (n & 1)));
+        const T tile = leaf ? T() : acc_.getValue(c);
+        for (int n = 0; n < 8; ++n) {
+            const int dx = n >> 2, dy = (n >> 1) & 1, dz = n & 1;
+            if ((dx & ex) | (dy & ey) | (dz & ez))
+                v[n] = acc_.getValue(nanovdb::Coord(c[0] + dx, c[1] + dy, c[2] + dz));
+            else
+                v[n] = leaf ? leaf->getValue(o + uint32_t(dx * 64 + dy * 8 + dz)) : tile;
+        }
     }
     T trilinear(Vec3 p) const {
         const Cell cell(p);
