@@ -243,7 +243,8 @@ def throughput(b, desc, costs):
         "scaling_2_over_1": (st["paths"] / st["render_seconds"]) / (out[1][0]["paths"] / out[1][0]["render_seconds"]),
         "lookups_per_s": st["lookups"] / st["render_seconds"],
         "ns_per_lookup": costs["lookup_ns"], "ns_per_lookup_along_rays": costs.get("lookup_ray_ns"),
-        "ns_per_node_visit": costs.get("visit_ns"),
+        "ns_per_node_visit": costs.get("visit_ns"), "ns_per_lookup_tracked": costs.get("lookup_track_ns"),
+        "ns_per_ray_setup": costs.get("ray_setup_ns"),
         "lookups_per_real_collision": st["lookups"] / max(1, st["real_collisions"]),
         "grid_bytes": plan.get("grid_bytes", 0), "octree_bytes": plan.get("majorant_bytes", plan.get("octree_bytes", 0)),
         "vdb_bytes": plan.get("vdb_bytes", 0),
@@ -742,9 +743,10 @@ def targets(results):
                   f"{_fmt(setup)} s against {c['render_call_seconds']:.2f} s)",
                   None if setup is None else setup <= c["render_call_seconds"]))
         uc = sc["probe"]["unit_costs"]
-        v = uc.get("lookup_ray_ns")
-        t.append((f"Production cloud: a lookup inside a render (along rays) <= {RAY_LOOKUP_NS_TARGET:g} ns (measured "
-                  f"{_fmt(v, '.1f')} ns; at random points {uc['lookup_ns']:.1f} ns)",
+        v = uc.get("lookup_track_ns")
+        t.append((f"Production cloud: a lookup inside a render (at a tracker's tentative collisions along its rays) "
+                  f"<= {RAY_LOOKUP_NS_TARGET:g} ns (measured {_fmt(v, '.1f')} ns; at random points "
+                  f"{uc['lookup_ns']:.1f} ns; along rays at one-voxel steps {_fmt(uc.get('lookup_ray_ns'), '.1f')} ns)",
                   None if v is None else v <= RAY_LOOKUP_NS_TARGET))
     if results.get("cancel"):
         worst = max(r["seconds"] for r in results["cancel"].values())
@@ -803,9 +805,12 @@ def scale_report(sc, base):
          f"shadow ray {_fmt(d['lookups_per_shadow_ray'])}, all lookups per real collision "
          f"{_fmt(d['lookups_per_real_collision'])}. Loading took {pr['load_seconds']:.2f} s, rendering "
          f"{pr['render_seconds']:.2f} s.", "",
-         f"Unit costs on this grid (`unit_costs`): a lookup at random points (out of cache, the worst case) "
-         f"{uc['lookup_ns']:.1f} ns; along rays {_fmt(uc.get('lookup_ray_ns'), '.1f')} ns; a node/cell step "
-         f"{_fmt(uc.get('visit_ns'), '.1f')} ns.", ""]
+         f"Unit costs on this grid (`unit_costs`, one thread): a lookup at random points (out of cache, the worst "
+         f"case) {uc['lookup_ns']:.1f} ns; at the tentative collisions of delta-tracked random walks, read in "
+         f"their order with one reader per ray (as the tracker meets them) {_fmt(uc.get('lookup_track_ns'), '.1f')} "
+         f"ns; along random rays at one-voxel steps {_fmt(uc.get('lookup_ray_ns'), '.1f')} ns; a cell step "
+         f"{_fmt(uc.get('visit_ns'), '.1f')} ns (the marginal cost of a cell without an event; setting up a walker "
+         f"for a ray adds {_fmt(uc.get('ray_setup_ns'), '.1f')} ns per ray).", ""]
     return L
 
 
@@ -867,8 +872,10 @@ def report(out, results, figs, cmd):
               f"- samples/s: {tp['samples_per_s']:,.0f} (1 thread: {tp['samples_per_s_1_thread']:,.0f}; "
               f"2 threads / 1 thread = {tp['scaling_2_over_1']:.2f})",
               f"- lookups/s: {tp['lookups_per_s']:,.0f}; {tp['ns_per_lookup']:.1f} ns per lookup at random points"
-              f" ({_fmt(tp.get('ns_per_lookup_along_rays'), '.1f')} along rays); "
-              f"{_fmt(tp['ns_per_node_visit'], '.1f')} ns per node visit",
+              f" ({_fmt(tp.get('ns_per_lookup_along_rays'), '.1f')} along rays at one-voxel steps, "
+              f"{_fmt(tp.get('ns_per_lookup_tracked'), '.1f')} at a tracker's tentative collisions); "
+              f"{_fmt(tp['ns_per_node_visit'], '.1f')} ns per cell step (marginal; "
+              f"{_fmt(tp.get('ns_per_ray_setup'), '.1f')} ns per ray to set up a walker)",
               f"- lookups per real collision: {tp['lookups_per_real_collision']:.2f}",
               f"- memory: grid {tp['grid_bytes'] / 1e6:.2f} MB + hierarchy {tp['octree_bytes'] / 1e6:.2f} MB vs the "
               f"VDB's in-core size {tp['vdb_bytes'] / 1e6:.2f} MB (ratio {_fmt(tp['memory_ratio'])}); image buffers "

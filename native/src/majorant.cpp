@@ -174,8 +174,10 @@ void region_cells(const float v[9][9][9], int g, DensityBounds* out) {
 // Per candidate size: the cost model's inputs.
 struct Candidate {
     int C = 0;
-    // Sums over cells of V max (cells with max > min only: the tracker looks nothing up
-    // in a cell of one value) and V (max - min), V the cell's volume inside the data box.
+    // Sums over the analysed cells of V max (delta reads the grid at every tentative
+    // collision) and V (max - min) (a control reads nothing in a cell of one value), V the
+    // cell's volume inside the data box. Tile interiors are left out: the same for every
+    // candidate.
     double s_max = 0, s_ctl = 0;
     double stored_blocks = 0, stored_supers = 0, supers = 0, volume = 0;
     double v_blocks = 0, v_supers = 0;  // volume of the stored blocks / supers inside the data box
@@ -361,7 +363,7 @@ void TreeSource::analyze(int g, std::vector<Candidate>& cands, const BuildProgre
                     for (int k = 0; k < n; ++k) ov[a][k] = overlap(int64_t(r[a]) + int64_t(k) * C, C, box_lo[a], box_hi[a]);
                 for (int k = 0; k < n * n * n; ++k) {
                     const double vol = ov[0][k / (n * n)] * ov[1][(k / n) % n] * ov[2][k % n];
-                    if (c0[k].dmax > c0[k].dmin) lmax[l] += vol * c0[k].dmax, lctl[l] += vol * (c0[k].dmax - c0[k].dmin);
+                    lmax[l] += vol * c0[k].dmax, lctl[l] += vol * (c0[k].dmax - c0[k].dmin);
                 }
                 if (n == 1) break;
                 const int m = n / 2;  // 2x2x2 reduction to cells of 2C
@@ -459,7 +461,7 @@ void TreeSource::analyze_coarse(std::vector<Candidate>& cands) const {
                 for (const auto& k : cur) {
                     const int64_t p[3] = {int64_t(k.x) * C, int64_t(k.y) * C, int64_t(k.z) * C};
                     const double vol = overlap3(p, C, box_lo, box_hi);
-                    if (k.b.dmax > k.b.dmin) c.s_max += vol * k.b.dmax, c.s_ctl += vol * (k.b.dmax - k.b.dmin);
+                    c.s_max += vol * k.b.dmax, c.s_ctl += vol * (k.b.dmax - k.b.dmin);
                 }
     }
 }
@@ -656,12 +658,27 @@ float encode_block(const Majorants::Block& blk, const DensityBounds* cells, Majo
 // The volume rays cross is the data box (v0), the same for every candidate: walkers are
 // clipped to it, so cells, blocks and supers count only their volume inside it (the
 // padding of the block and super grids around it is not traversed at all).
+// What a lookup costs on a grid of `bytes`, relative to a grid that stays in cache: a
+// tracker's tentative collisions lie voxels apart, so on a grid far larger than the
+// caches nearly every lookup goes to memory. Measured with `unit_costs` at a tracker's
+// collisions: about 35 ns on the 1 MB shipped cloud, about 200 ns on the 555 MB
+// production cloud, while a cell step costs the same on both (its codes are small).
+// Log-linear from 1 at 4 MB to 6 at 256 MB and above. A function of the size alone,
+// so that the structure (and the image's noise) does not depend on timings.
+double lookup_cost_factor(double bytes) {
+    constexpr double lo = 4.0 * (1 << 20), hi = 256.0 * (1 << 20), top = 6.0;
+    if (!(bytes > lo)) return 1.0;
+    if (bytes >= hi) return top;
+    return std::exp(std::log(top) * std::log(bytes / lo) / std::log(hi / lo));
+}
+
 void evaluate(Candidate& c, const MajorantParams& p, double v0) {
     const double C = c.C;
     const double v_stored = std::min(c.v_blocks, v0);
     const double v_sup = std::min(std::max(v_stored, c.v_supers), v0);
     const double steps = 1.5 * (v_stored / C + (v_sup - v_stored) / (8 * C) + std::max(0.0, v0 - v_sup) / (64 * C));
-    c.cost = double(p.visit_cost) * steps + double(p.sigma_max) * p.world_scale * (p.control ? c.s_ctl : c.s_max);
+    c.cost = double(p.visit_cost) * steps +
+             p.lookup_cost * double(p.sigma_max) * p.world_scale * (p.control ? c.s_ctl : c.s_max);
     c.bytes = double(sizeof(Majorants::Block)) * (c.supers + 512 * c.stored_supers) +
               (double(sizeof(Majorants::Code)) * 512 + sizeof(float)) * c.stored_blocks;
 }
@@ -862,6 +879,8 @@ Majorants::Majorants(const NanoScalar& grid, const MajorantParams& p) {
         C = pow2_at_least(p.cell_size);
         src.analyze(std::min(C, 8), cands, p.progress);  // the 8-voxel bounds (cells of C >= 8 unite them)
     } else {
+        MajorantParams q = p;
+        q.lookup_cost = lookup_cost_factor(double(grid.gridSize()));
         for (int c = finest; c <= std::max(finest, root); c *= 2) {
             Candidate k;
             k.C = c;
@@ -882,7 +901,7 @@ Majorants::Majorants(const NanoScalar& grid, const MajorantParams& p) {
         double v0 = 1;  // the data box's volume
         for (int a = 0; a < 3; ++a) v0 *= double(src.box_hi[a] - src.box_lo[a]);
         for (auto& k : cands) {
-            evaluate(k, p, v0);
+            evaluate(k, q, v0);
             if (k.bytes <= budget && (!best || k.cost < best->cost)) best = &k;
         }
         C = best ? best->C : cands.back().C;
@@ -1043,65 +1062,6 @@ MajorantWalker::MajorantWalker(const Majorants& m, Vec3 o, Vec3 d, float tmin, f
     done_ = false;
 }
 
-bool MajorantWalker::walk_block(float& t0, float& t1, DensityBounds& b, uint64_t& visits) {
-    // Amanatides-Woo over the block's cells, position and exits in registers, the axis
-    // chosen without a branch. Cells are compared by code: bounds are decoded only where
-    // the code changes.
-    const Majorants& m = *m_;
-    const Majorants::Block& blk = *blk_;
-    const Majorants::Code* cb = m.codes_.data() + blk.cells;
-    int c0 = cell_[0], c1 = cell_[1], c2 = cell_[2];
-    const int st0 = step_[0], st1 = step_[1], st2 = step_[2];
-    float n0, n1, n2;
-    if (tvalid_) {
-        n0 = tnext_[0], n1 = tnext_[1], n2 = tnext_[2];
-    } else {
-        n0 = (float(c0 + (st0 > 0)) - oc_[0]) * inv_[0] + add_[0];
-        n1 = (float(c1 + (st1 > 0)) - oc_[1]) * inv_[1] + add_[1];
-        n2 = (float(c2 + (st2 > 0)) - oc_[2]) * inv_[2] + add_[2];
-    }
-    const float d0 = tdelta_[0], d1 = tdelta_[1], d2 = tdelta_[2];
-    const int b0 = c0 & ~7, b1 = c1 & ~7, b2 = c2 & ~7;
-    const float tend = tend_;
-    float t = t_;
-    uint32_t code = code_;
-    uint64_t v = 0;
-    bool got = false, last;
-    for (;;) {
-        const uint32_t pc = cb[Majorants::cell_index(c0, c1, c2)];
-        ++v;
-        const bool m0 = n0 <= n1 && n0 <= n2, m1 = !m0 && n1 <= n2, m2 = !m0 && !m1;
-        const float tx = std::max(m0 ? n0 : m1 ? n1 : n2, t);
-        last = !(tx < tend);
-        const float te = last ? tend : tx;
-        if (pc != code && te > t) {
-            code = pc;
-            const DensityBounds cbd =
-                Majorants::decode(blk.b.dmin, blk.b.dmax, m.exact_[size_t(blk.cells) >> 9], Majorants::Code(pc));
-            if (open_ && !same(cbd, sb_)) t0 = s0_, t1 = t, b = sb_, open_ = false, got = true;
-            if (!open_ && cbd.dmax > 0) open_ = true, s0_ = t, sb_ = cbd;
-        }
-        t = te;
-        if (last) break;
-        c0 += m0 ? st0 : 0, c1 += m1 ? st1 : 0, c2 += m2 ? st2 : 0;
-        n0 += m0 ? d0 : 0.0f, n1 += m1 ? d1 : 0.0f, n2 += m2 ? d2 : 0.0f;
-        if ((((c0 & ~7) ^ b0) | ((c1 & ~7) ^ b1) | ((c2 & ~7) ^ b2)) != 0) {
-            blk_ = nullptr;  // left the block: the next unit is found from the cell
-            done_ = (unsigned(c0) >= unsigned(m.ncell_[0])) | (unsigned(c1) >= unsigned(m.ncell_[1])) |
-                    (unsigned(c2) >= unsigned(m.ncell_[2]));
-            break;
-        }
-        if (got) break;
-    }
-    if (last) done_ = true;
-    cell_[0] = c0, cell_[1] = c1, cell_[2] = c2;
-    tnext_[0] = n0, tnext_[1] = n1, tnext_[2] = n2;
-    tvalid_ = true;
-    t_ = t, code_ = code;
-    visits += v;
-    return got;
-}
-
 bool MajorantWalker::step_unit(float& t0, float& t1, DensityBounds& b, uint64_t& visits) {
     const Majorants& m = *m_;
     const Majorants::Block& s =
@@ -1148,20 +1108,6 @@ bool MajorantWalker::step_unit(float& t0, float& t1, DensityBounds& b, uint64_t&
     if (unsigned(cell_[ax]) >= unsigned(m.ncell_[ax])) done_ = true;
     tvalid_ = false;
     return got;
-}
-
-bool MajorantWalker::next(float& t0, float& t1, DensityBounds& b, Stats& stats) {
-    uint64_t visits = 0;
-    bool got = false;
-    while (!done_ && !got) got = blk_ ? walk_block(t0, t1, b, visits) : step_unit(t0, t1, b, visits);
-    stats.node_visits += visits;
-    if (got) return true;
-    if (open_) {  // done: the last segment
-        open_ = false;
-        t0 = s0_, t1 = t_, b = sb_;
-        return t1 > t0;
-    }
-    return false;
 }
 
 }  // namespace nimbus

@@ -18,6 +18,7 @@
 // are clipped to the data box (where lookups may be non-zero) and the cost model
 // counts only cell volume inside it.
 #pragma once
+#include <algorithm>
 #include <cstdint>
 #include <vector>
 #include "grid.h"
@@ -36,7 +37,8 @@ struct MajorantParams {
     int max_depth = 12;
     float sigma_max = 1.0f;    // largest per-unit-density extinction of any channel (per world unit)
     float world_scale = 1.0f;  // world length of one voxel (geometric mean)
-    float visit_cost = 0.5f;   // cost of one cell step, in lookups (the benchmark measures both)
+    float visit_cost = 0.5f;   // cost of one cell step, in lookups on a grid in cache (the benchmark measures both)
+    double lookup_cost = 1.0;  // (set by the build) a lookup's cost on this grid relative to one in cache
     bool control = false;      // decomposition: lookups pay for sigma (max - min), else sigma max
     int cell_size = 0;         // > 0: force this cell size in voxels (a power of two), for tests and the bench
     float memory_fraction = 0.25f;  // the cells may take at most this fraction of the grid's bytes
@@ -139,14 +141,31 @@ class MajorantWalker {
 public:
     // Ray p(t) = o + t d in the grid's index space (t in world units).
     MajorantWalker(const Majorants& m, Vec3 o, Vec3 d, float tmin, float tmax);
+    // Calls f(t0, t1, bounds) for each segment [t0, t1) front to back (only segments with
+    // dmax > 0), from where the last call stopped, until f returns false (then returns
+    // true: paused after that segment) or the ray leaves the structure (returns false).
+    // Inlined with f, so a caller that consumes most segments itself (skipping stretches
+    // without events) pays no call per cell. Counts one node visit per cell or block entered.
+    template <class F>
+    bool walk(F&& f, Stats& stats);
     // Next segment [t0, t1) with its bounds; false when the ray has left the structure.
-    // Counts one node visit per cell or block entered.
-    bool next(float& t0, float& t1, DensityBounds& b, Stats& stats);
+    bool next(float& t0, float& t1, DensityBounds& b, Stats& stats) {
+        bool got = false;
+        walk([&](float a, float e, DensityBounds bb) {
+            t0 = a, t1 = e, b = bb, got = true;
+            return false;
+        }, stats);
+        return got;
+    }
+    bool done() const { return done_ && !open_; }
 
 private:
-    // One stored block's cells (from cell_ on), or one uniform unit; true if a segment
-    // was closed into (t0, t1, b).
-    bool walk_block(float& t0, float& t1, DensityBounds& b, uint64_t& visits);
+    // One stored block's cells (from cell_ on): 0 when it left the block or the ray
+    // ended, 1 when f paused the walk.
+    template <class F>
+    int walk_block(F& f, uint64_t& visits);
+    // One uniform unit (or finds the stored block holding cell_); true if a segment was
+    // closed into (t0, t1, b).
     bool step_unit(float& t0, float& t1, DensityBounds& b, uint64_t& visits);
     // A unit [t_, te) with bounds ub: extends, closes (true) or opens the segment.
     bool account(DensityBounds ub, float te, float& t0, float& t1, DensityBounds& b) {
@@ -175,5 +194,99 @@ private:
     float s0_ = 0;
     DensityBounds sb_;
 };
+
+template <class F>
+bool MajorantWalker::walk(F&& f, Stats& stats) {
+    uint64_t visits = 0;
+    bool paused = false;
+    while (!done_ && !paused) {
+        if (blk_) {
+            paused = walk_block(f, visits) != 0;
+        } else {
+            float t0, t1;
+            DensityBounds b;
+            if (step_unit(t0, t1, b, visits)) paused = !f(t0, t1, b);
+        }
+    }
+    if (!paused && open_) {  // done: the last segment
+        open_ = false;
+        if (t_ > s0_) paused = !f(s0_, t_, sb_);
+    }
+    stats.node_visits += visits;
+    return paused;
+}
+
+template <class F>
+int MajorantWalker::walk_block(F& f, uint64_t& visits) {
+    // Amanatides-Woo over the block's cells, position and exits in registers, the axis
+    // chosen without a branch. Cells are compared by code: bounds are decoded only where
+    // the code changes. A closed segment goes to f once the step past it is made, so
+    // that a pause leaves the walker's state whole.
+    const Majorants& m = *m_;
+    const Majorants::Block& blk = *blk_;
+    const Majorants::Code* cb = m.codes_.data() + blk.cells;
+    const float exact = m.exact_[size_t(blk.cells) >> 9];
+    int c0 = cell_[0], c1 = cell_[1], c2 = cell_[2];
+    const int st0 = step_[0], st1 = step_[1], st2 = step_[2];
+    float n0, n1, n2;
+    if (tvalid_) {
+        n0 = tnext_[0], n1 = tnext_[1], n2 = tnext_[2];
+    } else {
+        n0 = (float(c0 + (st0 > 0)) - oc_[0]) * inv_[0] + add_[0];
+        n1 = (float(c1 + (st1 > 0)) - oc_[1]) * inv_[1] + add_[1];
+        n2 = (float(c2 + (st2 > 0)) - oc_[2]) * inv_[2] + add_[2];
+    }
+    const float d0 = tdelta_[0], d1 = tdelta_[1], d2 = tdelta_[2];
+    const int b0 = c0 & ~7, b1 = c1 & ~7, b2 = c2 & ~7;
+    const float tend = tend_;
+    float t = t_, s0 = s0_;
+    bool open = open_;
+    DensityBounds sb = sb_;
+    uint32_t code = code_;
+    uint64_t v = 0;
+    int result = 0;
+    for (;;) {
+        const uint32_t pc = cb[Majorants::cell_index(c0, c1, c2)];
+        ++v;
+        const bool m0 = n0 <= n1 && n0 <= n2, m1 = !m0 && n1 <= n2, m2 = !m0 && !m1;
+        const float tx = std::max(m0 ? n0 : m1 ? n1 : n2, t);
+        const bool last = !(tx < tend);
+        const float te = last ? tend : tx;
+        bool got = false;
+        float g0 = 0, g1 = 0;
+        DensityBounds gb;
+        if (pc != code && te > t) {
+            code = pc;
+            const DensityBounds cbd = Majorants::decode(blk.b.dmin, blk.b.dmax, exact, Majorants::Code(pc));
+            if (open && !(cbd.dmin == sb.dmin && cbd.dmax == sb.dmax)) g0 = s0, g1 = t, gb = sb, open = false, got = true;
+            if (!open && cbd.dmax > 0) open = true, s0 = t, sb = cbd;
+        }
+        t = te;
+        bool left = last;
+        if (!last) {
+            c0 += m0 ? st0 : 0, c1 += m1 ? st1 : 0, c2 += m2 ? st2 : 0;
+            n0 += m0 ? d0 : 0.0f, n1 += m1 ? d1 : 0.0f, n2 += m2 ? d2 : 0.0f;
+            if ((((c0 & ~7) ^ b0) | ((c1 & ~7) ^ b1) | ((c2 & ~7) ^ b2)) != 0) {
+                left = true;
+                blk_ = nullptr;  // left the block: the next unit is found from the cell
+                done_ = (unsigned(c0) >= unsigned(m.ncell_[0])) | (unsigned(c1) >= unsigned(m.ncell_[1])) |
+                        (unsigned(c2) >= unsigned(m.ncell_[2]));
+            }
+        } else {
+            done_ = true;
+        }
+        // (f never touches the walker: the state is stored only when the loop stops.)
+        if (got && !f(g0, g1, gb)) result = 1;
+        if (result | left) {
+            cell_[0] = c0, cell_[1] = c1, cell_[2] = c2;
+            tnext_[0] = n0, tnext_[1] = n1, tnext_[2] = n2;
+            tvalid_ = true;
+            t_ = t, code_ = code, s0_ = s0, open_ = open, sb_ = sb;
+            break;
+        }
+    }
+    visits += v;
+    return result;
+}
 
 }  // namespace nimbus

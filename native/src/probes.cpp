@@ -88,23 +88,89 @@ UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed) {
         }
         out.lookup_ray_ns = ns / double(std::max<uint64_t>(1, count));
     }
-    sink = acc;
-    (void)sink;
-    Stats st;
-    const int rays = std::max(1, n / 100);
-    auto t0 = clock::now();
-    for (int i = 0; i < rays; ++i) {
-        Vec3 o = random_point();
-        Vec3 d = normalize(Vec3(rng.uniform() - 0.5f, rng.uniform() - 0.5f, rng.uniform() - 0.5f));
-        MajorantWalker w(v.maj(), o, d, -1e30f, 1e30f);
-        float a, b;
-        DensityBounds bb;
-        while (w.next(a, b, bb, st)) {
+    {
+        // As the tracker meets them: the tentative collisions of delta-tracked random walks
+        // (from random points, up to 8 real collisions each, the majorant walker's bounds),
+        // recorded untimed, then read again in order with one reader per ray, timed.
+        std::vector<Vec3> pts;
+        std::vector<uint32_t> ray_end;  // end of each ray's points in pts
+        pts.reserve(size_t(n));
+        VolumeReader rd(v);
+        const float sig = v.coeff.sigma_t.max();
+        Stats st;
+        for (int tries = 0; int(pts.size()) < n && tries < 64 * n; ++tries) {
+            Vec3 p = random_point();
+            for (int bounce = 0; bounce < 8 && int(pts.size()) < n; ++bounce) {
+                const Vec3 dw = normalize(Vec3(rng.uniform() - 0.5f, rng.uniform() - 0.5f, rng.uniform() - 0.5f));
+                const Vec3 d = v.world_to_index.vector(dw);
+                MajorantWalker w(v.maj(), p, d, 0.0f, 1e30f);
+                float t0, t1;
+                DensityBounds b;
+                double depth = -std::log(1.0 - double(rng.uniform()));
+                bool real = false;
+                const size_t first = pts.size();
+                while (!real && w.next(t0, t1, b, st)) {
+                    const double mu = double(sig) * b.dmax;
+                    if (!(mu > 0)) continue;
+                    double t = t0 + depth / mu;
+                    for (; t < t1 && int(pts.size()) < n; t += -std::log(1.0 - double(rng.uniform())) / mu) {
+                        const Vec3 q = p + d * float(t);
+                        pts.push_back(q);
+                        if (rng.uniform() * b.dmax < rd.density(q)) {
+                            real = true, p = q;
+                            break;
+                        }
+                    }
+                    depth = (t - t1) * mu;
+                }
+                if (pts.size() > first) ray_end.push_back(uint32_t(pts.size()));
+                if (!real) break;
+            }
+        }
+        if (!pts.empty()) {
+            auto t0 = clock::now();
+            size_t k = 0;
+            for (uint32_t e : ray_end) {
+                VolumeReader r(v);
+                for (; k < e; ++k) acc += r.density(pts[k]);
+            }
+            out.lookup_track_ns = std::chrono::duration<double, std::nano>(clock::now() - t0).count() / double(pts.size());
+            out.track_lookups = pts.size();
         }
     }
+    sink = acc;
+    (void)sink;
+    // Cell steps: the walk of whole random lines through the structure, less the cost of
+    // setting up a walker per ray (measured apart on the same rays): the marginal step.
+    const int rays = std::max(1, n / 100);
+    std::vector<Vec3> ro(size_t(rays) * 2);
+    for (int i = 0; i < rays; ++i) {
+        ro[2 * i] = random_point();
+        ro[2 * i + 1] = normalize(Vec3(rng.uniform() - 0.5f, rng.uniform() - 0.5f, rng.uniform() - 0.5f));
+    }
+    int alive = 0;
+    auto ts = clock::now();
+    for (int i = 0; i < rays; ++i) {
+        MajorantWalker w(v.maj(), ro[2 * i], ro[2 * i + 1], -1e30f, 1e30f);
+        alive += w.done() ? 0 : 1;
+    }
+    const double setup = std::chrono::duration<double, std::nano>(clock::now() - ts).count();
+    Stats st;
+    double depth = 0;
+    auto t0 = clock::now();
+    for (int i = 0; i < rays; ++i) {
+        // What a tracker does in a cell without an event: its optical depth, summed.
+        MajorantWalker w(v.maj(), ro[2 * i], ro[2 * i + 1], -1e30f, 1e30f);
+        w.walk([&](float a, float b, DensityBounds bb) {
+            depth += double(bb.dmax - bb.dmin) * (double(b) - double(a));
+            return true;
+        }, st);
+    }
+    const double total = std::chrono::duration<double, std::nano>(clock::now() - t0).count();
+    sink = float(alive) + float(depth);
     out.visits = st.node_visits;
-    out.visit_ns =
-        std::chrono::duration<double, std::nano>(clock::now() - t0).count() / std::max<uint64_t>(1, out.visits);
+    out.ray_setup_ns = setup / rays;
+    out.visit_ns = std::max(0.0, total - setup) / double(std::max<uint64_t>(1, out.visits));
     return out;
 }
 

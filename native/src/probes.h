@@ -23,12 +23,15 @@ void sample_free_paths(const Scene& scene, const Ray& ray, float tmin, float tma
 
 struct UnitCosts {
     double lookup_ns = 0, visit_ns = 0;
-    double lookup_ray_ns = 0;  // lookups along rays (coherent), as a tracker makes them
-    uint64_t visits = 0;
+    double lookup_ray_ns = 0;    // lookups along random rays at steps of about one voxel
+    double lookup_track_ns = 0;  // lookups at the tentative collisions of delta-tracked walks
+    double ray_setup_ns = 0;     // setting up a majorant walker for a ray
+    uint64_t visits = 0, track_lookups = 0;
 };
-// Nanoseconds per density lookup at uniformly random points in volume 0's active box
-// and along random rays through it, and per majorant cell step along random rays
-// (single thread).
+// Nanoseconds per density lookup at uniformly random points in volume 0's active box,
+// along random rays through it and at a tracker's tentative collisions, per majorant
+// cell step along random lines (the marginal cost: walker set-up is measured apart),
+// and per walker set-up (single thread).
 UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed);
 
 }  // namespace nimbus

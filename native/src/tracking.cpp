@@ -18,8 +18,10 @@ SegmentStream::SegmentStream(const std::vector<Volume>& vols, const Ray& ray, fl
         const Volume& v = vols[i];
         if (v.emits() && !emitters) continue;
         const VolumeRay r(v, ray);
-        new (&tracks_[n_++]) Track{&v, int(i), r, VolumeReader(v), MajorantWalker(v.maj(), r.o, r.d, tmin, tmax), 0, 0,
-                                   {}, true};
+        Track* tr = new (&tracks_[n_]) Track{&v, int(i), r, VolumeReader(v), MajorantWalker(v.maj(), r.o, r.d, tmin, tmax),
+                                             0, 0, {}, true};
+        if (tr->walker.done()) tr->~Track();  // the ray misses its data: no track
+        else ++n_;
     }
 }
 
@@ -366,7 +368,7 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
         return false;
     };
     track(vols, ray, tmin, tmax, c, cfg.control, cfg.majorant_scale, rng, stats, collide,
-          [](float, const RGB&) { return true; }, cell, emitted != nullptr);
+          [](const RGB&) { return true; }, cell, emitted != nullptr);
     flush();
     return out;
 }
@@ -469,7 +471,7 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
                       const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats) {
     if (est == ShadowEstimator::RayMarching) return march_transmittance(vols, step, ray, tmin, tmax, rng, stats);
     Estimate3 T;
-    auto no_segment_hook = [](float, const RGB&) { return true; };
+    auto no_segment_hook = [](const RGB&) { return true; };
     // Ratio tracking's weight at a tentative collision (also on the residual).
     auto ratio_step = [&](float, const Mix& mix, float mu_bar) {
         ++stats.null_collisions;
@@ -545,10 +547,10 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
         case ShadowEstimator::ResidualRatio:
             // Control in closed form per segment, ratio tracking of the residual.
             track(vols, ray, tmin, tmax, c, ControlMode::ClosedForm, majorant_scale, rng, stats, ratio_step,
-                  [&](float len, const RGB& mu_c) {
+                  [&](const RGB& tau) {
                       // Exact: no roulette here, it would only add variance to a closed form.
                       T.merge();
-                      for (int k = 0; k < 3; ++k) T.v[k] *= std::exp(-mu_c[k] * len);
+                      for (int k = 0; k < 3; ++k) T.v[k] *= std::exp(-tau[k]);
                       // Non-bounding majorants make ratio weights signed: test |T|.
                       return (c >= 0 ? std::abs(T.v[c]) : T.max_abs()) > 0.0f;
                   },

@@ -112,6 +112,31 @@ public:
     SegmentStream(const SegmentStream&) = delete;
     SegmentStream& operator=(const SegmentStream&) = delete;
     bool next(Segment& seg, Stats& stats);
+    // One track that is not an emitter: its segments can be consumed without a Segment.
+    bool single() const { return n_ == 1 && !tracks_[0].vol->emits(); }
+    const Volume& single_volume() const { return *tracks_[0].vol; }
+    // (single() only.) The next segment that quiet(t0, t1, bounds) does not consume: a
+    // tracker skips the stretches without events in its predicate (no call per cell).
+    template <class Quiet>
+    bool next_unquiet(Segment& seg, Stats& stats, Quiet&& quiet) {
+        Track& tr = tracks_[0];
+        bool got = false;
+        if (tr.alive) {
+            tr.walker.walk([&](float a, float e, DensityBounds b) NIMBUS_INLINE {
+                if (quiet(a, e, b)) return true;
+                tr.s0 = a, tr.s1 = e, tr.b = b, got = true;
+                return false;
+            }, stats);
+        }
+        if (!got) {
+            tr.alive = false;
+            return false;
+        }
+        seg.part.clear();
+        seg.part.push_back(Segment::Part{tr.vol, tr.index, &tr.ray, &tr.reader, tr.b});
+        seg.t0 = tr.s0, seg.t1 = t_ = tr.s1;
+        return true;
+    }
 
 private:
     struct Track {
@@ -229,7 +254,8 @@ inline double expected_length(double rate, double len) { return rate > 0.0 ? -st
 // evaluates the
 // coefficients there and calls collide(t, mix, mu_bar). With a control,
 // control collisions need no lookup, and parts whose bounds are equal (constant
-// density) are never looked up either. With `emitters`, emitting parts raise the
+// density) are never looked up either; without one, every residual collision
+// reads the grid. With `emitters`, emitting parts raise the
 // residual majorant to their rate and are read at residual collisions (their
 // value is the domain or temperature; they add no extinction).
 //
@@ -249,11 +275,51 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
     Segment seg;
     Mix control, residual;
     control.control = true;
+    const bool use_control = cm != ControlMode::None;
     // Optical depth to the next residual and control event (exponential draws).
     double depth_r = -std::log(1.0 - double(rng.uniform()));
     double depth_c = cm == ControlMode::Tracked ? -std::log(1.0 - double(rng.uniform())) : 0.0;
-    while (stream.next(seg, stats)) {
-        const bool use_control = cm != ControlMode::None;
+    // One volume along the ray (the common case): segments without an event are passed
+    // right in the walker's loop, their optical depths subtracted (and, in closed form,
+    // the control's summed and applied once, before the next event or at the end).
+    const bool single = stream.single();
+    RGB ctl_tau(0.0f);
+    bool tau_pending = false;
+    float sig_c = 0.0f;  // the tracked channel's extinction per unit density
+    const Volume* sv = nullptr;
+    if (single) {
+        sv = &stream.single_volume();
+        sig_c = reduce_max(sv->coeff.sigma_t, c);
+    }
+    auto quiet = [&](float a, float e, DensityBounds b) NIMBUS_INLINE {
+        const float base = use_control && !sv->colored() ? b.dmin : 0.0f;
+        const float mu_r = std::min(majorant_scale * std::min(sig_c * (b.dmax - base), kMaxRate), kMaxRate);
+        const double len = double(e) - double(a);
+        const double tr = double(mu_r) * len;
+        if (mu_r > 0.0f && !(depth_r >= tr)) return false;
+        double tc = 0.0;
+        if (cm == ControlMode::Tracked) {
+            tc = double(std::min(sig_c * base, kMaxRate)) * len;
+            if (tc > 0.0 && !(depth_c >= tc)) return false;
+        }
+        if (mu_r > 0.0f) depth_r -= tr;
+        depth_c -= tc;
+        if (cm == ControlMode::ClosedForm && base > 0.0f) {
+            ctl_tau += clamp_rate(sv->coeff.sigma_t * base) * float(len);
+            tau_pending = true;
+        }
+        return true;
+    };
+    auto flush_tau = [&] {
+        if (!tau_pending) return true;
+        tau_pending = false;
+        const RGB tau = ctl_tau;
+        ctl_tau = RGB(0.0f);
+        return on_segment(tau);
+    };
+    for (;;) {
+        if (!(single ? stream.next_unquiet(seg, stats, quiet) : stream.next(seg, stats))) break;
+        if (!flush_tau()) return false;
         RGB bound(0.0f), ctl(0.0f);
         float emit_rate = 0.0f;
         const int n = seg.size();
@@ -288,7 +354,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         const float mu_r = std::min(std::max(majorant_scale * reduce_max(bound, c), emit_rate), kMaxRate);
         float mu_c = 0.0f;
         if (cm == ControlMode::Tracked) mu_c = reduce_max(ctl, c);
-        if (cm == ControlMode::ClosedForm && !on_segment(seg.t1 - seg.t0, ctl)) return false;
+        if (cm == ControlMode::ClosedForm && !on_segment(ctl * (seg.t1 - seg.t0))) return false;
 
         // Residual coefficients at t (lookups where a part varies). Inlined: it is the hot loop.
         auto eval_residual = [&](float t) NIMBUS_INLINE {
@@ -296,7 +362,10 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                 const Segment::Part& p = seg.part[i];
                 Mix::Entry& re = residual.e[i];
                 const float base = use_control && !p.vol->emits() && !p.vol->colored() ? p.b.dmin : 0.0f;
-                if (p.b.dmax > p.b.dmin || p.vol->colored()) {
+                // Without a control every tentative collision reads the grid (delta, ratio
+                // and spectral tracking as defined); skipping the read where a cell's bounds
+                // are equal is what the control does. Domains (boxes) are not grids.
+                if (p.b.dmax > p.b.dmin || p.vol->colored() || (!use_control && !p.vol->nearest())) {
                     const Vec3 pa = p.ray->at(t);
                     if (p.vol->emits()) re.em = p.rd->emission(pa);
                     else re.x = residual.read(i, pa, stats) - base;
@@ -370,7 +439,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             }
         }
     }
-    return true;
+    return flush_tau();
 }
 
 // ------------------------------------------------------------------ free paths

@@ -151,3 +151,20 @@ def test_instances_share_one_grid(core, tmp_path):
     assert s.plan["grid_bytes"] == single["grid_bytes"]
     assert s.plan["majorant_bytes"] == single["majorant_bytes"]
     assert after["loads"] - before["loads"] <= 1
+
+
+def test_constant_interior_delta_reads_every_collision_decomposition_none(core, tmp_path):
+    # Delta tracking reads the grid at every tentative collision, exact cells or not (as
+    # the method is defined); decomposition tracking's control covers an exact cell whole,
+    # so crossing the tiled block's constant interior it reads nothing.
+    vol = grids(core, tmp_path)["vdb-tiles"]  # dense enough that the cells resolve the block
+    o, d = (0.8, 1.2, 1.0), (1.0, 0.0, 0.0)  # index x 16 .. 32 at y 24, z 20: inside [8, 39], clear of the noise
+    out = {}
+    for method in ("delta", "decomposition"):
+        sc = scene([vol], octree_depth=16, method=method)
+        r = core.native.sample_free_paths(sc, o, d, 0.0, 0.8, n=4000, seed=5)
+        out[method] = r["stats"]
+    dl = out["delta"]
+    assert dl["real_collisions"] > 500
+    assert dl["lookups"] == dl["real_collisions"] + dl["null_collisions"]
+    assert out["decomposition"]["real_collisions"] > 500 and out["decomposition"]["lookups"] == 0
