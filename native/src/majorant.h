@@ -86,7 +86,7 @@ public:
     // A stored cell: lo | hi << 8, 8-bit fixed point within its block's bound [b.dmin,
     // b.dmax] (dmin rounded down, dmax up; code 255 is b.dmax exactly, 0 b.dmin), or
     // kExact: the block's exact constant (a value some cells hold exactly, dmin == dmax).
-    // Decoded bounds with dmin == dmax are always exact. Cells are in bricked order
+    // Decoded bounds with dmin == dmax are always exact. Cells are in x-major order
     // (see cell_index).
     using Code = uint16_t;
     static constexpr Code kExact = 0xFEFF;  // lo 255 > hi 254: never a bound
@@ -96,11 +96,9 @@ public:
         const unsigned lo = c & 255u, hi = c >> 8;
         return {lo == 255 ? bmax : bmin + float(lo) * s, hi == 255 ? bmax : bmin + float(hi) * s};
     }
-    // Cell (x, y, z) of a block (each 0..7) in two levels of 4^3 bricks: a brick of
-    // 8-bit codes is 128 bytes, two cache lines.
-    static int cell_index(int x, int y, int z) {
-        return ((x & 4) << 6) | ((y & 4) << 5) | ((z & 4) << 4) | ((x & 3) << 4) | ((y & 3) << 2) | (z & 3);
-    }
+    // Cell (x, y, z) of a block (each 0..7): x-major, so that a step along an axis is one
+    // add to the index (a block's codes are 1 KB, in cache once entered).
+    static int cell_index(int x, int y, int z) { return (x << 6) | (y << 3) | z; }
     const Block* block(int bx, int by, int bz) const;  // null outside the block grid
     const int* origin() const { return origin_; }    // index coordinate of block (0,0,0)'s lower corner
     const int* block_dims() const { return nblocks_; }
@@ -195,8 +193,15 @@ private:
     DensityBounds sb_;
 };
 
+#if defined(__GNUC__)
+#define NIMBUS_WALK_INLINE __attribute__((always_inline)) inline
+#else
+#define NIMBUS_WALK_INLINE inline
+#endif
+
+// (Inlined with f, so that the caller's optical depths stay in registers across cells.)
 template <class F>
-bool MajorantWalker::walk(F&& f, Stats& stats) {
+NIMBUS_WALK_INLINE bool MajorantWalker::walk(F&& f, Stats& stats) {
     uint64_t visits = 0;
     bool paused = false;
     while (!done_ && !paused) {
@@ -217,7 +222,7 @@ bool MajorantWalker::walk(F&& f, Stats& stats) {
 }
 
 template <class F>
-int MajorantWalker::walk_block(F& f, uint64_t& visits) {
+NIMBUS_WALK_INLINE int MajorantWalker::walk_block(F& f, uint64_t& visits) {
     // Amanatides-Woo over the block's cells, position and exits in registers, the axis
     // chosen without a branch. Cells are compared by code: bounds are decoded only where
     // the code changes. A closed segment goes to f once the step past it is made, so
@@ -226,7 +231,7 @@ int MajorantWalker::walk_block(F& f, uint64_t& visits) {
     const Majorants::Block& blk = *blk_;
     const Majorants::Code* cb = m.codes_.data() + blk.cells;
     const float exact = m.exact_[size_t(blk.cells) >> 9];
-    int c0 = cell_[0], c1 = cell_[1], c2 = cell_[2];
+    const int c0 = cell_[0], c1 = cell_[1], c2 = cell_[2];
     const int st0 = step_[0], st1 = step_[1], st2 = step_[2];
     float n0, n1, n2;
     if (tvalid_) {
@@ -238,6 +243,10 @@ int MajorantWalker::walk_block(F& f, uint64_t& visits) {
     }
     const float d0 = tdelta_[0], d1 = tdelta_[1], d2 = tdelta_[2];
     const int b0 = c0 & ~7, b1 = c1 & ~7, b2 = c2 & ~7;
+    // The cell within the block (0..7 per axis while inside) and its code's index.
+    int l0 = c0 & 7, l1 = c1 & 7, l2 = c2 & 7;
+    int idx = Majorants::cell_index(l0, l1, l2);
+    const int i0 = st0 * 64, i1 = st1 * 8, i2 = st2;
     const float tend = tend_;
     float t = t_, s0 = s0_;
     bool open = open_;
@@ -246,7 +255,7 @@ int MajorantWalker::walk_block(F& f, uint64_t& visits) {
     uint64_t v = 0;
     int result = 0;
     for (;;) {
-        const uint32_t pc = cb[Majorants::cell_index(c0, c1, c2)];
+        const uint32_t pc = cb[idx];
         ++v;
         const bool m0 = n0 <= n1 && n0 <= n2, m1 = !m0 && n1 <= n2, m2 = !m0 && !m1;
         const float tx = std::max(m0 ? n0 : m1 ? n1 : n2, t);
@@ -264,13 +273,14 @@ int MajorantWalker::walk_block(F& f, uint64_t& visits) {
         t = te;
         bool left = last;
         if (!last) {
-            c0 += m0 ? st0 : 0, c1 += m1 ? st1 : 0, c2 += m2 ? st2 : 0;
-            n0 += m0 ? d0 : 0.0f, n1 += m1 ? d1 : 0.0f, n2 += m2 ? d2 : 0.0f;
-            if ((((c0 & ~7) ^ b0) | ((c1 & ~7) ^ b1) | ((c2 & ~7) ^ b2)) != 0) {
+            if (m0) l0 += st0, n0 += d0, idx += i0;
+            else if (m1) l1 += st1, n1 += d1, idx += i1;
+            else l2 += st2, n2 += d2, idx += i2;
+            if (unsigned(l0 | l1 | l2) > 7u) {  // one of them left 0..7
                 left = true;
                 blk_ = nullptr;  // left the block: the next unit is found from the cell
-                done_ = (unsigned(c0) >= unsigned(m.ncell_[0])) | (unsigned(c1) >= unsigned(m.ncell_[1])) |
-                        (unsigned(c2) >= unsigned(m.ncell_[2]));
+                done_ = (unsigned(b0 + l0) >= unsigned(m.ncell_[0])) | (unsigned(b1 + l1) >= unsigned(m.ncell_[1])) |
+                        (unsigned(b2 + l2) >= unsigned(m.ncell_[2]));
             }
         } else {
             done_ = true;
@@ -278,7 +288,7 @@ int MajorantWalker::walk_block(F& f, uint64_t& visits) {
         // (f never touches the walker: the state is stored only when the loop stops.)
         if (got && !f(g0, g1, gb)) result = 1;
         if (result | left) {
-            cell_[0] = c0, cell_[1] = c1, cell_[2] = c2;
+            cell_[0] = b0 + l0, cell_[1] = b1 + l1, cell_[2] = b2 + l2;
             tnext_[0] = n0, tnext_[1] = n1, tnext_[2] = n2;
             tvalid_ = true;
             t_ = t, code_ = code, s0_ = s0, open_ = open, sb_ = sb;

@@ -118,7 +118,7 @@ public:
     // (single() only.) The next segment that quiet(t0, t1, bounds) does not consume: a
     // tracker skips the stretches without events in its predicate (no call per cell).
     template <class Quiet>
-    bool next_unquiet(Segment& seg, Stats& stats, Quiet&& quiet) {
+    NIMBUS_INLINE bool next_unquiet(Segment& seg, Stats& stats, Quiet&& quiet) {
         Track& tr = tracks_[0];
         bool got = false;
         if (tr.alive) {
