@@ -1,9 +1,7 @@
 // The VDB loader's own code (no OpenVDB): the layout scan, the reader process and its
 // mapped NanoVDB result.
 #include "vdb_loader.h"
-#include <algorithm>
 #include <cerrno>
-#include <cstdint>
 #include <climits>
 #include <cstring>
 #include <fcntl.h>
@@ -452,54 +450,6 @@ private:
     size_t n_;
 };
 
-// A grid moved out of the memfd into anonymous memory that may use huge pages. At a
-// production grid's scattered lookups (a tracker's tentative collisions lie voxels
-// apart) nearly every read misses the TLB with 4 KB pages; shared memory gets no huge
-// pages here, anonymous memory does (madvise). Copied chunk by chunk, each chunk's
-// memfd pages freed right after, so memory stays about one grid throughout.
-class AnonymousBytes : public GridBytes {
-public:
-    AnonymousBytes(void* base, size_t mapped, const void* p, size_t n) : base_(base), mapped_(mapped), p_(p), n_(n) {}
-    ~AnonymousBytes() override { munmap(base_, mapped_); }
-    AnonymousBytes(const AnonymousBytes&) = delete;
-    AnonymousBytes& operator=(const AnonymousBytes&) = delete;
-    const void* data() const override { return p_; }
-    size_t size() const override { return n_; }
-
-private:
-    void* base_;
-    size_t mapped_;
-    const void* p_;
-    size_t n_;
-};
-
-constexpr size_t kHugePage = size_t(2) << 20;
-constexpr size_t kMoveAtLeast = size_t(32) << 20;  // smaller grids stay in cache: not worth a copy
-
-// The memfd's grid at file offset `offset` (mapped at `src`) in anonymous memory, or null
-// (then the mapping is used as it is) where that memory cannot be had.
-std::shared_ptr<GridBytes> move_to_anonymous(int fd, off_t offset, const void* src, size_t n,
-                                             const BuildProgress* progress) {
-    if (n < kMoveAtLeast) return nullptr;
-    const size_t mapped = (n + 2 * kHugePage - 1) / kHugePage * kHugePage;
-    void* base = mmap(nullptr, mapped, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-    if (base == MAP_FAILED) return nullptr;
-    char* dst = reinterpret_cast<char*>((reinterpret_cast<uintptr_t>(base) + kHugePage - 1) & ~(kHugePage - 1));
-#ifdef MADV_HUGEPAGE
-    madvise(dst, n, MADV_HUGEPAGE);  // a hint: without huge pages the copy still works
-#endif
-    auto bytes = std::make_shared<AnonymousBytes>(base, mapped, dst, n);
-    constexpr size_t kChunk = size_t(32) << 20;  // a multiple of the page size, as the hole punched
-    for (size_t off = 0; off < n; off += kChunk) {
-        if (progress) progress->check();
-        const size_t len = std::min(kChunk, n - off);
-        std::memcpy(dst + off, static_cast<const char*>(src) + off, len);
-        fallocate(fd, FALLOC_FL_PUNCH_HOLE | FALLOC_FL_KEEP_SIZE, offset + off_t(off), off_t(len));
-    }
-    mprotect(dst, n, PROT_READ);  // the grid is immutable from here on
-    return bytes;
-}
-
 // Offset + count * size within [0, limit), overflow-safe.
 bool within(uint64_t offset, uint64_t count, uint64_t size, uint64_t limit) {
     if (offset > limit) return false;
@@ -586,9 +536,7 @@ GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_
         throw std::runtime_error(what + ": the reader returned a short result");
     void* p = mmap(nullptr, size_t(h.nano_bytes), PROT_READ, MAP_SHARED, res.fd, off_t(kContainedOffset));
     if (p == MAP_FAILED) throw std::runtime_error(what + ": cannot map the result: " + std::strerror(errno));
-    std::shared_ptr<GridBytes> bytes = std::make_shared<MappedBytes>(p, size_t(h.nano_bytes));  // unmaps on any throw
-    if (auto moved = move_to_anonymous(res.fd, off_t(kContainedOffset), p, size_t(h.nano_bytes), progress))
-        bytes = std::move(moved);  // the memfd's mapping goes with the last reference to it
+    auto bytes = std::make_shared<MappedBytes>(p, size_t(h.nano_bytes));  // unmaps on any throw below
     return grid_from_nano(std::move(bytes), h, grid_name, what);
 }
 

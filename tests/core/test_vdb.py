@@ -110,39 +110,3 @@ def test_nan_in_array_becomes_zero_with_warning(core):
     s = core.Session(scene([grid_volume(a)], res=(8, 8), world=(1, 1, 1)))
     assert any("1 NaN/Inf" in w for w in s.warnings)
 
-
-def _status(key):
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) * 1024 for line in f if line.startswith(key + ":"))
-
-
-def test_large_grid_moves_out_of_the_reader_memory_whole(core, tmp_path):
-    # Grids of 32 MB and more leave the reader's shared memory for anonymous memory (huge
-    # pages where the system has them), chunk by chunk, each chunk's shared pages freed
-    # once copied: the values are the file's, and the process' peak resident memory grows
-    # by about one copy of the grid, not two.
-    n = 224
-    x = np.linspace(0.0, 1.0, n, dtype=np.float32)
-    a = (0.2 + 0.5 * x[:, None, None] + 0.2 * x[None, :, None] * x[None, None, :]).astype(np.float32)
-    p = tmp_path / "large.vdb"
-    core.native.write_vdb(str(p), {"density": a}, np.eye(4))
-    vol = vdb_volume(p)
-    before_cache = core.native.grid_cache()
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")  # resets the peak resident size (VmHWM) to the current one
-    rss0 = _status("VmRSS")
-    sc = scene([vol])
-    loader = core.native.SceneLoader(sc)
-    assert loader.wait(120)
-    built = loader.scene()  # holds the grid
-    assert not built.errors
-    grown = _status("VmHWM") - rss0
-    cache = core.native.grid_cache()
-    pts = np.random.default_rng(4).random((2000, 3)).astype(np.float32) * (n - 1)
-    v = core.native.lookup(sc, 0, pts)  # the same grid, from the cache
-    assert cache["loads"] >= before_cache["loads"] + 1
-    bytes_ = cache["bytes"] - before_cache["bytes"]
-    assert bytes_ >= 32 << 20, bytes_
-    from scenes import trilinear
-    np.testing.assert_allclose(v, trilinear(a, pts), rtol=1e-5, atol=1e-6)
-    assert grown < 1.5 * bytes_, (grown, bytes_)
