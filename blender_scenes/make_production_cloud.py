@@ -28,6 +28,7 @@ REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(REPO / "addon"))
 import make_scenes  # noqa: E402
+from nimbus.bench import parse_dims  # noqa: E402  (one parser for --dims and the bench's --scale-dims)
 
 VERSION = "1"  # bump when the cloud or its scene changes
 DEFAULT_DIMS = (1024, 512, 1024)
@@ -137,16 +138,6 @@ def generate(dims=DEFAULT_DIMS, out=DEFAULT_OUT, workers=None, force=False, log=
             "dense_array_bytes": dense_bytes, "generate_seconds": t1 - t0, "write_seconds": t2 - t1,
             "vdb": str(p["vdb"]), "blend": str(p["blend"])}
     return write_blend(dims, out, info)
-
-
-def parse_dims(text):
-    try:
-        dims = tuple(int(v) for v in text.lower().split("x"))
-    except ValueError:
-        dims = ()
-    if len(dims) != 3 or min(dims) < 8:
-        raise argparse.ArgumentTypeError(f"dims must be XxYxZ with every side >= 8, not '{text}'")
-    return dims
 
 
 def main(argv=None):
