@@ -347,6 +347,14 @@ GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3]
         openvdb::tools::prune(tree, openvdb::zeroVal<V>());
     };
     std::shared_ptr<const GridBytes> bytes;
+    // The same steps for a scalar and a vector grid once its tree is filled.
+    auto finish = [&](auto& grid) {
+        if (progress) progress->check();
+        active_box(grid.tree(), h.lo, h.hi);
+        auto handle = to_nano(grid, nanovdb::HostBuffer());
+        h.nano_bytes = handle.size();
+        bytes = std::make_shared<HeapBytes>(std::move(handle));
+    };
     if (components == 1) {
         auto grid = openvdb::FloatGrid::create(0.0f);
         fill(grid->tree(), [&](size_t at) {
@@ -361,11 +369,7 @@ GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3]
             }
             return v;
         });
-        if (progress) progress->check();
-        active_box(grid->tree(), h.lo, h.hi);
-        auto handle = to_nano(*grid, nanovdb::HostBuffer());
-        h.nano_bytes = handle.size();
-        bytes = std::make_shared<HeapBytes>(std::move(handle));
+        finish(*grid);
     } else {
         auto grid = openvdb::Vec3SGrid::create(openvdb::Vec3s(0.0f));
         fill(grid->tree(), [&](size_t at) {
@@ -376,11 +380,7 @@ GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3]
             }
             return v;
         });
-        if (progress) progress->check();
-        active_box(grid->tree(), h.lo, h.hi);
-        auto handle = to_nano(*grid, nanovdb::HostBuffer());
-        h.nano_bytes = handle.size();
-        bytes = std::make_shared<HeapBytes>(std::move(handle));
+        finish(*grid);
     }
     return grid_from_nano(std::move(bytes), h, name, "grid '" + name + "'");
 }
