@@ -35,29 +35,9 @@ struct BoxAcc {
     }
 };
 
-// Active tiles of the internal nodes at one level whose value exceeds `clipping`, as whole boxes.
-template <class NodeT>
-void add_tiles(const NodeT* nodes, uint32_t count, float clipping, BoxAcc& acc, const BuildProgress* progress) {
-    constexpr int dim = int(NodeT::ChildNodeType::DIM);
-    for (uint32_t i = 0; i < count; ++i) {
-        if (progress && (i & 255) == 255) progress->check();
-        const NodeT& node = nodes[i];
-        const auto* data = node.data();
-        for (auto it = node.valueMask().beginOn(); it; ++it) {
-            const uint32_t n = *it;
-            if (node.childMask().isOn(n)) continue;
-            if (!(magnitude(data->getValue(n)) > clipping)) continue;
-            const nanovdb::Coord o = node.offsetToGlobalCoord(n);
-            acc.add(o, o + nanovdb::Coord(dim - 1));
-        }
-    }
-}
-
 template <class BuildT>
 IndexBox box_above_of(const nanovdb::NanoGrid<BuildT>& grid, float clipping, const BuildProgress* progress) {
     using TreeT = typename nanovdb::NanoGrid<BuildT>::TreeType;
-    using RootT = typename TreeT::RootType;
-    using UpperT = typename RootT::ChildNodeType;
     const TreeT& tree = grid.tree();
     BoxAcc acc;
     // Leaves: skipped where their statistics say nothing exceeds the clipping value; taken
@@ -85,15 +65,10 @@ IndexBox box_above_of(const nanovdb::NanoGrid<BuildT>& grid, float clipping, con
             }
         }
     }
-    if (const auto* lower = tree.getFirstLower()) add_tiles(lower, tree.nodeCount(1), clipping, acc, progress);
-    if (const auto* upper = tree.getFirstUpper()) add_tiles(upper, tree.nodeCount(2), clipping, acc, progress);
-    const RootT& root = tree.root();
-    for (uint32_t i = 0; i < root.tileCount(); ++i) {
-        const auto* tile = root.data()->tile(i);
-        if (!tile->isActive() || !(magnitude(tile->value) > clipping)) continue;
-        const nanovdb::Coord o = tile->origin();
-        acc.add(o, o + nanovdb::Coord(int(UpperT::DIM) - 1));
-    }
+    // Active tiles whose value exceeds the clipping value, as whole boxes.
+    for_each_tile(tree, [&](const nanovdb::Coord& o, int dim, const auto& v, bool active) {
+        if (active && magnitude(v) > clipping) acc.add(o, o + nanovdb::Coord(dim - 1));
+    }, progress);
     return acc.box();
 }
 

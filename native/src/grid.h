@@ -9,6 +9,7 @@
 #include <limits>
 #include <memory>
 #include <string>
+#include <type_traits>
 #include <vector>
 #include "progress.h"
 #include "vecmath.h"
@@ -143,6 +144,33 @@ private:
 };
 using ScalarReader = GridReader<float>;
 using VectorReader = GridReader<nanovdb::Vec3f>;
+
+// Every tile of a NanoVDB tree (the values of internal nodes and the root that are not
+// children): f(origin, dim, value, active) with dim 8 (lower nodes), 128 (upper nodes)
+// or 4096 (root). Leaves are not visited. `progress` (optional) is checked for cancel.
+template <class BuildT, class F>
+void for_each_tile(const nanovdb::NanoTree<BuildT>& tree, F&& f, const BuildProgress* progress = nullptr) {
+    auto level = [&](const auto* nodes, uint32_t count) {
+        using NodeT = std::remove_cv_t<std::remove_pointer_t<decltype(nodes)>>;
+        constexpr int dim = int(NodeT::ChildNodeType::DIM);
+        for (uint32_t i = 0; i < count; ++i) {
+            if (progress && (i & 255) == 255) progress->check();
+            const NodeT& node = nodes[i];
+            for (auto it = node.childMask().beginOff(); it; ++it) {
+                const uint32_t n = *it;
+                f(node.offsetToGlobalCoord(n), dim, node.data()->getValue(n), node.valueMask().isOn(n));
+            }
+        }
+    };
+    if (const auto* lower = tree.getFirstLower()) level(lower, tree.nodeCount(1));
+    if (const auto* upper = tree.getFirstUpper()) level(upper, tree.nodeCount(2));
+    const auto& root = tree.root();
+    using UpperT = typename std::remove_cv_t<std::remove_reference_t<decltype(root)>>::ChildNodeType;
+    for (uint32_t i = 0; i < root.tileCount(); ++i) {
+        const auto* tile = root.data()->tile(i);
+        if (!tile->isChild()) f(tile->origin(), int(UpperT::DIM), tile->value, bool(tile->isActive()));
+    }
+}
 
 // A grid with its own index -> world map.
 struct PlacedGrid {

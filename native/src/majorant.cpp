@@ -248,37 +248,16 @@ private:
 void TreeSource::walk(const BuildProgress* progress) {
     lo[0] = lo[1] = lo[2] = std::numeric_limits<int>::max();
     hi[0] = hi[1] = hi[2] = std::numeric_limits<int>::min();
-    const RootT& root = g_.tree().root();
-    const auto* rd = root.data();
+    // Tiles with a value > 0, active or not (a lookup reads a tile's value either way);
+    // those of 8^3 and 128^3 voxels are kept for the analysis (root tiles are left out).
     // (The loader makes the background 0; a non-zero background outside the support is
     // not bounded here: constant() does read it, inside the block grid.)
-    for (uint32_t t = 0; t < root.tileCount(); ++t) {
-        const auto* tile = rd->tile(t);
-        const Coord uo = tile->origin();
-        if (!tile->isChild()) {
-            if (tile->value > 0.0f) add_support(uo, 4096);
-            continue;
-        }
-        const UpperT* up = rd->getChild(tile);
-        for (uint32_t n = 0; n < 32768; ++n) {
-            const Coord lo_o(uo[0] + int(n >> 10) * 128, uo[1] + int((n >> 5) & 31) * 128, uo[2] + int(n & 31) * 128);
-            if (!up->data()->isChild(n)) {
-                if (up->data()->getValue(n) > 0.0f) add_support(lo_o, 128), tiles_.emplace_back(lo_o, 128);
-                continue;
-            }
-            const LowerT* low = up->data()->getChild(n);
-            for (uint32_t m = 0; m < 4096; ++m) {
-                const Coord lf(lo_o[0] + int(m >> 8) * 8, lo_o[1] + int((m >> 4) & 15) * 8, lo_o[2] + int(m & 15) * 8);
-                if (!low->data()->isChild(m)) {
-                    if (low->data()->getValue(m) > 0.0f) add_support(lf, 8), tiles_.emplace_back(lf, 8);
-                    continue;
-                }
-                const LeafT* leaf = low->data()->getChild(m);
-                const size_t i = size_t(leaf - first_);
-                if (i < nleaves_) origins_[i] = lf;
-            }
-        }
-    }
+    for_each_tile(g_.tree(), [&](const Coord& o, int dim, float v, bool) {
+        if (!(v > 0.0f)) return;
+        add_support(o, dim);
+        if (dim < 4096) tiles_.emplace_back(o, dim);
+    }, progress);
+    for (uint64_t i = 0; i < nleaves_; ++i) origins_[i] = first_[i].origin();
     // Leaves: the box of their voxels > 0 (lookups clamp at 0; a grid whose size is not a
     // multiple of 8 leaves zero voxels at its far faces).
     std::mutex mutex;

@@ -239,17 +239,9 @@ void value_range(const Grid& g, RGB& lo, RGB& hi, BuildProgress& progress) {
             if ((i & 1023) == 0) progress.check();
             for (uint32_t n = 0; n < 512; ++n) add(to_rgb(leaf[i].getValue(n)));
         }
-        const auto* lower = tree.getFirstLower();
-        for (uint32_t i = 0; i < tree.nodeCount(1); ++i)
-            for (auto it = lower[i].beginValueOn(); it; ++it) add(to_rgb(*it));
-        const auto* upper = tree.getFirstUpper();
-        for (uint32_t i = 0; i < tree.nodeCount(2); ++i)
-            for (auto it = upper[i].beginValueOn(); it; ++it) add(to_rgb(*it));
-        const auto& root = tree.root();
-        for (uint32_t i = 0; i < root.tileCount(); ++i) {
-            const auto* tile = root.data()->tile(i);
-            if (!tile->isChild() && tile->state) add(to_rgb(tile->value));
-        }
+        for_each_tile(tree, [&](const nanovdb::Coord&, int, const auto& v, bool active) {
+            if (active) add(to_rgb(v));
+        });
     };
     if (g.vector) scan(*g.vector, [](const nanovdb::Vec3f& v) { return RGB(v[0], v[1], v[2]); });
     else scan(*g.scalar, [](float v) { return RGB(v); });
