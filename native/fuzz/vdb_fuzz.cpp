@@ -85,7 +85,9 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
         if (!nimbus::vdb_value_type_usable(g.value_type, true)) continue;
         try {
             auto bytes = std::make_shared<HeapBytes>();
-            const nimbus::VdbGridHeader h = nimbus::read_vdb_grid_in_process(path, g.name, [&](uint64_t n) {
+            // Both encodings of scalar grids (grid by grid), as Blender's precision picks them.
+            const nimbus::Precision precision = i % 2 ? nimbus::Precision::Full : nimbus::Precision::Half;
+            const nimbus::VdbGridHeader h = nimbus::read_vdb_grid_in_process(path, g.name, precision, [&](uint64_t n) {
                 // 64 MB keeps executions fast; the loader takes what the grid needs.
                 if (n > (uint64_t(64) << 20)) throw std::bad_alloc();
                 return bytes->allocate(size_t(n));
@@ -93,8 +95,8 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
             nimbus::GridPtr grid = nimbus::grid_from_nano(bytes, h, g.name, "grid '" + g.name + "'");
             (void)grid->max_abs();
             (void)grid->box_above(0.0f);
-            if (grid->scalar) {
-                nimbus::ScalarReader r(*grid->scalar);
+            if (grid->is_scalar()) {
+                nimbus::ScalarReader r(*grid);
                 (void)r.trilinear(nimbus::Vec3(0.5f, 0.5f, 0.5f));
             } else {
                 nimbus::VectorReader r(*grid->vector);

@@ -17,6 +17,16 @@ float magnitude(const nanovdb::Vec3f& v) { return std::max(std::abs(v[0]), std::
 // the vectors of least and greatest length, and a length bounds every component.
 float stat_bound(float lo, float hi) { return std::max(std::abs(lo), std::abs(hi)); }
 float stat_bound(const nanovdb::Vec3f&, const nanovdb::Vec3f& hi) { return hi.length(); }
+// A bound of magnitude() over every value of a leaf. Float and vector leaves: from their
+// statistics. Fp16 leaves: from the range of their codes, [minimum, minimum + 65535 quantum]
+// (decoded as code * quantum + minimum), so no rounding of the quantised statistics can
+// make it smaller than a value.
+template <class LeafT>
+float leaf_bound(const LeafT& leaf) { return stat_bound(leaf.minimum(), leaf.maximum()); }
+float leaf_bound(const nanovdb::NanoLeaf<nanovdb::Fp16>& leaf) {
+    const auto* d = leaf.data();
+    return stat_bound(d->mMinimum, 65535.0f * d->mQuantum + d->mMinimum);
+}
 
 struct BoxAcc {
     int lo[3] = {INT_MAX, INT_MAX, INT_MAX}, hi[3] = {INT_MIN, INT_MIN, INT_MIN};
@@ -48,7 +58,7 @@ IndexBox box_above_of(const nanovdb::NanoGrid<BuildT>& grid, float clipping, con
             if (progress && (i & 4095) == 4095) progress->check();
             const auto& leaf = leaves[i];
             if (leaf.valueMask().isOff()) continue;
-            if (!(stat_bound(leaf.minimum(), leaf.maximum()) > clipping)) continue;
+            if (!(leaf_bound(leaf) > clipping)) continue;
             if constexpr (std::is_same<BuildT, float>::value) {
                 if (std::min(std::abs(leaf.minimum()), std::abs(leaf.maximum())) > clipping &&
                     (leaf.minimum() >= 0.0f) == (leaf.maximum() >= 0.0f)) {
@@ -76,14 +86,15 @@ IndexBox box_above_of(const nanovdb::NanoGrid<BuildT>& grid, float clipping, con
 
 float Grid::max_abs() const {
     if (active.empty()) return 0.0f;  // an empty tree has no statistics
-    if (scalar) return stat_bound(scalar->tree().root().minimum(), scalar->tree().root().maximum());
+    if (is_scalar())
+        return visit_scalar([](const auto& g) { return stat_bound(g.tree().root().minimum(), g.tree().root().maximum()); });
     if (vector) return stat_bound(vector->tree().root().minimum(), vector->tree().root().maximum());
     return 0.0f;
 }
 
 IndexBox Grid::box_above(float clipping, const BuildProgress* progress) const {
     if (active.empty()) return IndexBox();
-    if (scalar) return box_above_of(*scalar, clipping, progress);
+    if (is_scalar()) return visit_scalar([&](const auto& g) { return box_above_of(g, clipping, progress); });
     if (vector) return box_above_of(*vector, clipping, progress);
     return IndexBox();
 }

@@ -1,5 +1,5 @@
-// A grid as the hot loop reads it: one sparse NanoVDB grid (scalar float or
-// vector Vec3f), immutable and shared by everything that reads it (instances,
+// A grid as the hot loop reads it: one sparse NanoVDB grid (scalar: float, or 16-bit
+// quantised per leaf; vector: Vec3f), immutable and shared by everything that reads it (instances,
 // media, emitters; see GridCache). Memory follows the active voxels and tiles,
 // not the bounding box. Voxel centres sit at integer index coordinates
 // (OpenVDB's convention); lookups are in index space.
@@ -8,6 +8,7 @@
 #include <cstdint>
 #include <limits>
 #include <memory>
+#include <optional>
 #include <string>
 #include <type_traits>
 #include <vector>
@@ -17,7 +18,13 @@
 namespace nimbus {
 
 using NanoScalar = nanovdb::NanoGrid<float>;
+using NanoHalf = nanovdb::NanoGrid<nanovdb::Fp16>;
 using NanoVector = nanovdb::NanoGrid<nanovdb::Vec3f>;
+
+// How a scalar grid's leaves hold their values: Blender's Volume > Render > Precision, with
+// Cycles' conversion. Full: float. Half: NanoVDB's Fp16, 16-bit codes over each leaf's
+// [min, max] (half the bytes). Vector grids are always Vec3f (Cycles' too).
+enum class Precision : uint32_t { Full = 0, Half = 1 };
 
 // The bytes of one NanoVDB grid: a heap buffer, or the reader process' memfd mapped
 // here (no copy). Freed with the last Grid that uses it.
@@ -37,7 +44,8 @@ struct IndexBox {
 struct Grid {
     std::string name;
     std::shared_ptr<const GridBytes> bytes_;
-    const NanoScalar* scalar = nullptr;  // exactly one of scalar / vector is set
+    const NanoScalar* scalar = nullptr;  // exactly one of scalar / half / vector is set
+    const NanoHalf* half = nullptr;
     const NanoVector* vector = nullptr;
     Affine index_to_file;  // index -> file (object) space; arrays: index -> world
     uint64_t nonfinite_replaced = 0;  // NaN/Inf values found on load and set to 0
@@ -47,6 +55,14 @@ struct Grid {
 
     size_t bytes() const { return bytes_ ? bytes_->size() : 0; }
     bool is_vector() const { return vector != nullptr; }
+    bool is_scalar() const { return scalar || half; }
+    Precision precision() const { return half ? Precision::Half : Precision::Full; }
+    // f(the scalar NanoVDB grid), typed by its leaves' encoding; a scalar grid only.
+    template <class F>
+    decltype(auto) visit_scalar(F&& f) const {
+        if (half) return f(*half);
+        return f(*scalar);
+    }
     // Largest |value| (vectors: largest component) over the grid, from the root's statistics.
     float max_abs() const;
     // Box of the voxels whose |value| (any component) exceeds `clipping`: leaves are
@@ -76,10 +92,11 @@ struct Cell {
 // Reads one grid along a ray. It holds a NanoVDB accessor, whose cached path to the
 // last leaf makes the next lookup nearby cheap, so make one per ray (or thread) and
 // reuse it: it is a few pointers, built without touching the tree.
-template <class T>
+template <class BuildT>
 class GridReader {
 public:
-    using NanoGridT = nanovdb::NanoGrid<T>;
+    using NanoGridT = nanovdb::NanoGrid<BuildT>;
+    using T = typename NanoGridT::ValueType;  // float for Fp16 leaves (decoded on read)
     explicit GridReader(const NanoGridT& g) : acc_(g.tree().root()) {}
 
     T voxel(const nanovdb::Coord& ijk) const { return acc_.getValue(ijk); }
@@ -138,12 +155,32 @@ public:
     T nearest(Vec3 p) const { return acc_.getValue(Cell(p).c); }
 
 private:
-    nanovdb::DefaultReadAccessor<T> acc_;
+    nanovdb::DefaultReadAccessor<BuildT> acc_;
     mutable nanovdb::Coord last_{std::numeric_limits<int>::min()};
     mutable T last_v_[8];
 };
-using ScalarReader = GridReader<float>;
 using VectorReader = GridReader<nanovdb::Vec3f>;
+
+// Reads a scalar grid whatever its leaves' encoding: one branch per lookup, the same for
+// every lookup of a grid (so predicted).
+class ScalarReader {
+public:
+    explicit ScalarReader(const Grid& g) {
+        if (g.half) half_.emplace(*g.half);
+        else full_.emplace(*g.scalar);
+    }
+    float voxel(const nanovdb::Coord& ijk) const { return half_ ? half_->voxel(ijk) : full_->voxel(ijk); }
+    float trilinear(Vec3 p) const { return half_ ? half_->trilinear(p) : full_->trilinear(p); }
+    template <class F>
+    auto trilinear_of(Vec3 p, F&& f) const -> decltype(f(0.0f)) {
+        return half_ ? half_->trilinear_of(p, f) : full_->trilinear_of(p, f);
+    }
+    float nearest(Vec3 p) const { return half_ ? half_->nearest(p) : full_->nearest(p); }
+
+private:
+    std::optional<GridReader<float>> full_;
+    std::optional<GridReader<nanovdb::Fp16>> half_;
+};
 
 // Every tile of a NanoVDB tree (the values of internal nodes and the root that are not
 // children): f(origin, dim, value, active) with dim 8 (lower nodes), 128 (upper nodes)
@@ -192,10 +229,10 @@ IndexBox domain_box(const std::vector<PlacedGrid>& grids, const Affine& mask_ind
 // A grid from a dense block of index-space values starting at `lo` (x stride sx ...),
 // as the add-on's arrays give it: zero voxels stay inactive, NaN/Inf and negative
 // values are set to 0 and counted. components = 3: values are vectors (x, y, z
-// consecutive per voxel), giving a vector grid.
+// consecutive per voxel), giving a vector grid; `precision` encodes a scalar grid.
 GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3], const float* values, size_t sx,
                         size_t sy, size_t sz, const Affine& index_to_world, int components = 1,
-                        const BuildProgress* progress = nullptr);
+                        const BuildProgress* progress = nullptr, Precision precision = Precision::Full);
 
 struct GridInfo {
     std::string name, type;
@@ -206,15 +243,16 @@ struct GridInfo {
 // VDB I/O (vdb_io.cpp, vdb_loader.cpp). Errors are std::runtime_error with one message
 // for the user naming the file (and grid) and the fault.
 // A grid of a VDB file, loaded once per process: a cache keyed on the resolved path,
-// the file's size and modification time and the grid name returns the same Grid to
-// every caller while any of them holds it (a changed file is read again). Scalar grids
-// (float, double, int32, int64, bool, mask) become float grids, vector grids Vec3f
-// grids; active tiles stay tiles. OpenVDB reads the file in a separate reader process,
+// the file's size and modification time, the grid name and the precision returns the
+// same Grid to every caller while any of them holds it (a changed file is read again).
+// Scalar grids (float, double, int32, int64, bool, mask) become float grids (or Fp16 at
+// Precision::Half), vector grids Vec3f grids; active tiles stay tiles. OpenVDB reads the file in a separate reader process,
 // so a fault inside OpenVDB on a corrupt file becomes an error here; `progress`
 // (optional) is polled for cancel while it runs (the reader is killed and Cancelled
 // thrown). Negative scalar voxels are set to 0 and counted in Grid::negative_voxels,
 // NaN/Inf values in nonfinite_replaced; the background becomes 0.
-GridPtr load_vdb_grid(const std::string& path, const std::string& grid_name, const BuildProgress* progress = nullptr);
+GridPtr load_vdb_grid(const std::string& path, const std::string& grid_name, Precision precision,
+                      const BuildProgress* progress = nullptr);
 // Grids loaded so far and still held (for tests and reports): count and bytes.
 struct GridCacheStats {
     size_t grids = 0, bytes = 0;

@@ -1,7 +1,8 @@
 // load_vdb_grid's process-wide cache (grid.h): one Grid per (file, grid) while anything
 // holds it. A key resolves the path and carries what changes when the file is rewritten:
 // its inode, size, modification and change times (ns), and a hash of its first and last
-// 64 KiB (a rewrite within the file system's timestamp granularity keeps the times).
+// 64 KiB (a rewrite within the file system's timestamp granularity keeps the times); and the
+// precision the grid is held at.
 #include <sys/stat.h>
 #include <fcntl.h>
 #include <unistd.h>
@@ -21,11 +22,12 @@ namespace {
 
 struct Key {
     std::string path, grid;
+    Precision precision = Precision::Full;  // one file's grid at two precisions is two grids
     uint64_t dev = 0, ino = 0, size = 0, hash = 0;
     int64_t mtime_ns = 0, ctime_ns = 0;
     bool operator<(const Key& o) const {
-        return std::tie(path, grid, dev, ino, size, mtime_ns, ctime_ns, hash) <
-               std::tie(o.path, o.grid, o.dev, o.ino, o.size, o.mtime_ns, o.ctime_ns, o.hash);
+        return std::tie(path, grid, precision, dev, ino, size, mtime_ns, ctime_ns, hash) <
+               std::tie(o.path, o.grid, o.precision, o.dev, o.ino, o.size, o.mtime_ns, o.ctime_ns, o.hash);
     }
 };
 
@@ -91,10 +93,12 @@ bool make_key(const std::string& path, const std::string& grid, Key& key) {
 
 }  // namespace
 
-GridPtr load_vdb_grid(const std::string& path, const std::string& grid_name, const BuildProgress* progress) {
+GridPtr load_vdb_grid(const std::string& path, const std::string& grid_name, Precision precision,
+                      const BuildProgress* progress) {
     if (progress) progress->check();
     Key key;
-    if (!make_key(path, grid_name, key)) return load_vdb_grid_uncached(path, grid_name, progress);  // throws why
+    key.precision = precision;
+    if (!make_key(path, grid_name, key)) return load_vdb_grid_uncached(path, grid_name, precision, progress);  // throws why
     Cache& c = cache();
     std::shared_ptr<std::mutex> loading;
     {
@@ -124,7 +128,7 @@ GridPtr load_vdb_grid(const std::string& path, const std::string& grid_name, con
                 return g;
             }
     }
-    GridPtr g = load_vdb_grid_uncached(path, grid_name, progress);
+    GridPtr g = load_vdb_grid_uncached(path, grid_name, precision, progress);
     std::lock_guard<std::mutex> lock(c.mutex);
     ++c.loads;
     Entry& e = c.entries[key];

@@ -35,11 +35,6 @@ namespace nimbus {
 namespace {
 
 using Coord = nanovdb::Coord;
-using LeafT = nanovdb::NanoLeaf<float>;
-using LowerT = nanovdb::NanoLower<float>;
-using UpperT = nanovdb::NanoUpper<float>;
-using RootT = nanovdb::NanoRoot<float>;
-using Acc = nanovdb::DefaultReadAccessor<float>;
 
 constexpr size_t kMinBudget = size_t(16) << 10;  // small grids may always use this much
 constexpr size_t kBoxBudget = size_t(1) << 20;   // a domain box has no grid to measure against
@@ -105,8 +100,9 @@ void parallel_for(size_t n, size_t chunk, const BuildProgress* progress, F&& f) 
 }
 
 // The 9^3 voxels a region's cells read: its own 8^3 and the +1 faces of its neighbours.
+template <class Acc>
 void region_values(const Acc& acc, const Coord& r, float v[9][9][9]) {
-    if (const LeafT* L = acc.probeLeaf(r)) {
+    if (const auto* L = acc.probeLeaf(r)) {
         for (int i = 0; i < 512; ++i) v[i >> 6][(i >> 3) & 7][i & 7] = L->getValue(i);
     } else {
         const float c = acc.getValue(r);
@@ -118,7 +114,7 @@ void region_values(const Acc& acc, const Coord& r, float v[9][9][9]) {
         const int dx = e >> 2, dy = (e >> 1) & 1, dz = e & 1;
         const Coord n(r[0] + 8 * dx, r[1] + 8 * dy, r[2] + 8 * dz);
         const int x0 = dx ? 8 : 0, x1 = dx ? 9 : 8, y0 = dy ? 8 : 0, y1 = dy ? 9 : 8, z0 = dz ? 8 : 0, z1 = dz ? 9 : 8;
-        if (const LeafT* N = acc.probeLeaf(n)) {
+        if (const auto* N = acc.probeLeaf(n)) {
             for (int x = x0; x < x1; ++x)
                 for (int y = y0; y < y1; ++y)
                     for (int z = z0; z < z1; ++z) v[x][y][z] = N->getValue(((x & 7) << 6) | ((y & 7) << 3) | (z & 7));
@@ -184,14 +180,23 @@ struct Candidate {
     double cost = 0, bytes = 0;
 };
 
-// The grid, as the builder reads it.
+// The grid, as the builder reads it (BuildT: the leaves' encoding, float or Fp16; every
+// bound comes from decoded values, as lookups read them).
+template <class BuildT>
 class TreeSource {
 public:
+    using GridT = nanovdb::NanoGrid<BuildT>;
+    using LeafT = nanovdb::NanoLeaf<BuildT>;
+    using LowerT = nanovdb::NanoLower<BuildT>;
+    using UpperT = nanovdb::NanoUpper<BuildT>;
+    using RootT = nanovdb::NanoRoot<BuildT>;
+    using Acc = nanovdb::DefaultReadAccessor<BuildT>;
+
     static constexpr int border = 1;
     int lo[3] = {0, 0, 0}, hi[3] = {-1, -1, -1};  // support: the box of voxels > 0
     int64_t box_lo[3] = {0, 0, 0}, box_hi[3] = {0, 0, 0};  // data box [lo - 1, hi + 1)
 
-    TreeSource(const NanoScalar& g, const BuildProgress* progress) : g_(g) {
+    TreeSource(const GridT& g, const BuildProgress* progress) : g_(g) {
         const auto& tree = g.tree();
         nleaves_ = tree.nodeCount(0);
         first_ = nleaves_ ? tree.getFirstLeaf() : nullptr;
@@ -235,7 +240,7 @@ private:
         return clamp0(b);
     }
 
-    const NanoScalar& g_;
+    const GridT& g_;
     const LeafT* first_ = nullptr;
     uint64_t nleaves_ = 0;
     std::vector<Coord> origins_;                // per leaf (by index)
@@ -245,7 +250,8 @@ private:
     std::unordered_map<uint64_t, DensityBounds> r8_extra_;
 };
 
-void TreeSource::walk(const BuildProgress* progress) {
+template <class BuildT>
+void TreeSource<BuildT>::walk(const BuildProgress* progress) {
     lo[0] = lo[1] = lo[2] = std::numeric_limits<int>::max();
     hi[0] = hi[1] = hi[2] = std::numeric_limits<int>::min();
     // Tiles with a value > 0, active or not (a lookup reads a tile's value either way);
@@ -281,7 +287,8 @@ void TreeSource::walk(const BuildProgress* progress) {
     if (lo[0] > hi[0] || lo[1] > hi[1] || lo[2] > hi[2]) lo[0] = lo[1] = lo[2] = 0, hi[0] = hi[1] = hi[2] = -1;
 }
 
-void TreeSource::analyze(int g, std::vector<Candidate>& cands, const BuildProgress* progress) {
+template <class BuildT>
+void TreeSource<BuildT>::analyze(int g, std::vector<Candidate>& cands, const BuildProgress* progress) {
     // Non-leaf regions whose +1 border reads a leaf: the -x/-y/-z neighbours of leaves;
     // and those at a tile's faces (where cells may read another value: the tile's regions
     // at its faces and the -x/-y/-z neighbours; a tile's interior is exact, no cost).
@@ -407,7 +414,8 @@ void TreeSource::analyze(int g, std::vector<Candidate>& cands, const BuildProgre
         }
 }
 
-void TreeSource::analyze_coarse(std::vector<Candidate>& cands) const {
+template <class BuildT>
+void TreeSource<BuildT>::analyze_coarse(std::vector<Candidate>& cands) const {
     // Cells of 16, 32, ... voxels: sorted (cell, bound) lists reduced level by level.
     struct KB {
         int x, y, z;
@@ -445,7 +453,8 @@ void TreeSource::analyze_coarse(std::vector<Candidate>& cands) const {
     }
 }
 
-bool TreeSource::constant(const int64_t a[3], const int64_t b[3], float& v) const {
+template <class BuildT>
+bool TreeSource<BuildT>::constant(const int64_t a[3], const int64_t b[3], float& v) const {
     bool have = false;
     auto add = [&](float x) {
         if (!have) return have = true, v = x, true;
@@ -506,7 +515,8 @@ bool TreeSource::constant(const int64_t a[3], const int64_t b[3], float& v) cons
     return true;
 }
 
-void TreeSource::block_cells(const Acc& acc, int C, const int64_t blo[3], DensityBounds* out) const {
+template <class BuildT>
+void TreeSource<BuildT>::block_cells(const Acc& acc, int C, const int64_t blo[3], DensityBounds* out) const {
     if (C < 8) {
         float v[9][9][9];
         DensityBounds cells[512];
@@ -843,8 +853,13 @@ void Majorants::finish_stats() {
             }
 }
 
-Majorants::Majorants(const NanoScalar& grid, const MajorantParams& p) {
-    TreeSource src(grid, p.progress);
+Majorants::Majorants(const Grid& grid, const MajorantParams& p) {
+    grid.visit_scalar([&](const auto& g) { from_tree(g, p); });
+}
+
+template <class BuildT>
+void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantParams& p) {
+    TreeSource<BuildT> src(grid, p.progress);
     if (src.empty()) return;
     int64_t ext = 0;
     for (int a = 0; a < 3; ++a) ext = std::max<int64_t>(ext, int64_t(src.hi[a]) - src.lo[a] + 2);

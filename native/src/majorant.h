@@ -50,8 +50,8 @@ public:
     static constexpr int kMaxDepth = 16;
 
     Majorants() = default;
-    // Bounds of trilinear lookups of `grid` (values are >= 0; lookups are clamped at 0).
-    Majorants(const NanoScalar& grid, const MajorantParams& p);
+    // Bounds of trilinear lookups of scalar `grid` (values are >= 0; lookups are clamped at 0).
+    Majorants(const Grid& grid, const MajorantParams& p);
     // A domain: `value` on the cells of `box` (nearest reads), 0 elsewhere.
     Majorants(const IndexBox& box, float value, const MajorantParams& p);
 
@@ -107,6 +107,8 @@ private:
     friend class MajorantWalker;
     template <class Source>
     void build(const Source& src, int cell, const BuildProgress* progress);
+    template <class BuildT>
+    void from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantParams& p);
     void finish_stats();
     DensityBounds cell_bounds(const Block& blk, int c) const {
         return decode(blk.b.dmin, blk.b.dmax, exact_[size_t(blk.cells) >> 9], codes_[size_t(blk.cells) + c]);

@@ -161,6 +161,8 @@ struct VolumeDesc {
     float clipping = 0.001f;
     int padding = 1;
     float emission_rate = 1.0f;  // tentative collisions per voxel where it emits
+    Precision precision = Precision::Full;  // of the scalar grids
+    bool variable = false;                  // "variable" was asked for (read at half)
     bool needs_domain() const {
         return !shader.domain_emission.is_zero() ||
                std::any_of(shader.media.begin(), shader.media.end(), [](const MediumSpec& m) { return m.grid.empty(); });
@@ -179,6 +181,9 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
     v.clipping = float(d.number("clipping"));
     v.padding = int(d.integer("padding"));
     v.emission_rate = float(d.number("emission_rate"));
+    const std::string precision = d.str("precision");
+    v.variable = precision == "variable";
+    v.precision = precision == "full" ? Precision::Full : Precision::Half;
     for (const MediumSpec& m : v.shader.media) push_unique(v.grid_names, m.grid);
     for (const MediumSpec& m : v.shader.media) push_unique(v.colour_grids, m.colour_grid);
     for (const BlackbodySpec& b : v.shader.blackbody) push_unique(v.grid_names, b.grid);
@@ -244,7 +249,7 @@ void value_range(const Grid& g, RGB& lo, RGB& hi, BuildProgress& progress) {
         });
     };
     if (g.vector) scan(*g.vector, [](const nanovdb::Vec3f& v) { return RGB(v[0], v[1], v[2]); });
-    else scan(*g.scalar, [](float v) { return RGB(v); });
+    else g.visit_scalar([&](const auto& s) { scan(s, [](float v) { return RGB(v); }); });
 }
 
 // A Color Attribute medium: the colour grid, the map into its index space and the
@@ -299,16 +304,20 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
         progress.set(std::min(f1, f0 + (f1 - f0) * double(step++) / double(steps)), s);
     };
     const auto load_t0 = std::chrono::steady_clock::now();
+    if (v.variable)
+        warnings.push_back(what + ": Variable precision (variable-bit quantisation) is not supported; its grids "
+                           "are held at Half precision (16 bits per voxel), so they take more memory than Cycles' "
+                           "and may differ from its image within the quantisation");
     if (v.from_file) {
         if (!finite(v.object_to_world)) fail("its object matrix is not finite");
         auto load = [&](const std::string& g, const std::string& role) {
             stage("loading '" + v.name + "' (" + role + "'" + g + "')");
-            GridPtr grid = load_vdb_grid(v.filepath, g, &progress);
+            GridPtr grid = load_vdb_grid(v.filepath, g, v.precision, &progress);
             return Placed{grid, v.object_to_world * grid->index_to_file};
         };
         for (const std::string& g : v.grid_names) {
             Placed p = load(g, "grid ");
-            if (!p.grid->scalar) {
+            if (!p.grid->is_scalar()) {
                 check_vdb_grid_type(v.filepath, g, false);  // says what the grid holds
                 fail("grid '" + g + "' in '" + v.filepath + "' holds vectors; a density needs a scalar grid");
             }
@@ -334,7 +343,7 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
             const int n[3] = {int(a.shape[0]), int(a.shape[1]), int(a.shape[2])};
             if (!finite(it->second->index_to_world)) fail("grid '" + g + "' has a non-finite index_to_world matrix");
             GridPtr grid = grid_from_dense(g, it->second->index_min, n, a.data, size_t(n[1]) * n[2], size_t(n[2]), 1,
-                                           it->second->index_to_world, 1, &progress);
+                                           it->second->index_to_world, 1, &progress, v.precision);
             return Placed{grid, it->second->index_to_world};
         };
         for (const std::string& g : v.grid_names) grids[g] = grid_of(g, "grid");

@@ -167,6 +167,9 @@ std::vector<KindSpec> make_schema() {
         num("density_scale", 1, -big, big, "Cycles' object density factor: scales every closure's weight"),
         num("clipping", 0.001, -big, big, "values at or below this do not make the domain (Volume render clipping)"),
         integer("padding", 1, 0, 8, "domain dilation in voxels", "padding"),
+        choice("precision", "full", {"full", "half", "variable"},
+               "scalar grids' storage (Volume render precision): float, or 16-bit codes per leaf as Cycles' "
+               "Half; variable is held at half", "precision"),
         num("emission_rate", 1, 0.01, 1000, "tentative collisions per voxel, at least, where it emits",
             "emission rate"),
         in_words(object("shader", KeyType::ClosureList, "", "closures (as Add/Mix Shader combine them)"),

@@ -84,28 +84,26 @@ private:
     nanovdb::GridHandle<nanovdb::HostBuffer> handle_;
 };
 
-template <class GridT>
-struct NanoBuild;
-template <>
-struct NanoBuild<openvdb::FloatGrid> {
-    using type = float;
-};
-template <>
-struct NanoBuild<openvdb::Vec3SGrid> {
-    using type = nanovdb::Vec3f;
-};
-
-// OpenVDB grid -> NanoVDB in a buffer of BufferT (statistics for majorants, no checksum).
-template <class BufferT, class GridT>
+// OpenVDB grid -> NanoVDB in a buffer of BufferT (statistics for majorants, no checksum):
+// NanoBuildT float or Fp16 for a float grid (as Cycles converts at Full and Half
+// precision), Vec3f for a vector grid.
+template <class NanoBuildT, class BufferT, class GridT>
 nanovdb::GridHandle<BufferT> to_nano(const GridT& grid, const BufferT& allocator) {
     using OpenBuildT = typename GridT::ValueType;
-    using NanoBuildT = typename NanoBuild<GridT>::type;
     nanovdb::OpenToNanoVDB<OpenBuildT, NanoBuildT, nanovdb::AbsDiff, BufferT> convert;
     // An empty tree has no statistics (and NanoVDB warns on stderr about one).
     const nanovdb::StatsMode stats = grid.tree().hasActiveTiles() || grid.tree().activeLeafVoxelCount() > 0
                                          ? nanovdb::StatsMode::All
                                          : nanovdb::StatsMode::Disable;
     return convert(grid, stats, nanovdb::ChecksumMode::Disable, 0, allocator);
+}
+template <class BufferT>
+nanovdb::GridHandle<BufferT> to_nano(const openvdb::FloatGrid& grid, Precision precision, const BufferT& allocator) {
+    return precision == Precision::Half ? to_nano<nanovdb::Fp16>(grid, allocator) : to_nano<float>(grid, allocator);
+}
+template <class BufferT>
+nanovdb::GridHandle<BufferT> to_nano(const openvdb::Vec3SGrid& grid, Precision, const BufferT& allocator) {
+    return to_nano<nanovdb::Vec3f>(grid, allocator);
 }
 
 bool finite_value(float v) { return std::isfinite(v); }
@@ -205,7 +203,7 @@ void active_box(const TreeT& tree, int32_t lo[3], int32_t hi[3]) {
 
 }  // namespace
 
-VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::string& grid_name,
+VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::string& grid_name, Precision precision,
                                        const std::function<void*(uint64_t bytes)>& alloc) {
     init_openvdb();
     const std::string what = "grid '" + grid_name + "' in '" + path + "'";
@@ -275,7 +273,8 @@ VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::strin
         clean_tree(grid.tree(), h.nonfinite, h.negative);
         active_box(grid.tree(), h.lo, h.hi);
         h.components = components;
-        auto handle = to_nano(grid, CallerBuffer(a));
+        h.precision = components == 1 ? uint32_t(precision) : 0;
+        auto handle = to_nano(grid, precision, CallerBuffer(a));
         h.nano_bytes = handle.size();
     };
     if (scalar) finish(*scalar, 1);
@@ -283,10 +282,10 @@ VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::strin
     return h;
 }
 
-void read_grid_into(int fd, const std::string& path, const std::string& grid_name) {
+void read_grid_into(int fd, const std::string& path, const std::string& grid_name, Precision precision) {
     void* mapped = nullptr;
     uint64_t mapped_bytes = 0;
-    const VdbGridHeader h = read_vdb_grid_in_process(path, grid_name, [&](uint64_t bytes) -> void* {
+    const VdbGridHeader h = read_vdb_grid_in_process(path, grid_name, precision, [&](uint64_t bytes) -> void* {
         if (mapped) throw std::logic_error("the reader allocates one NanoVDB buffer");
         if (ftruncate(fd, off_t(kContainedOffset + bytes)) != 0) throw std::bad_alloc();
         void* p = mmap(nullptr, bytes, PROT_READ | PROT_WRITE, MAP_SHARED, fd, off_t(kContainedOffset));
@@ -303,7 +302,7 @@ void read_grid_into(int fd, const std::string& path, const std::string& grid_nam
 
 GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3], const float* values, size_t sx,
                         size_t sy, size_t sz, const Affine& index_to_world, int components,
-                        const BuildProgress* progress) {
+                        const BuildProgress* progress, Precision precision) {
     if (components != 1 && components != 3)
         throw std::invalid_argument("grid_from_dense: components must be 1 or 3");
     for (int a = 0; a < 3; ++a)
@@ -351,7 +350,8 @@ GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3]
     auto finish = [&](auto& grid) {
         if (progress) progress->check();
         active_box(grid.tree(), h.lo, h.hi);
-        auto handle = to_nano(grid, nanovdb::HostBuffer());
+        h.precision = components == 1 ? uint32_t(precision) : 0;
+        auto handle = to_nano(grid, precision, nanovdb::HostBuffer());
         h.nano_bytes = handle.size();
         bytes = std::make_shared<HeapBytes>(std::move(handle));
     };

@@ -217,6 +217,14 @@ VdbLayout scan_vdb_file(const std::string& path) {
     return out;
 }
 
+const char* precision_word(Precision p) { return p == Precision::Half ? "half" : "full"; }
+
+bool precision_from_word(const std::string& w, Precision& p) {
+    if (w == "full") return p = Precision::Full, true;
+    if (w == "half") return p = Precision::Half, true;
+    return false;
+}
+
 bool vdb_value_type_usable(const std::string& t, bool colour) {
     if (t == "float" || t == "double" || t == "int32" || t == "int64" || t == "bool" || t == "mask") return true;
     return colour && (t == "vec3s" || t == "vec3d" || t == "vec3i");
@@ -470,7 +478,7 @@ const NanoT* checked_grid(const void* data, uint64_t bytes, const std::string& w
     const auto* g = static_cast<const nanovdb::GridData*>(data);
     if (g->mMagic != NANOVDB_MAGIC_NUMBER) throw bad("no NanoVDB magic number");
     if (g->mVersion.getMajor() != NANOVDB_MAJOR_VERSION_NUMBER) throw bad("NanoVDB version " + std::string(g->mVersion.c_str()));
-    if (g->mGridType != nanovdb::mapToGridType<typename NanoT::ValueType>()) throw bad("unexpected value type");
+    if (g->mGridType != nanovdb::mapToGridType<typename NanoT::BuildType>()) throw bad("unexpected value type");
     if (g->mGridCount != 1 || g->mGridIndex != 0 || g->mGridSize != bytes) throw bad("size or count");
     const auto* grid = static_cast<const NanoT*>(data);
     const auto* tree = grid->tree().data();
@@ -496,8 +504,10 @@ GridPtr grid_from_nano(std::shared_ptr<const GridBytes> bytes, const VdbGridHead
     if (!bytes || bytes->size() < h.nano_bytes) throw std::runtime_error(what + ": the reader returned a short result");
     auto grid = std::make_shared<Grid>();
     grid->name = name;
-    if (h.components == 1)
+    if (h.components == 1 && h.precision == uint32_t(Precision::Full))
         grid->scalar = checked_grid<NanoScalar>(bytes->data(), h.nano_bytes, what);
+    else if (h.components == 1 && h.precision == uint32_t(Precision::Half))
+        grid->half = checked_grid<NanoHalf>(bytes->data(), h.nano_bytes, what);
     else if (h.components == 3)
         grid->vector = checked_grid<NanoVector>(bytes->data(), h.nano_bytes, what);
     else
@@ -514,7 +524,8 @@ GridPtr grid_from_nano(std::shared_ptr<const GridBytes> bytes, const VdbGridHead
     return grid;
 }
 
-GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_name, const BuildProgress* progress) {
+GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_name, Precision precision,
+                               const BuildProgress* progress) {
     if (progress) progress->check();
     // What can be checked without OpenVDB is checked here, in this process.
     const VdbLayout layout = scan_vdb_file_with_offsets(path);
@@ -528,7 +539,7 @@ GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_
     // sizes it reads) ends the child, not the host.
     const std::string what = "cannot read grid '" + grid_name + "' from VDB file '" + path + "'";
     ContainedResult res;
-    run_contained_reader(what, {path, grid_name}, progress, res);
+    run_contained_reader(what, {path, grid_name, precision_word(precision)}, progress, res);
     VdbGridHeader h;
     if (pread(res.fd, &h, sizeof h, off_t(kContainedInfo)) != ssize_t(sizeof h) || h.magic != kVdbHeaderMagic)
         throw std::runtime_error(what + ": the reader returned no result");

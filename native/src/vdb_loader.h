@@ -50,7 +50,8 @@ bool vdb_value_type_usable(const std::string& value_type, bool colour);
 // What the reader reports beside the NanoVDB grid (the memfd's header at kContainedInfo).
 struct VdbGridHeader {
     uint32_t magic = 0;                 // kVdbHeaderMagic once written
-    uint32_t components = 0;            // 1: a float grid, 3: a Vec3f grid
+    uint32_t components = 0;            // 1: a scalar grid, 3: a Vec3f grid
+    uint32_t precision = 0;             // a scalar grid's Precision (0 float, 1 Fp16)
     double index_to_file[12] = {};      // rows of the 3x4 affine map
     uint64_t nonfinite = 0;             // NaN/Inf values (voxels and tiles, once each) set to 0
     uint64_t negative = 0;              // negative scalar values (voxels and tiles) set to 0
@@ -61,22 +62,23 @@ struct VdbGridHeader {
 constexpr uint32_t kVdbHeaderMagic = 0x4e564748;  // "NVGH"
 
 // Reads one grid with OpenVDB in this process (vdb_io.cpp) and converts it to one NanoVDB
-// grid (scalar types to float, vectors to Vec3f; NaN/Inf and negative scalars set to 0 and
+// grid (scalar types to float, or Fp16 at Precision::Half; vectors to Vec3f; NaN/Inf and negative scalars set to 0 and
 // counted; inactive values and the background 0; active tiles stay tiles), built in the
 // memory `alloc(bytes)` returns (32-byte aligned, at least `bytes`; it may throw
 // std::bad_alloc to refuse). Throws std::runtime_error for faults OpenVDB reports and for
 // value types Nimbus does not read; a file OpenVDB does not check may crash it.
-VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::string& grid_name,
+VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::string& grid_name, Precision precision,
                                        const std::function<void*(uint64_t bytes)>& alloc);
 
 // The Grid over a NanoVDB buffer a reader produced (vdb_loader.cpp): checks the buffer
-// (magic, version, float or Vec3f as `header` says, sizes within `bytes`) and throws
+// (magic, version, float, Fp16 or Vec3f as `header` says, sizes within `bytes`) and throws
 // std::runtime_error("<what>: ...") if it is not a grid the header describes.
 GridPtr grid_from_nano(std::shared_ptr<const GridBytes> bytes, const VdbGridHeader& header, const std::string& name,
                        const std::string& what);
 
 // load_vdb_grid without the cache (vdb_loader.cpp): scan, reader process, mapped result.
-GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_name, const BuildProgress* progress);
+GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_name, Precision precision,
+                               const BuildProgress* progress);
 
 // Throws the message a grid of the wrong kind gives ("grid 'g' in 'p' holds vec3s values; a
 // density needs a scalar grid (...)", or "... a colour needs a vector or scalar grid"), or
@@ -127,6 +129,9 @@ void run_contained_reader(const std::string& what, const std::vector<std::string
                           ContainedResult& result);
 // The reader's work (vdb_io.cpp): grid `grid_name` of `path` as one NanoVDB grid into memfd
 // `fd` (VdbGridHeader at kContainedInfo, the grid at kContainedOffset).
-void read_grid_into(int fd, const std::string& path, const std::string& grid_name);
+void read_grid_into(int fd, const std::string& path, const std::string& grid_name, Precision precision);
+// The reader's command-line word for a precision ("full", "half"), and back (false: unknown).
+const char* precision_word(Precision p);
+bool precision_from_word(const std::string& w, Precision& p);
 
 }  // namespace nimbus

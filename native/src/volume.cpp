@@ -136,7 +136,7 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
     if (it != cache.built.end()) {
         v.majorants = it->second;
     } else {
-        v.majorants = v.grid ? std::make_shared<const Majorants>(*v.grid->scalar, p)
+        v.majorants = v.grid ? std::make_shared<const Majorants>(*v.grid, p)
                              : std::make_shared<const Majorants>(v.box, 1.0f, p);
         cache.built[key] = v.majorants;
     }

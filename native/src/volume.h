@@ -98,8 +98,8 @@ struct Volume {
 class VolumeReader {
 public:
     explicit VolumeReader(const Volume& v) : v_(&v) {
-        if (v.grid && v.grid->scalar) d_.emplace(*v.grid->scalar);
-        if (v.colour && v.colour->scalar) cs_.emplace(*v.colour->scalar);
+        if (v.grid && v.grid->is_scalar()) d_.emplace(*v.grid);
+        if (v.colour && v.colour->is_scalar()) cs_.emplace(*v.colour);
         if (v.colour && v.colour->vector) cv_.emplace(*v.colour->vector);
     }
 

@@ -279,3 +279,27 @@ def test_internal_error_is_reported_and_image_written(tmp_path):
     """, 'dict(errors=nimbus_engine.LAST_RENDER.get("errors"))', out))
     assert any("simulated failure" in e for e in r["errors"]), r
     assert out.is_file()
+
+
+def test_volume_precision_is_exported_and_halves_the_grid(tmp_path):
+    # Volume > Render > Precision reaches the core (Blender's default is Half, as Cycles
+    # then holds the grid in 16 bits); a Full volume holds a float grid, with more bytes.
+    r = run_bpy_json(bpy_script(f"""
+        from nimbus import core
+        from nimbus.export import export_scene
+        from nimbus.engine import render_settings
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / "cloud.blend")!r})
+        scene = bpy.context.scene
+        vol = next(o for o in scene.objects if o.type == "VOLUME").data
+        out = {{"default": vol.render.precision}}
+        for p in ("HALF", "FULL"):
+            vol.render.precision = p
+            desc, _ = export_scene(bpy.context.evaluated_depsgraph_get(), render_settings(scene))
+            s = core.Session(desc)
+            out[p] = {{"key": desc["volumes"][0]["precision"], "bytes": s.plan["grid_bytes"], "errors": s.errors}}
+        print("RESULT " + json.dumps(out), flush=True)
+    """))
+    assert r["default"] == "HALF"
+    assert r["HALF"]["key"] == "half" and r["FULL"]["key"] == "full"
+    assert not r["HALF"]["errors"] and not r["FULL"]["errors"]
+    assert r["HALF"]["bytes"] < r["FULL"]["bytes"], r

@@ -32,7 +32,8 @@ DRIVER = textwrap.dedent(r"""
                 for (int k = 0; k < n; ++k)
                     acc.setValue(openvdb::Coord(i, j, k), float((s = s * 1664525u + 1013904223u) >> 8) / 16777216.0f);
         auto handle = nanovdb::openToNanoVDB(*g);
-        const NanoScalar& grid = *handle.grid<float>();
+        Grid grid;
+        grid.scalar = handle.grid<float>();
         MajorantParams p;
         p.max_depth = 16;
         p.sigma_max = 1e3f;

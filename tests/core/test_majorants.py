@@ -25,7 +25,9 @@ def grids(core, tmp_path):
     mask = grid_volume(dens, voxel=0.1)
     mask.pop("material")
     mask.update(shader=[{"type": "scatter", "color": (1, 1, 1), "density": 50.0}], padding=0)
-    return {"vdb-tiles": vdb, "smooth": cloud, "noise": noise, "mask": mask}
+    # Half precision: Fp16 leaves (16-bit codes over each leaf's range); bounds from the decoded values.
+    half = {f"{k}-half": dict(v, precision="half") for k, v in (("vdb-tiles", vdb), ("smooth", cloud), ("noise", noise))}
+    return {"vdb-tiles": vdb, "smooth": cloud, "noise": noise, "mask": mask, **half}
 
 
 def cells(core, sc):

@@ -79,7 +79,7 @@ def test_every_key_the_add_on_exports_is_accepted(core):
               {"type": "emission", "color": (1.0, 1.0, 1.0), "strength": 0.0, "weight": 1.0}]
     v = grid_volume(np.ones((4, 4, 4), np.float32))
     del v["material"]
-    v.update(shader=shader, domain_grids=["density"], density_scale=1.0, clipping=0.001)
+    v.update(shader=shader, domain_grids=["density"], density_scale=1.0, clipping=0.001, precision="half")
     common = {"name": "l", "normalize": True, "visible_camera": False, "visible_volume": True, "volume_factor": 1.0}
     desc = scene([v], suns=[dict(common, to_light=(0, 0, 1), irradiance=(1, 1, 1), angle=0.1)])
     desc["lights"] = [

@@ -110,3 +110,40 @@ def test_nan_in_array_becomes_zero_with_warning(core):
     s = core.Session(scene([grid_volume(a)], res=(8, 8), world=(1, 1, 1)))
     assert any("1 NaN/Inf" in w for w in s.warnings)
 
+
+
+def test_half_precision_reads_within_its_quantisation_in_half_the_bytes(core, tmp_path):
+    # Volume > Render > Precision = Half (Blender's default) holds a scalar grid as NanoVDB
+    # Fp16, as Cycles does: a leaf stores 16-bit codes over its own [min, max], so a voxel
+    # reads within one code step (range / 65535) of its float value, and so does a
+    # trilinear lookup (a convex mix of 8 voxels). Each leaf saves 512 * 2 bytes.
+    rng = np.random.default_rng(7)
+    a = (rng.random((40, 32, 24)) * 3.0).astype(np.float32)
+    p = tmp_path / "h.vdb"
+    core.native.write_vdb(str(p), {"density": a}, np.diag([0.1, 0.1, 0.1, 1.0]))
+    full, half = scene([vdb_volume(p)]), scene([dict(vdb_volume(p), precision="half")])
+    pts = (rng.random((20000, 3)) * [40, 32, 24] - 0.5).astype(np.float32)
+    vf, vh = core.native.lookup(full, 0, pts), core.native.lookup(half, 0, pts)
+    step = float(a.max() - a.min()) / 65535
+    assert np.abs(vh - vf).max() <= step + 4 * np.finfo(np.float32).eps * float(a.max())
+    assert np.abs(vh - vf).max() > 0  # the half grid is quantised: not the float grid again
+    # At voxel centres, the float grid reads the file's values exactly.
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in a.shape], indexing="ij"), -1).reshape(-1, 3)
+    np.testing.assert_array_equal(core.native.lookup(full, 0, ijk.astype(np.float32)), a.reshape(-1))
+    leaves = np.prod([-(-n // 8) for n in a.shape])
+    bf, bh = core.Session(full).plan["grid_bytes"], core.Session(half).plan["grid_bytes"]
+    assert bf - bh >= 1024 * leaves, (bf, bh, leaves)
+
+
+def test_precision_keeps_two_grids_and_names_bad_values(core, tmp_path):
+    # One file's grid at both precisions is two grids in the cache (not the first one served
+    # for both); "variable" (NanoVDB FpN) is held at half with a warning; a typo is an error.
+    a = np.random.default_rng(8).random((16, 16, 16)).astype(np.float32)
+    p = tmp_path / "two.vdb"
+    core.native.write_vdb(str(p), {"density": a}, np.eye(4))
+    s = core.Session(scene([vdb_volume(p), dict(vdb_volume(p), precision="half")]))
+    assert s.plan["grids"] == 2 and not s.warnings
+    s = core.Session(scene([dict(vdb_volume(p), precision="variable")]))
+    assert any("Variable precision" in w and "Half" in w for w in s.warnings), s.warnings
+    with pytest.raises(RuntimeError, match=r"volumes\[0\]\.precision: .*'hlaf'.*did you mean 'half'"):
+        core.Session(scene([dict(vdb_volume(p), precision="hlaf")]))

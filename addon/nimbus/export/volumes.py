@@ -250,5 +250,7 @@ def export_volumes(inst, depsgraph, warnings):
         "matrix": matrix_rows(inst.matrix_world),
         "density_scale": object_density_scale(volume, inst.matrix_world),
         "clipping": float(getattr(volume.render, "clipping", 0.001)),
+        # Volume > Render > Precision: Cycles holds scalar grids as float (Full) or 16-bit (Half).
+        "precision": volume.render.precision.lower(),
         "shader": closures,
     }]
