@@ -1056,7 +1056,7 @@ MajorantWalker::MajorantWalker(const Majorants& m, Vec3 o, Vec3 d, float tmin, f
     done_ = false;
 }
 
-bool MajorantWalker::step_unit(float& t0, float& t1, DensityBounds& b, uint64_t& visits) {
+bool MajorantWalker::step_unit(float& t0, float& t1, DensityBounds& b, uint64_t& visits, bool merge) {
     const Majorants& m = *m_;
     const Majorants::Block& s =
         m.supers_[(size_t(cell_[0] >> 6) * size_t(m.nsupers_[1]) + size_t(cell_[1] >> 6)) * size_t(m.nsupers_[2]) +
@@ -1085,9 +1085,9 @@ bool MajorantWalker::step_unit(float& t0, float& t1, DensityBounds& b, uint64_t&
     const float tx = std::max(te[ax], t_);
     if (!(tx < tend_)) {
         done_ = true;
-        return account(ub, tend_, t0, t1, b);
+        return account(ub, tend_, t0, t1, b, merge);
     }
-    const bool got = account(ub, tx, t0, t1, b);
+    const bool got = account(ub, tx, t0, t1, b, merge);
     for (int a = 0; a < 3; ++a) {
         if (a == ax || step_[a] == 0) continue;
         // The other axes at the exit point, kept inside the unit and never moved back

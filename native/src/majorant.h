@@ -91,10 +91,12 @@ public:
     using Code = uint16_t;
     static constexpr Code kExact = 0xFEFF;  // lo 255 > hi 254: never a bound
     static DensityBounds decode(float bmin, float bmax, float exact, Code c) {
-        if (c == kExact) return {exact, exact};
+        // Every case computed, then selected: no branch for the walker to mispredict.
         const float s = (bmax - bmin) * (1.0f / 255.0f);
         const unsigned lo = c & 255u, hi = c >> 8;
-        return {lo == 255 ? bmax : bmin + float(lo) * s, hi == 255 ? bmax : bmin + float(hi) * s};
+        const float dlo = lo == 255 ? bmax : bmin + float(lo) * s, dhi = hi == 255 ? bmax : bmin + float(hi) * s;
+        const bool ex = c == kExact;
+        return {ex ? exact : dlo, ex ? exact : dhi};
     }
     // Cell (x, y, z) of a block (each 0..7): x-major, so that a step along an axis is one
     // add to the index (a block's codes are 1 KB, in cache once entered).
@@ -147,7 +149,18 @@ public:
     // Inlined with f, so a caller that consumes most segments itself (skipping stretches
     // without events) pays no call per cell. Counts one node visit per cell or block entered.
     template <class F>
-    bool walk(F&& f, Stats& stats);
+    bool walk(F&& f, Stats& stats) {
+        return walk_units<true>(f, stats);
+    }
+    // As walk, but cell by cell (and uniform block by block): no merging, so no branch on
+    // whether a cell's bounds equal its predecessor's (in a cloud they mostly differ, and
+    // that branch is a misprediction per cell). f also gets cells with dmax = 0 and empty
+    // ones (t0 == t1). For a caller that consumes cells without events itself (a tracker's
+    // quiet stretches). A walker uses one of walk and walk_cells for its whole ray.
+    template <class F>
+    bool walk_cells(F&& f, Stats& stats) {
+        return walk_units<false>(f, stats);
+    }
     // Next segment [t0, t1) with its bounds; false when the ray has left the structure.
     bool next(float& t0, float& t1, DensityBounds& b, Stats& stats) {
         bool got = false;
@@ -160,17 +173,22 @@ public:
     bool done() const { return done_ && !open_; }
 
 private:
+    template <bool kMerge, class F>
+    bool walk_units(F& f, Stats& stats);
     // One stored block's cells (from cell_ on): 0 when it left the block or the ray
     // ended, 1 when f paused the walk.
-    template <class F>
+    template <bool kMerge, class F>
     int walk_block(F& f, uint64_t& visits);
     // One uniform unit (or finds the stored block holding cell_); true if a segment was
-    // closed into (t0, t1, b).
-    bool step_unit(float& t0, float& t1, DensityBounds& b, uint64_t& visits);
-    // A unit [t_, te) with bounds ub: extends, closes (true) or opens the segment.
-    bool account(DensityBounds ub, float te, float& t0, float& t1, DensityBounds& b) {
+    // closed into (t0, t1, b) (without merging: the unit itself, if it has length).
+    bool step_unit(float& t0, float& t1, DensityBounds& b, uint64_t& visits, bool merge = true);
+    // A unit [t_, te) with bounds ub: extends, closes (true) or opens the segment; without
+    // merging, it is the segment.
+    bool account(DensityBounds ub, float te, float& t0, float& t1, DensityBounds& b, bool merge) {
         bool got = false;
-        if (te > t_) {
+        if (!merge) {
+            if (te > t_) t0 = t_, t1 = te, b = ub, got = true;
+        } else if (te > t_) {
             if (open_ && !(ub.dmin == sb_.dmin && ub.dmax == sb_.dmax)) t0 = s0_, t1 = t_, b = sb_, open_ = false, got = true;
             if (!open_ && ub.dmax > 0) open_ = true, s0_ = t_, sb_ = ub;
         }
@@ -202,17 +220,17 @@ private:
 #endif
 
 // (Inlined with f, so that the caller's optical depths stay in registers across cells.)
-template <class F>
-NIMBUS_WALK_INLINE bool MajorantWalker::walk(F&& f, Stats& stats) {
+template <bool kMerge, class F>
+NIMBUS_WALK_INLINE bool MajorantWalker::walk_units(F& f, Stats& stats) {
     uint64_t visits = 0;
     bool paused = false;
     while (!done_ && !paused) {
         if (blk_) {
-            paused = walk_block(f, visits) != 0;
+            paused = walk_block<kMerge>(f, visits) != 0;
         } else {
             float t0, t1;
             DensityBounds b;
-            if (step_unit(t0, t1, b, visits)) paused = !f(t0, t1, b);
+            if (step_unit(t0, t1, b, visits, kMerge)) paused = !f(t0, t1, b);
         }
     }
     if (!paused && open_) {  // done: the last segment
@@ -223,7 +241,7 @@ NIMBUS_WALK_INLINE bool MajorantWalker::walk(F&& f, Stats& stats) {
     return paused;
 }
 
-template <class F>
+template <bool kMerge, class F>
 NIMBUS_WALK_INLINE int MajorantWalker::walk_block(F& f, uint64_t& visits) {
     // Amanatides-Woo over the block's cells, position and exits in registers, the axis
     // chosen without a branch. Cells are compared by code: bounds are decoded only where
@@ -266,11 +284,15 @@ NIMBUS_WALK_INLINE int MajorantWalker::walk_block(F& f, uint64_t& visits) {
         bool got = false;
         float g0 = 0, g1 = 0;
         DensityBounds gb;
-        if (pc != code && te > t) {
-            code = pc;
-            const DensityBounds cbd = Majorants::decode(blk.b.dmin, blk.b.dmax, exact, Majorants::Code(pc));
-            if (open && !(cbd.dmin == sb.dmin && cbd.dmax == sb.dmax)) g0 = s0, g1 = t, gb = sb, open = false, got = true;
-            if (!open && cbd.dmax > 0) open = true, s0 = t, sb = cbd;
+        if constexpr (kMerge) {
+            if (pc != code && te > t) {
+                code = pc;
+                const DensityBounds cbd = Majorants::decode(blk.b.dmin, blk.b.dmax, exact, Majorants::Code(pc));
+                if (open && !(cbd.dmin == sb.dmin && cbd.dmax == sb.dmax)) g0 = s0, g1 = t, gb = sb, open = false, got = true;
+                if (!open && cbd.dmax > 0) open = true, s0 = t, sb = cbd;
+            }
+        } else {
+            g0 = t, g1 = te, gb = Majorants::decode(blk.b.dmin, blk.b.dmax, exact, Majorants::Code(pc)), got = true;
         }
         t = te;
         bool left = last;

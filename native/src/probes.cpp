@@ -159,9 +159,10 @@ UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed) {
     double depth = 0;
     auto t0 = clock::now();
     for (int i = 0; i < rays; ++i) {
-        // What a tracker does in a cell without an event: its optical depth, summed.
+        // What a tracker does in a cell without an event: its optical depth, summed, cell by
+        // cell (its quiet stretches, walk_cells).
         MajorantWalker w(v.maj(), ro[2 * i], ro[2 * i + 1], -1e30f, 1e30f);
-        w.walk([&](float a, float b, DensityBounds bb) {
+        w.walk_cells([&](float a, float b, DensityBounds bb) {
             depth += double(bb.dmax - bb.dmin) * (double(b) - double(a));
             return true;
         }, st);

@@ -122,7 +122,7 @@ public:
         Track& tr = tracks_[0];
         bool got = false;
         if (tr.alive) {
-            tr.walker.walk([&](float a, float e, DensityBounds b) NIMBUS_INLINE {
+            tr.walker.walk_cells([&](float a, float e, DensityBounds b) NIMBUS_INLINE {
                 if (quiet(a, e, b)) return true;
                 tr.s0 = a, tr.s1 = e, tr.b = b, got = true;
                 return false;
