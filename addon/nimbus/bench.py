@@ -41,6 +41,8 @@ METHODS = [
     ("weighted-delta", {"method": "weighted-delta"}),
     ("ray-marching", {"method": "ray-marching", "step": 1.0}),
     ("auto", {"method": "auto"}),
+    # The ablation of issue 11's switches: auto with each one on.
+    ("auto-sobol", {"method": "auto", "sampler": "sobol"}),
 ]
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6, 1.2], "ref_spp": 256, "cycles_ref_spp": 128,

@@ -3,7 +3,7 @@
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
         [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
         [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio]
-        [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
+        [--sampler random|sobol] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
         [--frames A-B | --frames N] [--out FILE.exr] [--stats FILE.json]
 
 The last line printed is the summary that scripts parse:
@@ -129,10 +129,13 @@ def build_parser():
                    "spectral-decomposition, weighted-delta, ray-marching)")
     p.add_argument("--spectral-scheme", choices=("max", "average", "history"))
     p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio"))
+    p.add_argument("--sampler", choices=("random", "sobol"),
+                   help="Nimbus' numbers for pixel, lens, light, phase, free-path distance and roulette: "
+                        "random, or each pixel's Owen-scrambled Sobol sequence")
     p.add_argument("--octree-depth", type=int, choices=range(1, 17), metavar="1..16")
     p.add_argument("--octree-visit-cost", type=ranged(float, *LIMITS["octree_visit_cost"], "lookups"),
-                   help="cost of an octree node visit in lookups for the octree's split decisions (default: "
-                        "the measured 4; smaller builds finer trees)")
+                   help="cost of a majorant cell step in lookups, for the choice of cell size (default 0.5; "
+                        "smaller: finer cells)")
     p.add_argument("--majorant-scale", type=ranged(float, *LIMITS["majorant_scale"]),
                    help="multiply majorants (< 1: non-bounding)")
     p.add_argument("--step", type=ranged(float, *LIMITS["step"], "voxels"), help="ray marching step in voxels")
@@ -265,7 +268,7 @@ def render(args):
         if args.method not in core.METHODS:
             raise SystemExit(f"nimbus: error: unknown method '{args.method}' (available: {', '.join(core.METHODS)})")
         ns.method = args.method
-    for opt in ("spectral_scheme", "shadow", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
+    for opt in ("spectral_scheme", "shadow", "sampler", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
         if getattr(args, opt) is not None:
             _set(ns, opt, getattr(args, opt), "--" + opt.replace("_", "-"))
 

@@ -33,6 +33,7 @@ def render_settings(scene):
         "seed": s.seed,
         "method": s.method,
         "spectral_scheme": s.spectral_scheme,
+        "sampler": s.sampler,
         "shadow": s.shadow,
         "octree_depth": s.octree_depth,
         "octree_visit_cost": s.octree_visit_cost,

@@ -28,6 +28,12 @@ SHADOW_ITEMS = [
 ]
 
 
+SAMPLER_ITEMS = [
+    ("random", "Random", "Independent random numbers per sample"),
+    ("sobol", "Sobol", "Each pixel's Owen-scrambled Sobol sequence: its samples cover these decisions evenly"),
+]
+
+
 class NimbusRenderSettings(bpy.types.PropertyGroup):
     samples: IntProperty(name="Samples", description="Samples per pixel", default=64, min=LIMITS["spp"][0],
                           max=LIMITS["spp"][1])
@@ -44,6 +50,9 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                          default="auto")
     tile_size: IntProperty(name="Tile Size", description="Tile edge in pixels", default=64,
                           min=LIMITS["tile_size"][0], max=LIMITS["tile_size"][1])
+    sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="random",
+                          description="Numbers for the pixel, lens, light, phase, free-path distance and "
+                          "roulette decisions of each path")
     spectral_scheme: EnumProperty(name="Spectral Scheme", items=SCHEME_ITEMS, default="history",
                                   description="How spectral tracking picks event probabilities")
     shadow: EnumProperty(name="Shadow Rays", items=SHADOW_ITEMS, default="auto",

@@ -244,6 +244,7 @@ py::dict plan_dict(const Scene& s) {
     d["shadow"] = shadow_name(s.plan.shadow);
     d["spectral"] = s.plan.spectral;
     d["scheme"] = scheme_name(s.settings.scheme);
+    d["sampler"] = s.settings.sobol ? "sobol" : "random";
     d["majorant_scale"] = s.settings.majorant_scale;
     d["octree_depth"] = s.settings.octree_depth;
     d["octree_visit_cost"] = s.settings.octree_visit_cost;
@@ -450,6 +451,21 @@ PYBIND11_MODULE(_nimbus_core, m) {
     m.def("estimate", &py_estimate, py::arg("scene"), py::arg("origin"), py::arg("direction"), py::arg("tmin"),
           py::arg("tmax"), py::arg("estimator"), py::arg("channel") = -1, py::arg("n") = 10000, py::arg("seed") = 0,
           py::arg("with_stats") = false);
+    m.def(
+        "sobol_dims",
+        [](uint64_t seed, uint64_t pixel, int n, int pairs) {
+            // The structured numbers of samples 0..n-1 of a pixel with the Sobol sampler: n x
+            // pairs x 2 (for tests of the sequence's stratification).
+            if (n < 0 || pairs < 0) fail("n and pairs must be >= 0");
+            py::array_t<float> out({n, pairs, 2});
+            float* o = out.mutable_data();
+            for (int s = 0; s < n; ++s) {
+                Rng rng(seed, pixel, uint64_t(s), true);
+                for (int k = 0; k < pairs; ++k, o += 2) rng.dims2(o[0], o[1]);
+            }
+            return out;
+        },
+        py::arg("seed"), py::arg("pixel"), py::arg("n"), py::arg("pairs"));
     m.def("unit_costs", &py_unit_costs, py::arg("scene"), py::arg("n") = 2000000, py::arg("seed") = 0);
     m.def("sample_free_paths", &py_sample_free_paths, py::arg("scene"), py::arg("origin"), py::arg("direction"),
           py::arg("tmin"), py::arg("tmax"), py::arg("n") = 10000, py::arg("seed") = 0);

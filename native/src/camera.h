@@ -63,7 +63,8 @@ struct Camera {
         const bool dof = aperture > 0.0f && rng != nullptr;
         Vec3 lens{0.0f, 0.0f, 0.0f};
         if (dof) {
-            const float u1 = rng->uniform(), u2 = rng->uniform();
+            float u1, u2;
+            rng->dims2(u1, u2);
             lens = lens_sample(u1, u2, blades >= 3 ? rng->uniform() : 0.0f);
         }
         if (ortho) {

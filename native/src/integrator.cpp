@@ -21,7 +21,9 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
         Vec3 wl;
         float weight;  // phase / pdf
         if (sun.cos_half < 1.0f) {
-            wl = sample_cone(sun.to_light, sun.cos_half, rng.uniform(), rng.uniform());
+            float u1, u2;
+            rng.dims2(u1, u2);
+            wl = sample_cone(sun.to_light, sun.cos_half, u1, u2);
             float pdf = 1.0f / (2.0f * kPi * (1.0f - sun.cos_half));
             weight = hg_eval(dot(wi, wl), g) / pdf;
         } else {
@@ -43,8 +45,9 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
     }
     if (!scene.environment.empty()) {
         // One-sample MIS of the map's importance sampling and the phase function.
-        const bool use_map = rng.uniform() < 0.5f;
-        const float u1 = rng.uniform(), u2 = rng.uniform();
+        const bool use_map = rng.dim1() < 0.5f;
+        float u1, u2;
+        rng.dims2(u1, u2);
         Vec3 wl;
         float p_map = 0.0f;
         if (use_map) {
@@ -57,7 +60,9 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
         const RGB Le = scene.environment.eval(wl);
         if (!Le.is_zero()) L += Le * shadow(scene, Ray{x, wl}, c, rng, stats) * (phase / (0.5f * p_map + 0.5f * phase));
     } else if (!scene.world.is_zero()) {
-        Vec3 wl = hg_sample(wi, g, rng.uniform(), rng.uniform());
+        float u1, u2;
+        rng.dims2(u1, u2);
+        Vec3 wl = hg_sample(wi, g, u1, u2);
         L += scene.world * shadow(scene, Ray{x, wl}, c, rng, stats);
     }
     return L;
@@ -76,7 +81,7 @@ int path_channel(const Scene& scene, Rng& rng, RGB& w) {
     w = RGB(1.0f);
     if (!scene.chromatic) return 0;
     if (scene.plan.spectral) return -1;
-    const int c = std::min(int(rng.uniform() * 3.0f), 2);
+    const int c = std::min(int(rng.dim1() * 3.0f), 2);
     w = RGB(0.0f);
     w[c] = 3.0f;
     return c;
@@ -109,8 +114,10 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
     for (int vertex = 1;; ++vertex) {
         if (cancel && vertex > 1 && cancel->load(std::memory_order_relaxed)) break;
         RGB emitted(0.0f);
+        rng.prime(rng.dim1());  // the free path's first draw (its distance) is structured
         FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats,
                                        emission ? &emitted : nullptr);
+        rng.unprime();
         L[vertex == 1 ? kEmission : kVolumeIndirect] += emitted;
         L[kCombined] += emitted;
         if (fp.type == FreePath::Escape) {
@@ -130,10 +137,12 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         // Russian roulette on the weight (spectral weights vary; delta's stay 1).
         if (vertex >= 3) {
             float q = std::min(1.0f, w.max_abs() / w0);
-            if (!(rng.uniform() < q)) break;
+            if (!(rng.dim1() < q)) break;
             w *= 1.0f / q;
         }
-        ray = Ray{x, hg_sample(ray.d, vol.coeff.g, rng.uniform(), rng.uniform())};
+        float u1, u2;
+        rng.dims2(u1, u2);
+        ray = Ray{x, hg_sample(ray.d, vol.coeff.g, u1, u2)};
         tmin = 0.0f;
         tmax = kInf;
     }

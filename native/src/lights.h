@@ -65,7 +65,8 @@ struct LocalLight {
     // One sample of light arriving at x: direction wl, distance, and
     // radiance / pdf (solid angle) towards x; false if nothing arrives.
     bool sample(Vec3 x, Rng& rng, Vec3& wl, float& dist, RGB& weight) const {
-        const float u1 = rng.uniform(), u2 = rng.uniform();
+        float u1, u2;
+        rng.dims2(u1, u2);
         if (type == Area) {
             Vec3 p;
             if (ellipse) {

@@ -1,6 +1,16 @@
 // Random numbers as a pure function of (seed, pixel, sample): every camera sample
 // owns an independent PCG32 stream, so images do not depend on the thread count
 // or on the order in which tiles are rendered.
+//
+// With the Sobol sampler on, the path's structured decisions (pixel and lens position,
+// channel, each vertex's first free-path draw, light and phase directions, roulette)
+// take their numbers from the pixel's own Owen-scrambled Sobol sequence instead, one
+// dimension (or pair) after the other: the samples of a pixel then cover each of those
+// dimensions (and each pair jointly) evenly, rather than at random. Each dimension pair
+// has its own scramble and its own shuffle of the sample index (hash-based nested
+// uniform scrambling, Burley 2020), so pairs are independent of each other; the first
+// 2^m samples of a pixel are a (0, m, 2)-net in every pair. Everything else (the
+// trackers' draws, transmittance estimates) stays on the PCG stream.
 #pragma once
 #include <cstdint>
 
@@ -13,15 +23,67 @@ inline uint64_t splitmix64(uint64_t x) {
     return x ^ (x >> 31);
 }
 
+namespace sobol {
+
+inline uint32_t reverse_bits(uint32_t x) {
+    x = ((x >> 1) & 0x55555555u) | ((x & 0x55555555u) << 1);
+    x = ((x >> 2) & 0x33333333u) | ((x & 0x33333333u) << 2);
+    x = ((x >> 4) & 0x0F0F0F0Fu) | ((x & 0x0F0F0F0Fu) << 4);
+    x = ((x >> 8) & 0x00FF00FFu) | ((x & 0x00FF00FFu) << 8);
+    return (x >> 16) | (x << 16);
+}
+// A bijection of 32-bit words in which each bit depends only on itself and the bits below
+// it (an add and products with even constants carry upwards only): applied to bit-reversed
+// numbers it is a nested uniform (Owen) scramble of their binary digits.
+inline uint32_t permute_upwards(uint32_t x, uint32_t seed) {
+    x += seed;
+    x ^= x * 0x6c50b47cu;
+    x ^= x * 0xb82f1e52u;
+    x ^= x * 0xc7afe638u;
+    x ^= x * 0x8d22f6e6u;
+    return x;
+}
+// Owen scramble of a [0, 1) fixed-point number (bit 31 = 1/2).
+inline uint32_t owen(uint32_t x, uint32_t seed) { return reverse_bits(permute_upwards(reverse_bits(x), seed)); }
+// The first two dimensions of the Sobol sequence: the van der Corput sequence, and the
+// dimension whose direction numbers are v_0 = 1/2, v_{k+1} = v_k ^ (v_k >> 1).
+inline uint32_t dim0(uint32_t i) { return reverse_bits(i); }
+inline uint32_t dim1(uint32_t i) {
+    uint32_t r = 0;
+    for (uint32_t v = 1u << 31; i; i >>= 1, v ^= v >> 1)
+        if (i & 1u) r ^= v;
+    return r;
+}
+inline uint32_t hash32(uint64_t a, uint64_t b) { return uint32_t(splitmix64(a ^ splitmix64(b)) >> 32); }
+inline float to_unit(uint32_t x) { return float(x >> 8) * (1.0f / 16777216.0f); }  // [0, 1)
+
+// Sample `index` of pair `pair` of the sequence of a pixel (its key): both in [0, 1).
+inline void pair_at(uint64_t key, uint32_t pair, uint32_t index, float& a, float& b) {
+    const uint64_t k = splitmix64(key + pair);
+    // Shuffling the index by an Owen scramble keeps aligned power-of-two runs of samples
+    // together, so every prefix of 2^m samples is still a net.
+    const uint32_t i = owen(index, hash32(k, 1));
+    a = to_unit(owen(dim0(i), hash32(k, 2)));
+    b = to_unit(owen(dim1(i), hash32(k, 3)));
+}
+
+}  // namespace sobol
+
 class Rng {
 public:
-    Rng(uint64_t seed, uint64_t pixel, uint64_t sample) {
+    // Pairs of structured dimensions per path with the Sobol sampler; later ones are random.
+    static constexpr uint32_t kSobolPairs = 24;
+
+    Rng(uint64_t seed, uint64_t pixel, uint64_t sample, bool sobol = false) {
         uint64_t h = splitmix64(seed ^ splitmix64(pixel ^ splitmix64(sample + 0x632BE59BD9B4E019ull)));
         inc_ = (splitmix64(h + 1) << 1) | 1u;
         state_ = 0;
         next();
         state_ += h;
         next();
+        sobol_ = sobol;
+        key_ = splitmix64(seed ^ splitmix64(pixel + 0x1B873593ull));
+        index_ = uint32_t(sample);
     }
     uint32_t next() {
         uint64_t old = state_;
@@ -30,11 +92,43 @@ public:
         uint32_t rot = uint32_t(old >> 59u);
         return (xorshifted >> rot) | (xorshifted << ((-rot) & 31));
     }
-    // Uniform in [0, 1).
-    float uniform() { return float(next() >> 8) * (1.0f / 16777216.0f); }
+    // Uniform in [0, 1). A value set by prime() is returned once first.
+    float uniform() {
+        if (primed_) {
+            primed_ = false;
+            return prime_;
+        }
+        return float(next() >> 8) * (1.0f / 16777216.0f);
+    }
+    // The next structured dimension pair (a 1D decision takes the first of a pair): Sobol
+    // with the sampler on (its first kSobolPairs pairs), else two uniforms.
+    void dims2(float& a, float& b) {
+        if (sobol_ && pair_ < kSobolPairs) {
+            sobol::pair_at(key_, pair_++, index_, a, b);
+            return;
+        }
+        a = uniform(), b = uniform();
+    }
+    float dim1() {
+        if (sobol_ && pair_ < kSobolPairs) {
+            float a, b;
+            sobol::pair_at(key_, pair_++, index_, a, b);
+            return a;
+        }
+        return uniform();
+    }
+    // The next uniform() returns u: a structured number for a draw made deep inside a
+    // tracker (a free path's first exponential) without threading it through every one.
+    void prime(float u) { prime_ = u, primed_ = true; }
+    void unprime() { primed_ = false; }  // (if the draw was not made)
+    bool sobol() const { return sobol_; }
 
 private:
     uint64_t state_, inc_;
+    uint64_t key_ = 0;
+    uint32_t index_ = 0, pair_ = 0;
+    float prime_ = 0.0f;
+    bool primed_ = false, sobol_ = false;
 };
 
 }  // namespace nimbus

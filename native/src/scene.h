@@ -49,6 +49,7 @@ struct Settings {
     ShadowChoice shadow = ShadowChoice::Auto;
     float majorant_scale = 1.0f;  // < 1 makes majorants non-bounding on purpose
     float step = 1.0f;            // ray marching step, voxels
+    bool sobol = false;           // structured dimensions from Owen-scrambled Sobol (rng.h)
 };
 
 // What the renderer actually runs, resolved from the settings and the scene

@@ -99,6 +99,9 @@ std::vector<KindSpec> make_schema() {
         num("octree_visit_cost", 0.5, 0.01, 1000, "majorant cell step cost in lookups, for the choice of cell size",
             "octree visit cost"),
         choice("method", "auto", method_choices(), "free-path sampling method", "method"),
+        choice("sampler", "random", {"random", "sobol"},
+               "numbers for the pixel, lens, channel, free-path distance, light, phase and roulette "
+               "decisions: independent random, or the pixel's Owen-scrambled Sobol sequence", "sampler"),
         choice("spectral_scheme", "history", {"max", "average", "history"},
                "how spectral tracking picks events from the channels", "spectral scheme"),
         choice("shadow", "auto", {"auto", "track-length", "ratio", "residual-ratio"}, "shadow-ray estimator",

@@ -59,10 +59,12 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
             for (int s = s0; s < s1; ++s) {
                 // Per sample (a relaxed load): cancel latency is one sample, not one pixel's samples.
                 if (cancelled_.load(std::memory_order_relaxed)) return;
-                Rng rng(seed, pixel, uint64_t(s));
+                Rng rng(seed, pixel, uint64_t(s), scene_->settings.sobol);
                 // Box filter of one pixel: uniform jitter inside the pixel.
-                float u = (x + rng.uniform()) / cam.width;
-                float v = (y + rng.uniform()) / cam.height;
+                float ju, jv;
+                rng.dims2(ju, jv);
+                float u = (x + ju) / cam.width;
+                float v = (y + jv) / cam.height;
                 PathSample ps = trace_camera_sample(*scene_, u, v, rng, stats, &cancelled_);
                 bool finite = true;
                 for (int p = 0; p < kPassCount; ++p)

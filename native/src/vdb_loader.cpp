@@ -512,7 +512,7 @@ GridPtr grid_from_nano(std::shared_ptr<const GridBytes> bytes, const VdbGridHead
         grid->vector = checked_grid<NanoVector>(bytes->data(), h.nano_bytes, what);
     else
         throw std::runtime_error(what + ": the reader's grid is invalid (" + std::to_string(h.components) +
-                                 " components)");
+                                 " components, precision " + std::to_string(h.precision) + ")");
     grid->bytes_ = std::move(bytes);
     for (int i = 0; i < 3; ++i)
         for (int j = 0; j < 4; ++j) grid->index_to_file.m[i][j] = float(h.index_to_file[4 * i + j]);
