@@ -43,6 +43,7 @@ METHODS = [
     ("auto", {"method": "auto"}),
     # The ablation of issue 11's switches: auto with each one on.
     ("auto-sobol", {"method": "auto", "sampler": "sobol"}),
+    ("auto-reservoir", {"method": "auto", "scatter": "reservoir"}),
 ]
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6, 1.2], "ref_spp": 256, "cycles_ref_spp": 128,
@@ -164,15 +165,21 @@ class Bench:
 
 # ---------------------------------------------------------------- experiments
 
+# The reference's own seed: the measured renders use seed 1, and a reference drawn from the
+# same random numbers would share its first samples with auto's renders (a correlated
+# reference makes their error look smaller than it is).
+REFERENCE_SEED = 104729
+
+
 def reference(b, scene, desc):
     key = hashlib.sha256(((GENERATED / f"{scene}.blend").read_bytes() + code_version().encode()
-                          + repr((b.p["res"], b.p["ref_spp"], BOUNCES)).encode())).hexdigest()[:20]
+                          + repr((b.p["res"], b.p["ref_spp"], BOUNCES, REFERENCE_SEED)).encode())).hexdigest()[:20]
     path = CACHE / f"{scene}-{key}.npz"
     if path.is_file():
         z = np.load(path)
         return z["nimbus"], z["cycles"], float(z["seconds"]), True
     log(f"{scene}: reference ({b.p['ref_spp']} spp, auto) and Cycles cross-check ({b.p['cycles_ref_spp']} spp)")
-    ref, _, _, secs, _ = b.nimbus(desc, {"method": "auto", "spp": b.p["ref_spp"]})
+    ref, _, _, secs, _ = b.nimbus(desc, {"method": "auto", "spp": b.p["ref_spp"], "seed": REFERENCE_SEED})
     cyc, _ = b.cycles(scene, spp=b.p["cycles_ref_spp"])
     CACHE.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, nimbus=ref, cycles=cyc, seconds=secs)

@@ -3,7 +3,7 @@
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
         [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
         [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio]
-        [--sampler random|sobol] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
+        [--sampler random|sobol] [--scatter free-path|reservoir] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
         [--frames A-B | --frames N] [--out FILE.exr] [--stats FILE.json]
 
 The last line printed is the summary that scripts parse:
@@ -129,6 +129,9 @@ def build_parser():
                    "spectral-decomposition, weighted-delta, ray-marching)")
     p.add_argument("--spectral-scheme", choices=("max", "average", "history"))
     p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio"))
+    p.add_argument("--scatter", choices=("free-path", "reservoir"),
+                   help="Nimbus' scatter vertices: where the free path collides, or one per segment from its "
+                        "ratio-tracked tentative collisions (reservoir)")
     p.add_argument("--sampler", choices=("random", "sobol"),
                    help="Nimbus' numbers for pixel, lens, light, phase, free-path distance and roulette: "
                         "random, or each pixel's Owen-scrambled Sobol sequence")
@@ -268,7 +271,7 @@ def render(args):
         if args.method not in core.METHODS:
             raise SystemExit(f"nimbus: error: unknown method '{args.method}' (available: {', '.join(core.METHODS)})")
         ns.method = args.method
-    for opt in ("spectral_scheme", "shadow", "sampler", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
+    for opt in ("spectral_scheme", "shadow", "sampler", "scatter", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
         if getattr(args, opt) is not None:
             _set(ns, opt, getattr(args, opt), "--" + opt.replace("_", "-"))
 

@@ -34,6 +34,7 @@ def render_settings(scene):
         "method": s.method,
         "spectral_scheme": s.spectral_scheme,
         "sampler": s.sampler,
+        "scatter": s.scatter,
         "shadow": s.shadow,
         "octree_depth": s.octree_depth,
         "octree_visit_cost": s.octree_visit_cost,

@@ -28,6 +28,10 @@ SHADOW_ITEMS = [
 ]
 
 
+SCATTER_ITEMS = [
+    ("free-path", "Free Path", "Scatter where the sampled free path collides"),
+    ("reservoir", "Reservoir", "One scatter vertex per segment, picked from its ratio-tracked tentative collisions"),
+]
 SAMPLER_ITEMS = [
     ("random", "Random", "Independent random numbers per sample"),
     ("sobol", "Sobol", "Each pixel's Owen-scrambled Sobol sequence: its samples cover these decisions evenly"),
@@ -50,6 +54,9 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                          default="auto")
     tile_size: IntProperty(name="Tile Size", description="Tile edge in pixels", default=64,
                           min=LIMITS["tile_size"][0], max=LIMITS["tile_size"][1])
+    scatter: EnumProperty(name="Scatter Sampling", items=SCATTER_ITEMS, default="free-path",
+                          description="Where paths scatter: where the free path collides, or one vertex per "
+                          "segment chosen from its tentative collisions (direct light on every segment)")
     sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="random",
                           description="Numbers for the pixel, lens, light, phase, free-path distance and "
                           "roulette decisions of each path")

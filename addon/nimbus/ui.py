@@ -26,6 +26,7 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
         col.prop(settings, "max_bounces")
         col.prop(settings, "seed")
         col.prop(settings, "sampler")
+        col.prop(settings, "scatter")
         col.prop(settings, "method")
         if settings.method in ("spectral", "spectral-decomposition"):
             col.prop(settings, "spectral_scheme")

@@ -245,6 +245,7 @@ py::dict plan_dict(const Scene& s) {
     d["spectral"] = s.plan.spectral;
     d["scheme"] = scheme_name(s.settings.scheme);
     d["sampler"] = s.settings.sobol ? "sobol" : "random";
+    d["scatter"] = s.settings.reservoir ? "reservoir" : "free-path";
     d["majorant_scale"] = s.settings.majorant_scale;
     d["octree_depth"] = s.settings.octree_depth;
     d["octree_visit_cost"] = s.settings.octree_visit_cost;

@@ -111,31 +111,50 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         L[kEmission] += seen;
         L[kCombined] += seen;
     }
+    const bool reservoir = scene.settings.reservoir;
     for (int vertex = 1;; ++vertex) {
         if (cancel && vertex > 1 && cancel->load(std::memory_order_relaxed)) break;
         RGB emitted(0.0f);
-        rng.prime(rng.dim1());  // the free path's first draw (its distance) is structured
-        FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats,
-                                       emission ? &emitted : nullptr);
-        rng.unprime();
-        L[vertex == 1 ? kEmission : kVolumeIndirect] += emitted;
-        L[kCombined] += emitted;
-        if (fp.type == FreePath::Escape) {
-            // Rays leaving a scattering vertex were already counted by NEE.
-            if (vertex == 1) L[kCombined] += w * escaped_radiance(scene, ray.d);
-            break;
+        int volume;
+        float t;
+        if (reservoir) {
+            // The segment's scatter vertex by reservoir over its tentative collisions (every
+            // segment through a medium has one); what passes through is seen with weight T.
+            const SegmentSample ss = sample_segment(scene.volumes, scene.plan.free_path.majorant_scale, ray, tmin,
+                                                    tmax, c, w, rng, stats, emission ? &emitted : nullptr);
+            L[vertex == 1 ? kEmission : kVolumeIndirect] += emitted;
+            L[kCombined] += emitted;
+            if (vertex == 1) L[kCombined] += w * ss.T * escaped_radiance(scene, ray.d);
+            if (!ss.scattered) break;
+            w = w * ss.W;
+            if (!(w.max_abs() < 1e20f)) break;  // (non-bounding majorants only)
+            volume = ss.volume, t = ss.t;
+        } else {
+            rng.prime(rng.dim1());  // the free path's first draw (its distance) is structured
+            FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats,
+                                           emission ? &emitted : nullptr);
+            rng.unprime();
+            L[vertex == 1 ? kEmission : kVolumeIndirect] += emitted;
+            L[kCombined] += emitted;
+            if (fp.type == FreePath::Escape) {
+                // Rays leaving a scattering vertex were already counted by NEE.
+                if (vertex == 1) L[kCombined] += w * escaped_radiance(scene, ray.d);
+                break;
+            }
+            if (fp.type == FreePath::Absorb) break;
+            volume = fp.volume, t = fp.t;
         }
-        if (fp.type == FreePath::Absorb) break;
         ++stats.scatter_events;
-        const Volume& vol = scene.volumes[fp.volume];
-        Vec3 x = ray.o + ray.d * fp.t;
+        const Volume& vol = scene.volumes[volume];
+        Vec3 x = ray.o + ray.d * t;
         const RGB direct = w * direct_light(scene, vol, x, ray.d, c, rng, stats);
         L[vertex == 1 ? kVolumeDirect : kVolumeIndirect] += direct;
         L[kCombined] += direct;
         // Cycles: volume_bounces = B allows B + 1 scattering vertices.
         if (vertex > scene.settings.max_bounces) break;
-        // Russian roulette on the weight (spectral weights vary; delta's stay 1).
-        if (vertex >= 3) {
+        // Russian roulette on the weight (spectral weights vary; delta's stay 1; reservoir
+        // weights fall with the segment's albedo and optical depth, so from the first vertex).
+        if (vertex >= 3 || reservoir) {
             float q = std::min(1.0f, w.max_abs() / w0);
             if (!(rng.dim1() < q)) break;
             w *= 1.0f / q;

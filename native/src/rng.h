@@ -48,23 +48,39 @@ inline uint32_t owen(uint32_t x, uint32_t seed) { return reverse_bits(permute_up
 // The first two dimensions of the Sobol sequence: the van der Corput sequence, and the
 // dimension whose direction numbers are v_0 = 1/2, v_{k+1} = v_k ^ (v_k >> 1).
 inline uint32_t dim0(uint32_t i) { return reverse_bits(i); }
+// dim1 is linear over the index's bits (XOR of the direction numbers of its set bits): four
+// tables of 256, one per byte of the index, make it four lookups.
+struct Dim1Tables {
+    uint32_t t[4][256];
+    Dim1Tables() {
+        uint32_t v[32];
+        v[0] = 1u << 31;
+        for (int k = 1; k < 32; ++k) v[k] = v[k - 1] ^ (v[k - 1] >> 1);
+        for (int b = 0; b < 4; ++b)
+            for (int x = 0; x < 256; ++x) {
+                uint32_t r = 0;
+                for (int k = 0; k < 8; ++k)
+                    if (x >> k & 1) r ^= v[8 * b + k];
+                t[b][x] = r;
+            }
+    }
+};
 inline uint32_t dim1(uint32_t i) {
-    uint32_t r = 0;
-    for (uint32_t v = 1u << 31; i; i >>= 1, v ^= v >> 1)
-        if (i & 1u) r ^= v;
-    return r;
+    static const Dim1Tables tables;
+    const auto& t = tables.t;
+    return t[0][i & 255] ^ t[1][(i >> 8) & 255] ^ t[2][(i >> 16) & 255] ^ t[3][i >> 24];
 }
-inline uint32_t hash32(uint64_t a, uint64_t b) { return uint32_t(splitmix64(a ^ splitmix64(b)) >> 32); }
 inline float to_unit(uint32_t x) { return float(x >> 8) * (1.0f / 16777216.0f); }  // [0, 1)
 
-// Sample `index` of pair `pair` of the sequence of a pixel (its key): both in [0, 1).
-inline void pair_at(uint64_t key, uint32_t pair, uint32_t index, float& a, float& b) {
-    const uint64_t k = splitmix64(key + pair);
+// Sample `index` of pair `pair` of the sequence of a pixel (its key): both in [0, 1); b only
+// if asked for (a 1D decision takes a alone).
+inline void pair_at(uint64_t key, uint32_t pair, uint32_t index, float& a, float* b) {
+    const uint64_t k = splitmix64(key + pair), k2 = splitmix64(k);
     // Shuffling the index by an Owen scramble keeps aligned power-of-two runs of samples
     // together, so every prefix of 2^m samples is still a net.
-    const uint32_t i = owen(index, hash32(k, 1));
-    a = to_unit(owen(dim0(i), hash32(k, 2)));
-    b = to_unit(owen(dim1(i), hash32(k, 3)));
+    const uint32_t i = owen(index, uint32_t(k));
+    a = to_unit(owen(dim0(i), uint32_t(k >> 32)));
+    if (b) *b = to_unit(owen(dim1(i), uint32_t(k2)));
 }
 
 }  // namespace sobol
@@ -104,15 +120,15 @@ public:
     // with the sampler on (its first kSobolPairs pairs), else two uniforms.
     void dims2(float& a, float& b) {
         if (sobol_ && pair_ < kSobolPairs) {
-            sobol::pair_at(key_, pair_++, index_, a, b);
+            sobol::pair_at(key_, pair_++, index_, a, &b);
             return;
         }
         a = uniform(), b = uniform();
     }
     float dim1() {
         if (sobol_ && pair_ < kSobolPairs) {
-            float a, b;
-            sobol::pair_at(key_, pair_++, index_, a, b);
+            float a;
+            sobol::pair_at(key_, pair_++, index_, a, nullptr);
             return a;
         }
         return uniform();

@@ -50,6 +50,7 @@ struct Settings {
     float majorant_scale = 1.0f;  // < 1 makes majorants non-bounding on purpose
     float step = 1.0f;            // ray marching step, voxels
     bool sobol = false;           // structured dimensions from Owen-scrambled Sobol (rng.h)
+    bool reservoir = false;       // scatter vertices by reservoir over each segment (sample_segment)
 };
 
 // What the renderer actually runs, resolved from the settings and the scene

@@ -37,6 +37,7 @@ Settings parse_settings(const Obj& d) {
     s.method = parse_method(d.str("method"));
     s.scheme = parse_scheme(d.str("spectral_scheme"));
     s.sobol = d.str("sampler") == "sobol";
+    s.reservoir = d.str("scatter") == "reservoir";
     s.shadow = parse_shadow(d.str("shadow"));
     s.majorant_scale = float(d.number("majorant_scale"));
     s.step = float(d.number("step"));

@@ -99,6 +99,10 @@ std::vector<KindSpec> make_schema() {
         num("octree_visit_cost", 0.5, 0.01, 1000, "majorant cell step cost in lookups, for the choice of cell size",
             "octree visit cost"),
         choice("method", "auto", method_choices(), "free-path sampling method", "method"),
+        choice("scatter", "free-path", {"free-path", "reservoir"},
+               "scatter vertices: where the free path collides, or chosen per segment from its ratio-tracked "
+               "tentative collisions (reservoir; direct light on every segment; steps with the majorant, "
+               "without a control)", "scatter sampling"),
         choice("sampler", "random", {"random", "sobol"},
                "numbers for the pixel, lens, channel, free-path distance, light, phase and roulette "
                "decisions: independent random, or the pixel's Owen-scrambled Sobol sequence", "sampler"),

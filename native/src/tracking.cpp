@@ -574,4 +574,113 @@ RGB transmittance(const std::vector<Volume>& vols, ShadowEstimator est, float ma
     return c >= 0 ? RGB(T[c]) : T;
 }
 
+// ------------------------------------------------------------------ reservoir segments
+
+SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_scale, const Ray& ray, float tmin,
+                             float tmax, int c, const RGB& w, Rng& rng, Stats& stats, RGB* emitted) {
+    SegmentSample out;
+    Estimate3 T;
+    double total = 0.0;  // sum of the candidates' measures s_i
+    double chosen_s = 0.0;
+    RGB chosen(0.0f);
+    // The measure of a candidate: its contribution at the path's weight (channel c, or all).
+    auto measure = [&](const RGB& v) {
+        if (c >= 0) return std::abs(double(w[c]) * double(v[c]));
+        return std::abs(double(w[0]) * v[0]) + std::abs(double(w[1]) * v[1]) + std::abs(double(w[2]) * v[2]);
+    };
+    // Offers a candidate of weight v; if it is kept, place(t) sets its point and returns the
+    // weight there (a point candidate: v itself).
+    auto offer = [&](const RGB& v, int volume, auto&& place) {
+        const double s = measure(v);
+        if (!(s > 0.0)) return;
+        total += s;
+        if (double(rng.uniform()) * total < s) chosen_s = s, out.volume = volume, chosen = place(out.t);
+    };
+    auto collide = [&](float t, const Mix& mix, float mu_bar) {
+        ++stats.null_collisions;
+        const float inv = 1.0f / mu_bar;
+        T.merge();
+        const RGB Tv(T.v[0], T.v[1], T.v[2]);
+        if (emitted) *emitted += w * Tv * mix.emission() * inv;
+        // Each overlapping volume is a candidate of its own (its own phase function).
+        for (int i = 0; i < mix.size(); ++i) {
+            const RGB v = Tv * mix.mu_s_of(i) * inv;
+            offer(v, mix.e[i].index, [&](float& at) { return at = t, v; });
+        }
+        const RGB mu_t = mix.mu_t();
+        for (int k = 0; k < 3; ++k) T.v[k] *= 1.0f - mu_t[k] * inv;
+        return roulette(T, c, rng, stats);
+    };
+    // The integral over [0, len) of exp(-r s), and exp(-r len), per channel.
+    auto decay = [](const RGB& mu, double len, RGB& f, RGB& d) {
+        for (int k = 0; k < 3; ++k) {
+            const double r = std::max(double(mu[k]), 0.0);
+            f[k] = float(r > 0.0 ? -std::expm1(-r * len) / r : len);
+            d[k] = float(std::exp(-r * len));
+        }
+    };
+    // A homogeneous stretch of the residual (see track): its candidates' expected weight in
+    // closed form, as one candidate at its start (every point of it reads the same).
+    auto cell = [&](float t, const CellMedium& m, double len) {
+        T.merge();
+        RGB f, d;
+        decay(m.mu_t(), len, f, d);
+        const RGB Tv(T.v[0], T.v[1], T.v[2]);
+        if (emitted) *emitted += w * Tv * m.emission() * f;
+        for (int i = 0; i < m.size(); ++i) {
+            const RGB v = Tv * m.mu_s_of(i) * f;
+            offer(v, m.index(i), [&](float& at) { return at = t, v; });
+        }
+        for (int k = 0; k < 3; ++k) T.v[k] *= d[k];
+        return roulette(T, c, rng, stats);
+    };
+    // A piece [a, b) of the control (extinction mu_c; each volume's scattering in parts): per
+    // volume one candidate, the integral of T mu_s over the piece; kept, its point is drawn
+    // with density p(t) ~ exp(-r (t - a)) (r: the tracked channel's rate, or the channels'
+    // mean) and its weight is T(t) mu_s / p(t). The transmittance itself is exact there.
+    auto piece = [&](double a, double b, const RGB& mu_c, const ControlPart* parts, int n) {
+        T.merge();
+        const double len = b - a;
+        RGB f, d;
+        decay(mu_c, len, f, d);
+        const RGB Tv(T.v[0], T.v[1], T.v[2]);
+        const double r = std::max(double(c >= 0 ? mu_c[c] : (mu_c[0] + mu_c[1] + mu_c[2]) / 3.0f), 0.0);
+        for (int i = 0; i < n; ++i) {
+            const RGB mu_sc = parts[i].mu_s;
+            offer(Tv * mu_sc * f, parts[i].index, [&](float& at) {
+                const double u = double(rng.uniform());
+                double s, p;
+                if (r * len > 1e-6) {
+                    const double mass = -std::expm1(-r * len);
+                    s = -std::log1p(-u * mass) / r;
+                    p = r * std::exp(-r * s) / mass;
+                } else {
+                    s = u * len, p = 1.0 / len;
+                }
+                s = std::min(std::max(s, 0.0), len);
+                at = float(a + s);
+                RGB v;
+                for (int k = 0; k < 3; ++k)
+                    v[k] = float(double(Tv[k]) * std::exp(-std::max(double(mu_c[k]), 0.0) * s) * double(mu_sc[k]) / p);
+                return v;
+            });
+        }
+        for (int k = 0; k < 3; ++k) T.v[k] *= d[k];
+        return (c >= 0 ? std::abs(T.v[c]) : T.max_abs()) > 0.0f;
+    };
+    // At least kRate residual tentative collisions per voxel where the medium varies: in a
+    // thin medium the majorant alone would give a segment a candidate only now and then,
+    // and W's relative variance falls as one over their number.
+    constexpr float kRate = 0.25f;
+    track(vols, ray, tmin, tmax, c, ControlMode::ClosedForm, majorant_scale, rng, stats, collide, piece, cell,
+          emitted != nullptr, kRate);
+    out.T = T.rgb();
+    if (chosen_s > 0.0) {
+        out.scattered = true;
+        out.W = chosen * float(total / chosen_s);
+        ++stats.real_collisions;
+    }
+    return out;
+}
+
 }  // namespace nimbus

@@ -8,6 +8,7 @@
 #include <limits>
 #include <memory>
 #include <new>
+#include <type_traits>
 #include <vector>
 #include "majorant.h"
 #include "rng.h"
@@ -115,6 +116,7 @@ public:
     // One track that is not an emitter: its segments can be consumed without a Segment.
     bool single() const { return n_ == 1 && !tracks_[0].vol->emits(); }
     const Volume& single_volume() const { return *tracks_[0].vol; }
+    int single_index() const { return tracks_[0].index; }
     // (single() only.) The next segment that quiet(t0, t1, bounds) does not consume: a
     // tracker skips the stretches without events in its predicate (no call per cell).
     template <class Quiet>
@@ -234,6 +236,12 @@ struct CellMedium {
     RGB emission() const { return r.emission(); }
 };
 
+// One volume's part of the control along a piece of ray: its index and its scattering.
+struct ControlPart {
+    int index;
+    RGB mu_s;
+};
+
 enum class ControlMode {
     None,        // step with mu_bar >= mu_t (delta, ratio, spectral, ...)
     Tracked,     // decomposition: control collisions sampled in closed form, residual tracked
@@ -265,12 +273,13 @@ inline double expected_length(double rate, double len) { return rate > 0.0 ? -st
 // reads the same coefficients, so the rest of the cell is a homogeneous medium
 // and cell(t, medium, length) passes it in closed form (returns false if it
 // stopped there). That bounds the work per segment by its float cells, at any
-// density, and stays exact for the medium as the lookups see it. Returns false
-// if a callback stopped it.
+// density, and stays exact for the medium as the lookups see it. rate_floor > 0 raises
+// the residual majorant to at least that many tentative collisions per voxel where the
+// residual is not zero (a reservoir's candidates). Returns false if a callback stopped it.
 template <class Collide, class OnSegment, class Cell>
 bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c, ControlMode cm,
            float majorant_scale, Rng& rng, Stats& stats, Collide&& collide, OnSegment&& on_segment, Cell&& cell,
-           bool emitters = false) {
+           bool emitters = false, float rate_floor = 0.0f) {
     SegmentStream stream(vols, ray, tmin, tmax, emitters);
     Segment seg;
     Mix control, residual;
@@ -287,13 +296,22 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
     bool tau_pending = false;
     float sig_c = 0.0f;  // the tracked channel's extinction per unit density
     const Volume* sv = nullptr;
+    int sv_index = -1;
+    float sv_floor = 0.0f;  // rate_floor in the single volume's voxels
     if (single) {
         sv = &stream.single_volume();
+        sv_index = stream.single_index();
+        sv_floor = rate_floor / stream.single_volume().voxel_length;
         sig_c = reduce_max(sv->coeff.sigma_t, c);
     }
+    // on_segment(t0, t1, mu_c, mu_s_c) instead of on_segment(tau): the control's pieces one by
+    // one, in order between the residual events (a reservoir needs the transmittance at each).
+    constexpr bool kPieces = std::is_invocable_v<OnSegment&, double, double, const RGB&, const ControlPart*, int>;
+    bool stopped = false;  // (pieces) a piece's callback stopped the walk inside a quiet stretch
     auto quiet = [&](float a, float e, DensityBounds b) NIMBUS_INLINE {
         const float base = use_control && !sv->colored() ? b.dmin : 0.0f;
-        const float mu_r = std::min(majorant_scale * std::min(sig_c * (b.dmax - base), kMaxRate), kMaxRate);
+        float mu_r = std::min(majorant_scale * std::min(sig_c * (b.dmax - base), kMaxRate), kMaxRate);
+        if (rate_floor > 0.0f && b.dmax > base) mu_r = std::max(mu_r, sv_floor);
         const double len = double(e) - double(a);
         const double tr = double(mu_r) * len;
         if (mu_r > 0.0f && !(depth_r >= tr)) return false;
@@ -305,22 +323,34 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         if (mu_r > 0.0f) depth_r -= tr;
         depth_c -= tc;
         if (cm == ControlMode::ClosedForm && base > 0.0f) {
-            ctl_tau += clamp_rate(sv->coeff.sigma_t * base) * float(len);
-            tau_pending = true;
+            if constexpr (kPieces) {
+                const ControlPart part{sv_index, clamp_rate(sv->coeff.sigma_s * base)};
+                if (!on_segment(double(a), double(e), clamp_rate(sv->coeff.sigma_t * base), &part, 1))
+                    return stopped = true, false;
+            } else {
+                ctl_tau += clamp_rate(sv->coeff.sigma_t * base) * float(len);
+                tau_pending = true;
+            }
         }
         return true;
     };
     auto flush_tau = [&] {
-        if (!tau_pending) return true;
-        tau_pending = false;
-        const RGB tau = ctl_tau;
-        ctl_tau = RGB(0.0f);
-        return on_segment(tau);
+        if constexpr (kPieces) {
+            return true;
+        } else {
+            if (!tau_pending) return true;
+            tau_pending = false;
+            const RGB tau = ctl_tau;
+            ctl_tau = RGB(0.0f);
+            return on_segment(tau);
+        }
     };
     for (;;) {
         if (!(single ? stream.next_unquiet(seg, stats, quiet) : stream.next(seg, stats))) break;
+        if (stopped) return false;
         if (!flush_tau()) return false;
         RGB bound(0.0f), ctl(0.0f);
+        SmallVec<ControlPart, kInlineOverlap> ctl_parts;  // (pieces) each part's control scattering
         float emit_rate = 0.0f;
         const int n = seg.size();
         control.e.resize(n);
@@ -345,16 +375,35 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             const float base = use_control && !p.vol->colored() ? p.b.dmin : 0.0f;
             bound += p.vol->coeff.sigma_t * (p.b.dmax - base);
             ctl += p.vol->coeff.sigma_t * base;
+            if constexpr (kPieces)
+                if (base > 0.0f) ctl_parts.push_back(ControlPart{p.index, clamp_rate(p.vol->coeff.sigma_s * base)});
             ce.x = base;
         }
         // Coefficients along the segment are at most these bounds: clamp them only if the bounds overflow.
         residual.clamp = control.clamp = !(std::max(bound.max(), ctl.max()) < kMaxRate);
         bound = clamp_rate(bound);
         ctl = clamp_rate(ctl);
-        const float mu_r = std::min(std::max(majorant_scale * reduce_max(bound, c), emit_rate), kMaxRate);
+        float mu_r = std::min(std::max(majorant_scale * reduce_max(bound, c), emit_rate), kMaxRate);
+        if (rate_floor > 0.0f && bound.max() > 0.0f) {
+            float floor = 0.0f;
+            for (int i = 0; i < n; ++i) floor = std::max(floor, rate_floor / seg.part[i].vol->voxel_length);
+            mu_r = std::max(mu_r, floor);
+        }
         float mu_c = 0.0f;
         if (cm == ControlMode::Tracked) mu_c = reduce_max(ctl, c);
-        if (cm == ControlMode::ClosedForm && !on_segment(ctl * (seg.t1 - seg.t0))) return false;
+        double piece = seg.t0;  // (pieces) where the control's next piece starts
+        if constexpr (!kPieces)
+            if (cm == ControlMode::ClosedForm && !on_segment(ctl * (seg.t1 - seg.t0))) return false;
+        auto to_piece = [&](double e) NIMBUS_INLINE {
+            if constexpr (kPieces) {
+                if (cm == ControlMode::ClosedForm && e > piece && !ctl.is_zero() &&
+                    !on_segment(piece, e, ctl, &ctl_parts[0], ctl_parts.size()))
+                    return false;
+                piece = std::max(piece, e);
+            }
+            (void)e;
+            return true;
+        };
 
         // Residual coefficients at t (lookups where a part varies). Inlined: it is the hot loop.
         auto eval_residual = [&](float t) NIMBUS_INLINE {
@@ -413,6 +462,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             const bool is_residual = sr <= sc;
             const double s = is_residual ? sr : sc;
             if (!(s < t1)) {
+                if (!to_piece(t1)) return false;
                 // The optical depth left to each next event carries into the next segment.
                 if (mu_r > 0.0f) depth_r = (sr - t1) * double(mu_r);
                 if (mu_c > 0.0f) depth_c = (sc - t1) * double(mu_c);
@@ -421,7 +471,9 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             const float t = float(s);
             if (s - last_s < res) {
                 double end;
+                if (!to_piece(s)) return false;
                 if (!stalled(t, s, end)) return false;
+                if (!to_piece(end)) return false;
                 sr = mu_r > 0.0f ? end + double(sample_exp(rng, mu_r)) : double(kInf);
                 sc = mu_c > 0.0f ? end + double(sample_exp(rng, mu_c)) : double(kInf);
                 last_s = -double(kInf);
@@ -431,6 +483,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             if (is_residual) {
                 eval_residual(t);
                 mix_t = t;
+                if (!to_piece(s)) return false;
                 if (!collide(t, residual, mu_r)) return false;
                 sr += double(sample_exp(rng, mu_r));
             } else {
@@ -472,6 +525,30 @@ struct FreePath {
 // path weight (collision estimator: w * L_e / mu_bar at every residual tentative collision).
 FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig& cfg, const Ray& ray, float tmin,
                           float tmax, int c, RGB& w, Rng& rng, Stats& stats, RGB* emitted = nullptr);
+
+// One segment of a path (a camera or scattered ray through the media) by residual ratio
+// tracking with reservoir selection, as Cycles' volume integrator picks its scatter
+// position. Candidates: every residual tentative collision t_i (rate mu_r, the majorant
+// above the control) with weight v_i = T_i mu_s,r(t_i) / mu_r, T_i the transmittance
+// estimate up to t_i; and every piece of the control between them, with its closed-form
+// weight, the integral of T mu_s,c over the piece (a constant medium, e.g. exact cells, is
+// all control: no lookups and no variance there). So E[sum v_i f(t_i)] = integral of
+// T mu_s f. One candidate J is kept with probability proportional to s_i = |w v_i|
+// (reservoir sampling in one pass; a piece's point is drawn within it when it is kept);
+// W = v_J sum(s) / s_J is then an unbiased weight for scattering at t_J. Unlike a free path, every segment through
+// a medium yields a scatter vertex (unless its weights are all zero), so direct light is
+// sampled on every segment: thin media get light on every ray, not on the few that collide.
+// T is the transmittance estimate through the whole segment (for what lies beyond it);
+// emission is collected as sum T_i L_e / mu_bar.
+struct SegmentSample {
+    RGB T{1.0f};
+    RGB W{0.0f};
+    bool scattered = false;
+    float t = kInf;
+    int volume = -1;  // the volume whose phase function scatters at t
+};
+SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_scale, const Ray& ray, float tmin,
+                             float tmax, int c, const RGB& w, Rng& rng, Stats& stats, RGB* emitted = nullptr);
 
 // ------------------------------------------------------------------ transmittance
 

@@ -33,7 +33,8 @@ def test_quick_benchmark(tmp_path):
     bad = [p for p, v in numbers if not math.isfinite(v)]
     assert not bad, bad[:10]
     for scene in results["scenes"].values():
-        assert {"cycles", "auto", "delta", "spectral-decomposition"} <= set(scene["equal_time"])
+        assert {"cycles", "auto", "delta", "spectral-decomposition", "auto-sobol", "auto-reservoir"} <= \
+            set(scene["equal_time"])
     assert "met" in report and len(results["depth_table"]) == 8
     # Lookups per collision on the shipped cloud and the mesh-derived fog box
     assert set(results["lookups"]) == {"cloud", "fog_box"}
@@ -71,3 +72,16 @@ def test_sections(tmp_path):
     assert results["scenes"] == {} and "scale" not in results and set(results["lookups"]) == {"cloud", "fog_box"}
     proc = run_python(["-m", "nimbus.bench", "--quick", "--sections", "nope", "--out", str(out)], check=False)
     assert proc.returncode != 0 and "unknown section 'nope'" in proc.stderr
+
+
+def test_reference_does_not_share_the_measured_renders_random_numbers():
+    # The equal-time renders use seed 1; a reference rendered with it would repeat their
+    # first samples (auto's error would look smaller than it is).
+    code = """
+import inspect
+from nimbus import bench
+src = inspect.getsource(bench.reference)
+print("RESULT", bench.REFERENCE_SEED, "REFERENCE_SEED" in src)
+"""
+    out = run_python(["-c", code]).stdout.split("RESULT")[-1].split()
+    assert int(out[0]) != 1 and out[1] == "True"

@@ -91,7 +91,8 @@ def test_every_key_the_add_on_exports_is_accepted(core):
     desc["camera"].update(aperture=0.01, focus_distance=5.0, blades=0, rotation=0.0, ratio=1.0)
     desc["world"] = {"color": (0.0, 0.0, 0.0), "environment": np.ones((4, 8, 3), np.float32), "strength": 1.0}
     desc["settings"].update(time_limit=0.0, method="auto", spectral_scheme="history", shadow="auto",
-                            octree_depth=12, octree_visit_cost=4.0, majorant_scale=1.0, step=1.0)
+                            octree_depth=12, octree_visit_cost=4.0, majorant_scale=1.0, step=1.0,
+                            sampler="sobol", scatter="reservoir")
     s = core.Session(desc)
     assert not s.errors
 

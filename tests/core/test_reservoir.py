@@ -1,0 +1,107 @@
+"""Reservoir scatter sampling (settings.scatter = "reservoir"): each segment's scatter vertex
+chosen from its ratio-tracked tentative collisions. Unbiased against closed forms and
+against free-path sampling; lower per-sample variance in thin media, where most free
+paths pass through without scattering."""
+import numpy as np
+import pytest
+from scenes import camera_looking_along_y, grid_volume, scene
+
+
+def blob(n=24):
+    x = np.linspace(-1, 1, n)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    return np.clip(1.2 - np.sqrt(X ** 2 + Y ** 2 + Z ** 2) * 1.4, 0, 1).astype(np.float32)
+
+
+def test_furnace_albedo_one(core):
+    # Albedo 1 in a unit white world: every pixel's expectation is exactly 1.
+    vol = grid_volume(blob(), voxel=0.08, material={"density": 12.0, "color": (1, 1, 1), "anisotropy": 0.4})
+    img, s = core.render(scene([vol], res=(32, 32), world=(1, 1, 1), spp=8, max_bounces=100000, scatter="reservoir",
+                               camera=camera_looking_along_y(half=1.0)))
+    assert s.plan["scatter"] == "reservoir"
+    px = img[..., 0].ravel()
+    assert s.stats()["scatter_events"] > 10 * px.size
+    se = px.std(ddof=1) / np.sqrt(px.size)
+    assert abs(px.mean() - 1.0) <= 4 * se, (px.mean(), se)
+    # The same furnace with albedo < 1 comes out darker: the test can fail.
+    dark = grid_volume(blob(), voxel=0.08, material={"density": 12.0, "color": (0.7, 0.7, 0.7)})
+    img, _ = core.render(scene([dark], res=(32, 32), world=(1, 1, 1), spp=4, max_bounces=1000, scatter="reservoir",
+                               camera=camera_looking_along_y(half=1.0)))
+    assert img[..., 0].mean() < 0.97
+
+
+@pytest.mark.parametrize("method", ["delta", "spectral"])
+def test_emitting_absorbing_box_closed_form(core, method):
+    # Radiance through a homogeneous absorbing, emitting slab: E (1 - exp(-sigma L)) / sigma.
+    from test_emission import box, centre_mean
+    sigma = np.array([4.0, 1.0, 0.25])
+    E = np.array([2.0, 1.0, 0.5])
+    shader = [{"type": "absorption", "color": tuple(1.0 - sigma / 4.0), "density": 4.0},
+              {"type": "emission", "color": tuple(E / 2.0), "strength": 2.0}]
+    sc = scene([box(10, 0.1, shader)], res=(12, 12), spp=64, method=method, max_bounces=0, scatter="reservoir",
+               camera=camera_looking_along_y(half=0.4))
+    img, s = core.render(sc)
+    mean, se = centre_mean(img)
+    expect = E * (1 - np.exp(-sigma * 1.0)) / sigma
+    assert np.all(np.abs(mean - expect) <= 4 * se + 1e-6), (mean, expect, se)
+
+
+def lit(material, **settings):
+    vol = grid_volume(blob(), voxel=0.08, material=material)
+    sun = {"to_light": (0.3, -0.5, 0.8), "irradiance": (3.0, 3.0, 3.0), "angle": 0.1}
+    light = {"type": "POINT", "position": (0.2, -0.9, 0.3), "power": (40.0, 30.0, 20.0), "radius": 0.05}
+    desc = scene([vol], res=(20, 20), world=(0.2, 0.25, 0.3), suns=[sun], max_bounces=3,
+                 camera=camera_looking_along_y(half=1.0), **settings)
+    desc["lights"] = [light]
+    return desc
+
+
+@pytest.mark.parametrize("material, method", [
+    ({"density": 6.0, "color": (0.9, 0.9, 0.9), "anisotropy": 0.5}, "delta"),
+    ({"density": 8.0, "color": (0.9, 0.5, 0.3), "absorption_color": (0.2, 0.4, 0.8)}, "delta"),  # a channel per path
+    ({"density": 8.0, "color": (0.9, 0.5, 0.3), "absorption_color": (0.2, 0.4, 0.8)}, "spectral"),  # all at once
+])
+def test_agrees_with_free_path_sampling(core, material, method):
+    # Sun, point light and world, chromatic or not: per pixel, the two estimators' means over
+    # 6 seeds agree; the mean difference over pixels is within 4 standard errors per channel.
+    means = {}
+    for scatter in ("free-path", "reservoir"):
+        imgs = [core.render(lit(material, spp=32, seed=k, method=method, scatter=scatter))[0][..., :3]
+                for k in range(6)]
+        means[scatter] = np.mean(imgs, 0).reshape(-1, 3)
+    d = means["reservoir"] - means["free-path"]
+    se = d.std(0, ddof=1) / np.sqrt(len(d))
+    assert np.all(np.abs(d.mean(0)) <= 4 * se + 1e-6), (d.mean(0), se)
+    assert means["reservoir"].mean() > 0.01
+
+
+def test_overlapping_volumes_keep_their_phase_functions(core):
+    # Two overlapping volumes with opposite anisotropy: each tentative collision offers one
+    # candidate per volume, so each scatters with its own phase function, as free paths do.
+    a = grid_volume(blob(), voxel=0.08, material={"density": 5.0, "color": (1, 1, 1), "anisotropy": 0.8}, name="a")
+    b = grid_volume(blob(), voxel=0.08, center=(0.3, 0, 0), material={"density": 5.0, "color": (1, 1, 1),
+                                                                          "anisotropy": -0.8}, name="b")
+    sun = {"to_light": (0.0, 1.0, 0.2), "irradiance": (3.0, 3.0, 3.0), "angle": 0.05}  # behind the volumes
+    means = {}
+    for scatter in ("free-path", "reservoir"):
+        imgs = [core.render(scene([a, b], res=(16, 16), suns=[sun], spp=32, seed=k, max_bounces=2, scatter=scatter,
+                                  camera=camera_looking_along_y(half=1.0)))[0][..., 0] for k in range(6)]
+        means[scatter] = np.mean(imgs, 0).ravel()
+    d = means["reservoir"] - means["free-path"]
+    assert abs(d.mean()) <= 4 * d.std(ddof=1) / np.sqrt(d.size) + 1e-6
+    assert means["reservoir"].mean() > 0.01
+
+
+def test_thin_fog_has_lower_per_sample_variance(core):
+    # A thin sun-lit fog (optical depth ~0.3 across): most free paths pass without a scatter
+    # and see no direct light, while every reservoir segment samples it. At equal samples,
+    # the reservoir's pixels vary less between seeds.
+    fog = grid_volume(np.ones((20, 20, 20), np.float32), voxel=0.1, material={"density": 0.15, "color": (1, 1, 1)})
+    sun = {"to_light": (0.3, -0.5, 0.8), "irradiance": (3.0, 3.0, 3.0), "angle": 0.05}
+    var = {}
+    for scatter in ("free-path", "reservoir"):
+        imgs = np.stack([core.render(scene([fog], res=(12, 12), suns=[sun], spp=8, seed=k, max_bounces=2,
+                                           scatter=scatter, camera=camera_looking_along_y(half=0.8)))[0][..., 0]
+                         for k in range(8)])
+        var[scatter] = float(imgs.var(0, ddof=1).mean())
+    assert var["reservoir"] < 0.5 * var["free-path"], var
