@@ -22,6 +22,13 @@ def grid_volume(density, voxel=0.1, center=(0.0, 0.0, 0.0), material=None, name=
             "material": material or {"density": 1.0, "color": (1, 1, 1), "absorption_color": (0, 0, 0)}}
 
 
+def blob(n=24):
+    """A soft ball of density (1 at the centre, 0 beyond radius ~0.86), n^3 voxels."""
+    x = np.linspace(-1, 1, n)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    return np.clip(1.2 - np.sqrt(X ** 2 + Y ** 2 + Z ** 2) * 1.4, 0, 1).astype(np.float32)
+
+
 def scene(volumes, camera=None, res=(16, 16), world=(0, 0, 0), suns=(), **settings):
     s = {"spp": 4, "max_bounces": 8, "seed": 1, "threads": 2, "tile_size": 8}
     s.update(settings)

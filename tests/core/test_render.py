@@ -3,13 +3,7 @@ import time
 
 import numpy as np
 import pytest
-from scenes import camera_looking_along_y, grid_volume, scene
-
-
-def blob(n=24):
-    x = np.linspace(-1, 1, n)
-    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
-    return np.clip(1.2 - np.sqrt(X ** 2 + Y ** 2 + Z ** 2) * 1.4, 0, 1).astype(np.float32)
+from scenes import blob, camera_looking_along_y, grid_volume, scene
 
 
 def test_energy_conservation_albedo_one(core):

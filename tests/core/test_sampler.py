@@ -3,7 +3,7 @@ independent between dimensions and pixels, unbiased in renders, and still a func
 (seed, pixel, sample)."""
 import numpy as np
 import pytest
-from scenes import camera_looking_along_y, grid_volume, scene
+from scenes import blob, camera_looking_along_y, grid_volume, scene
 
 
 def elementary_counts(pts, m):
@@ -46,12 +46,6 @@ def test_pairs_and_pixels_are_not_the_same_sequence(core):
     corr = np.corrcoef(x.T)[np.triu_indices(4, 1)]
     assert np.all(np.abs(corr) < 4 / np.sqrt(4000))
     assert not np.allclose(core.native.sobol_dims(3, 5, 16, 1), core.native.sobol_dims(4, 5, 16, 1))
-
-
-def blob(n=24):
-    x = np.linspace(-1, 1, n)
-    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
-    return np.clip(1.2 - np.sqrt(X ** 2 + Y ** 2 + Z ** 2) * 1.4, 0, 1).astype(np.float32)
 
 
 def test_sobol_furnace_is_unbiased(core):
