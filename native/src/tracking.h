@@ -308,6 +308,9 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
     // one, in order between the residual events (a reservoir needs the transmittance at each).
     constexpr bool kPieces = std::is_invocable_v<OnSegment&, double, double, const RGB&, const ControlPart*, int>;
     bool stopped = false;  // (pieces) a piece's callback stopped the walk inside a quiet stretch
+    struct NoParts {};
+    // (pieces) each part's control scattering along the current segment
+    std::conditional_t<kPieces, SmallVec<ControlPart, kInlineOverlap>, NoParts> ctl_parts;
     auto quiet = [&](float a, float e, DensityBounds b) NIMBUS_INLINE {
         const float base = use_control && !sv->colored() ? b.dmin : 0.0f;
         float mu_r = std::min(majorant_scale * std::min(sig_c * (b.dmax - base), kMaxRate), kMaxRate);
@@ -350,7 +353,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         if (stopped) return false;
         if (!flush_tau()) return false;
         RGB bound(0.0f), ctl(0.0f);
-        SmallVec<ControlPart, kInlineOverlap> ctl_parts;  // (pieces) each part's control scattering
+        if constexpr (kPieces) ctl_parts.clear();
         float emit_rate = 0.0f;
         const int n = seg.size();
         control.e.resize(n);
