@@ -274,6 +274,9 @@ VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::strin
         active_box(grid.tree(), h.lo, h.hi);
         h.components = components;
         h.precision = components == 1 ? uint32_t(precision) : 0;
+        // NanoVDB's Fp16 encoder divides by a leaf's value range: a leaf of one value
+        // (uniform activity) becomes the tile it stands for first (the same lookups).
+        if (components == 1 && precision == Precision::Half) openvdb::tools::prune(grid.tree());
         auto handle = to_nano(grid, precision, CallerBuffer(a));
         h.nano_bytes = handle.size();
     };
