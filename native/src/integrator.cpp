@@ -115,6 +115,8 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
     for (int vertex = 1;; ++vertex) {
         if (cancel && vertex > 1 && cancel->load(std::memory_order_relaxed)) break;
         RGB emitted(0.0f);
+        RGB through(0.0f);  // the weight of what the ray sees beyond the media
+        bool scatters;
         int volume;
         float t;
         if (reservoir) {
@@ -122,28 +124,20 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
             // segment through a medium has one); what passes through is seen with weight T.
             const SegmentSample ss = sample_segment(scene.volumes, scene.plan.free_path.majorant_scale, ray, tmin,
                                                     tmax, c, w, rng, stats, emission ? &emitted : nullptr);
-            L[vertex == 1 ? kEmission : kVolumeIndirect] += emitted;
-            L[kCombined] += emitted;
-            if (vertex == 1) L[kCombined] += w * ss.T * escaped_radiance(scene, ray.d);
-            if (!ss.scattered) break;
-            w = w * ss.W;
-            if (!(w.max_abs() < 1e20f)) break;  // (non-bounding majorants only)
-            volume = ss.volume, t = ss.t;
+            through = ss.through, scatters = ss.scattered, volume = ss.volume, t = ss.t;
         } else {
             rng.prime(rng.dim1());  // the free path's first draw (its distance) is structured
-            FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng, stats,
-                                           emission ? &emitted : nullptr);
+            const FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng,
+                                                 stats, emission ? &emitted : nullptr);
             rng.unprime();
-            L[vertex == 1 ? kEmission : kVolumeIndirect] += emitted;
-            L[kCombined] += emitted;
-            if (fp.type == FreePath::Escape) {
-                // Rays leaving a scattering vertex were already counted by NEE.
-                if (vertex == 1) L[kCombined] += w * escaped_radiance(scene, ray.d);
-                break;
-            }
-            if (fp.type == FreePath::Absorb) break;
-            volume = fp.volume, t = fp.t;
+            if (fp.type == FreePath::Escape) through = w;
+            scatters = fp.type == FreePath::Scatter, volume = fp.volume, t = fp.t;
         }
+        L[vertex == 1 ? kEmission : kVolumeIndirect] += emitted;
+        L[kCombined] += emitted;
+        // Rays leaving a scattering vertex were already counted by NEE.
+        if (vertex == 1 && !through.is_zero()) L[kCombined] += through * escaped_radiance(scene, ray.d);
+        if (!scatters) break;
         ++stats.scatter_events;
         const Volume& vol = scene.volumes[volume];
         Vec3 x = ray.o + ray.d * t;

@@ -181,7 +181,7 @@ private:
     int walk_block(F& f, uint64_t& visits);
     // One uniform unit (or finds the stored block holding cell_); true if a segment was
     // closed into (t0, t1, b) (without merging: the unit itself, if it has length).
-    bool step_unit(float& t0, float& t1, DensityBounds& b, uint64_t& visits, bool merge = true);
+    bool step_unit(float& t0, float& t1, DensityBounds& b, uint64_t& visits, bool merge);
     // A unit [t_, te) with bounds ub: extends, closes (true) or opens the segment; without
     // merging, it is the segment.
     bool account(DensityBounds ub, float te, float& t0, float& t1, DensityBounds& b, bool merge) {

@@ -114,7 +114,7 @@ public:
             primed_ = false;
             return prime_;
         }
-        return float(next() >> 8) * (1.0f / 16777216.0f);
+        return sobol::to_unit(next());
     }
     // The next structured dimension pair (a 1D decision takes the first of a pair): Sobol
     // with the sampler on (its first kSobolPairs pairs), else two uniforms.
@@ -137,7 +137,6 @@ public:
     // tracker (a free path's first exponential) without threading it through every one.
     void prime(float u) { prime_ = u, primed_ = true; }
     void unprime() { primed_ = false; }  // (if the draw was not made)
-    bool sobol() const { return sobol_; }
 
 private:
     uint64_t state_, inc_;

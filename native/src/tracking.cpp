@@ -577,7 +577,7 @@ RGB transmittance(const std::vector<Volume>& vols, ShadowEstimator est, float ma
 // ------------------------------------------------------------------ reservoir segments
 
 SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_scale, const Ray& ray, float tmin,
-                             float tmax, int c, const RGB& w, Rng& rng, Stats& stats, RGB* emitted) {
+                             float tmax, int c, RGB& w, Rng& rng, Stats& stats, RGB* emitted) {
     SegmentSample out;
     Estimate3 T;
     double total = 0.0;  // sum of the candidates' measures s_i
@@ -599,8 +599,7 @@ SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_sca
     auto collide = [&](float t, const Mix& mix, float mu_bar) {
         ++stats.null_collisions;
         const float inv = 1.0f / mu_bar;
-        T.merge();
-        const RGB Tv(T.v[0], T.v[1], T.v[2]);
+        const RGB Tv = T.rgb();
         if (emitted) *emitted += w * Tv * mix.emission() * inv;
         // Each overlapping volume is a candidate of its own (its own phase function).
         for (int i = 0; i < mix.size(); ++i) {
@@ -615,17 +614,16 @@ SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_sca
     auto decay = [](const RGB& mu, double len, RGB& f, RGB& d) {
         for (int k = 0; k < 3; ++k) {
             const double r = std::max(double(mu[k]), 0.0);
-            f[k] = float(r > 0.0 ? -std::expm1(-r * len) / r : len);
+            f[k] = float(expected_length(r, len));
             d[k] = float(std::exp(-r * len));
         }
     };
     // A homogeneous stretch of the residual (see track): its candidates' expected weight in
     // closed form, as one candidate at its start (every point of it reads the same).
     auto cell = [&](float t, const CellMedium& m, double len) {
-        T.merge();
         RGB f, d;
         decay(m.mu_t(), len, f, d);
-        const RGB Tv(T.v[0], T.v[1], T.v[2]);
+        const RGB Tv = T.rgb();
         if (emitted) *emitted += w * Tv * m.emission() * f;
         for (int i = 0; i < m.size(); ++i) {
             const RGB v = Tv * m.mu_s_of(i) * f;
@@ -639,11 +637,10 @@ SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_sca
     // with density p(t) ~ exp(-r (t - a)) (r: the tracked channel's rate, or the channels'
     // mean) and its weight is T(t) mu_s / p(t). The transmittance itself is exact there.
     auto piece = [&](double a, double b, const RGB& mu_c, const ControlPart* parts, int n) {
-        T.merge();
         const double len = b - a;
         RGB f, d;
         decay(mu_c, len, f, d);
-        const RGB Tv(T.v[0], T.v[1], T.v[2]);
+        const RGB Tv = T.rgb();
         const double r = std::max(double(c >= 0 ? mu_c[c] : (mu_c[0] + mu_c[1] + mu_c[2]) / 3.0f), 0.0);
         for (int i = 0; i < n; ++i) {
             const RGB mu_sc = parts[i].mu_s;
@@ -674,11 +671,11 @@ SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_sca
     constexpr float kRate = 0.25f;
     track(vols, ray, tmin, tmax, c, ControlMode::ClosedForm, majorant_scale, rng, stats, collide, piece, cell,
           emitted != nullptr, kRate);
-    out.T = T.rgb();
+    out.through = w * T.rgb();
     if (chosen_s > 0.0) {
-        out.scattered = true;
-        out.W = chosen * float(total / chosen_s);
         ++stats.real_collisions;
+        w = w * (chosen * float(total / chosen_s));
+        out.scattered = note_weight(w, stats);
     }
     return out;
 }

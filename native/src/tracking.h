@@ -538,20 +538,20 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
 // all control: no lookups and no variance there). So E[sum v_i f(t_i)] = integral of
 // T mu_s f. One candidate J is kept with probability proportional to s_i = |w v_i|
 // (reservoir sampling in one pass; a piece's point is drawn within it when it is kept);
-// W = v_J sum(s) / s_J is then an unbiased weight for scattering at t_J. Unlike a free path, every segment through
-// a medium yields a scatter vertex (unless its weights are all zero), so direct light is
-// sampled on every segment: thin media get light on every ray, not on the few that collide.
-// T is the transmittance estimate through the whole segment (for what lies beyond it);
-// emission is collected as sum T_i L_e / mu_bar.
+// the path weight w is then multiplied by W = v_J sum(s) / s_J, unbiased for scattering
+// at t_J. Unlike a free path, every segment through a medium yields a scatter vertex
+// (unless its weights are all zero), so direct light is sampled on every segment: thin
+// media get light on every ray, not on the few that collide. `through` is w times the
+// transmittance estimate of the whole segment (the weight of what lies beyond it);
+// emission is collected as sum w T_i L_e / mu_bar.
 struct SegmentSample {
-    RGB T{1.0f};
-    RGB W{0.0f};
-    bool scattered = false;
+    RGB through{0.0f};
+    bool scattered = false;  // (false also when the weights diverged: w is then 0)
     float t = kInf;
     int volume = -1;  // the volume whose phase function scatters at t
 };
 SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_scale, const Ray& ray, float tmin,
-                             float tmax, int c, const RGB& w, Rng& rng, Stats& stats, RGB* emitted = nullptr);
+                             float tmax, int c, RGB& w, Rng& rng, Stats& stats, RGB* emitted = nullptr);
 
 // ------------------------------------------------------------------ transmittance
 
