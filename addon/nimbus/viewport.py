@@ -122,8 +122,12 @@ class ProgressiveSession:
 
     start(desc) / restart(desc) build a native session for `desc` (its
     settings' `spp` is the sample target; the session runs in the core's progressive
-    mode: whole one-sample passes until the target, or the scene's time limit if it
-    has one) and start it. update() collects what the render finished since the
+    mode: whole one-sample passes, capped at the target (settings.sample_cap), or the
+    scene's time limit if it has one) and start it. restart_view(desc), for a change of
+    camera, resolution or sampling settings only, renders the scene last built through
+    the new view (Scene.with_view): no grid is read and no structure built. The last
+    built scene is held until the next build has finished (grids that stay are then
+    found in the grid cache) and released by stop(). update() collects what the render finished since the
     last call, without blocking unless asked to, and once the target is reached
     cancels the native session, keeps the final image and releases the session.
     image() is the latest image at any time; a restart keeps showing the previous
@@ -150,8 +154,15 @@ class ProgressiveSession:
         self._converged = False
         self.version = 0       # changes whenever image() would return something new
         self.starts = 0        # renders started (restarts included), counted once their scene is accepted
+        self.loads = 0         # of those, the ones that built their scene (the others were views of it)
         self.error = None      # why the last start failed (the user's message), or None
         self.resolution = None
+        # The last scene built (a native Scene) and its description without the view: a view
+        # change renders it through the new view (Scene.with_view) instead of building again.
+        # Held until the next build has finished, so that grids that stay are not read again.
+        self._built = None
+        self._built_desc = None
+        self._pending_desc = None  # the description the loader builds
 
     # -- state
     @property
@@ -189,15 +200,24 @@ class ProgressiveSession:
 
     # -- control
     def start(self, desc):
-        """Start rendering `desc`, replacing what renders now. Returns False (and sets
+        """Start rendering `desc`, replacing what renders now: the scene is built again
+        (grids still held by the last build are not read again). Returns False (and sets
         `error`) when the core rejects the scene."""
+        return self._start(desc, view_only=False)
+
+    def restart_view(self, desc):
+        """Only the view (camera, resolution, sampling settings) of `desc` changed: render
+        the last built scene through it, without building; build if that cannot be done."""
+        return self._start(desc, view_only=True)
+
+    def _start(self, desc, view_only):
         desc = dict(desc)
         settings = dict(desc.get("settings") or {})
         width, height = (int(v) for v in desc.get("resolution", (64, 64)))
         target = max(1, int(settings.get("spp", 16)))
         limit = float(settings.get("time_limit") or 0.0)
         settings["time_limit"] = limit if limit > 0.0 else MAX_TIME_LIMIT  # progressive mode
-        settings["spp"] = target
+        settings["spp"] = settings["sample_cap"] = target  # the core stops at the target by itself
         settings["tile_size"] = viewport_tile_size(width, height, int(settings.get("threads", 0) or 0))
         desc["settings"] = settings
         with self._lock:
@@ -212,12 +232,23 @@ class ProgressiveSession:
             self.resolution = (width, height)
             self.error = None
             self.version += 1
+            scene_desc = _without_view(desc)
+            view = None
+            if view_only and self._built is not None and _same(scene_desc, self._built_desc):
+                try:
+                    view = self._built.with_view({"camera": desc["camera"], "resolution": [width, height],
+                                                  "settings": settings})
+                except RuntimeError:
+                    view = None  # a setting the structures were built for changed: build again
             try:
-                self._loader = self._loader_factory(desc)  # checks the description at once
+                # (the loader checks the description at once)
+                self._loader = _Ready(view) if view is not None else self._loader_factory(desc)
             except (RuntimeError, ValueError, TypeError) as e:
                 self.error = str(e)
                 return False
+            self._pending_desc = None if view is not None else scene_desc
             self.starts += 1
+            self.loads += view is None
             self._take_loaded()
             return self.error is None
 
@@ -228,11 +259,15 @@ class ProgressiveSession:
             return
         self._loader = None
         try:
-            session = self._factory(loader.scene())
+            scene = loader.scene()
+            session = self._factory(scene)
         except (RuntimeError, ValueError, TypeError) as e:
             self.error = str(e)
             self.version += 1
             return
+        if self._pending_desc is not None and hasattr(scene, "with_view"):
+            self._built, self._built_desc = scene, self._pending_desc  # the previous build is freed here
+        self._pending_desc = None
         session.start()
         self._session = session
 
@@ -241,9 +276,10 @@ class ProgressiveSession:
         return self.start(desc)
 
     def stop(self):
-        """Cancel the render and release the native session and the image."""
+        """Cancel the render and release the native session, the built scene and the image."""
         with self._lock:
             self._release()
+            self._built = self._built_desc = self._pending_desc = None
             self._image, self._shared = None, False
             self._samples, self._converged = 0, False
             self.version += 1
@@ -321,6 +357,28 @@ class ProgressiveSession:
         if self._samples == 0:
             return f"Sample 0/{self._target} | Rendering"
         return f"Sample {self._samples}/{self._target}"
+
+
+class _Ready:
+    """A loader whose scene is already there (a view of the built scene)."""
+
+    def __init__(self, scene):
+        self._scene = scene
+        self.done, self.progress, self.stage = True, 1.0, ""
+
+    def cancel(self):
+        pass
+
+    def wait(self, timeout_s):
+        return True
+
+    def scene(self):
+        return self._scene
+
+
+def _without_view(desc):
+    """What a scene is built from: the description less its view (camera, resolution, settings)."""
+    return {k: v for k, v in desc.items() if k not in ("camera", "resolution", "settings")}
 
 
 class _Loaded:
@@ -446,13 +504,14 @@ class ViewportRender:
         if self.view is not None and _same(view, self.view):
             return False
         self.view = view
-        return self._restart()
+        return self._restart(view_only=True)
 
-    def _restart(self):
+    def _restart(self, view_only=False):
         if self.scene is None or self.view is None:
             return False
         camera, resolution = self.view
-        return self.progressive.restart(dict(self.scene, camera=camera, resolution=resolution))
+        desc = dict(self.scene, camera=camera, resolution=resolution)
+        return self.progressive.restart_view(desc) if view_only else self.progressive.restart(desc)
 
     def status(self):
         if self.export_error:

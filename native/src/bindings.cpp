@@ -303,7 +303,17 @@ PYBIND11_MODULE(_nimbus_core, m) {
     py::class_<Scene, std::shared_ptr<Scene>>(m, "Scene", "A built scene (SceneLoader.scene()); Session accepts it")
         .def_property_readonly("warnings", [](const Scene& s) { return s.warnings; })
         .def_property_readonly("errors", [](const Scene& s) { return s.errors; })
-        .def_property_readonly("plan", [](const Scene& s) { return plan_dict(s); });
+        .def_property_readonly("plan", [](const Scene& s) { return plan_dict(s); })
+        .def(
+            "with_view",
+            [](const Scene& s, py::object view) {
+                Value v = to_value(view, "view", 0);
+                py::gil_scoped_release release;
+                return view_scene(s, v);
+            },
+            py::arg("view"),
+            "This scene through another view {camera, resolution, settings}: shares the grids and "
+            "structures (nothing is read or built); raises if a setting the structures were built for changes");
 
     py::class_<SceneLoader>(m, "SceneLoader",
                             "Builds a scene on a background thread: validates at once (raises on schema errors), "
@@ -409,6 +419,7 @@ PYBIND11_MODULE(_nimbus_core, m) {
         d["hits"] = c.hits;
         return d;
     });
+    m.def("majorant_builds", &majorant_builds, "majorant structures built in this process so far");
     m.def("list_grids", [](const std::string& path) {
         py::list out;
         for (const GridInfo& g : list_vdb_grids(path)) {

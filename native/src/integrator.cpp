@@ -57,7 +57,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
                                     dist, c, rng, stats) *
              (hg_eval(dot(wi, wl), g) * light.volume_factor * f);
     }
-    if (!scene.environment.empty()) {
+    if (const EnvironmentMap* env = scene.environment.get()) {
         // One-sample MIS of the map's importance sampling and the phase function.
         const bool use_map = rng.dim1() < 0.5f;
         float u1, u2;
@@ -65,13 +65,13 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
         Vec3 wl;
         float p_map = 0.0f;
         if (use_map) {
-            if (!scene.environment.sample(u1, u2, wl, p_map)) wl = hg_sample(wi, g, u1, u2);
+            if (!env->sample(u1, u2, wl, p_map)) wl = hg_sample(wi, g, u1, u2);
         } else {
             wl = hg_sample(wi, g, u1, u2);
         }
-        p_map = scene.environment.pdf(wl);
+        p_map = env->pdf(wl);
         const float phase = hg_eval(dot(wi, wl), g);
-        const RGB Le = scene.environment.eval(wl);
+        const RGB Le = env->eval(wl);
         if (!Le.is_zero()) L += Le * shadow(scene, Ray{x, wl}, c, rng, stats) * (phase / (0.5f * p_map + 0.5f * phase));
     } else if (!scene.world.is_zero()) {
         float u1, u2;
@@ -83,7 +83,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
 }
 
 RGB escaped_radiance(const Scene& scene, Vec3 d) {
-    RGB L = scene.environment.empty() ? scene.world : scene.environment.eval(d);
+    RGB L = scene.environment ? scene.environment->eval(d) : scene.world;
     for (const SunLight& sun : scene.suns)
         if (sun.visible_camera && sun.cos_half < 1.0f && dot(d, sun.to_light) >= sun.cos_half) L += sun.radiance;
     return L;

@@ -1,6 +1,7 @@
 // Everything the renderer needs, built from the plain scene description that
 // the add-on (or a test) hands over: dicts, arrays and file paths.
 #pragma once
+#include <memory>
 #include <string>
 #include <vector>
 #include "camera.h"
@@ -38,6 +39,7 @@ enum class ShadowChoice { Auto, TrackLength, Ratio, ResidualRatio, UnbiasedRayMa
 struct Settings {
     int spp = 16;
     double time_limit = 0.0;  // seconds; > 0 renders progressively until the limit
+    int sample_cap = 0;       // progressive: no pass past this many samples per pixel (0: none)
     int max_bounces = 8;      // Cycles' meaning: up to max_bounces + 1 scattering vertices
     uint64_t seed = 0;
     int threads = 0;  // 0: all cores
@@ -72,7 +74,7 @@ struct Scene {
     std::vector<SunLight> suns;
     std::vector<LocalLight> lights;  // point, spot, area
     RGB world{0.0f};             // constant background radiance
-    EnvironmentMap environment;  // replaces `world` when given
+    std::shared_ptr<const EnvironmentMap> environment;  // replaces `world` when given (shared by views)
     Settings settings;
     Plan plan;
     std::vector<std::string> warnings;
@@ -81,6 +83,9 @@ struct Scene {
     bool emissive = false;   // any emitter
     double build_seconds = 0.0;  // majorant structures
     double load_seconds = 0.0;   // reading grids (files or arrays)
+    // The scene as built, before its view (camera, settings) was applied: what
+    // view_scene starts from (a view that sees nothing drops the volumes from its own copy).
+    std::shared_ptr<const Scene> built;
 };
 
 std::string method_name(Method m);

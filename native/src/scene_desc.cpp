@@ -24,10 +24,18 @@ bool finite(const Affine& a) {
     return true;
 }
 
+// How a method's majorant structures are tuned (build_volumes); a view may not change it.
+Tuning tuning_of(Method m) {
+    return m == Method::Auto ? Tuning::Choose
+           : m == Method::Decomposition || m == Method::SpectralDecomposition ? Tuning::Control
+                                                                               : Tuning::Plain;
+}
+
 Settings parse_settings(const Obj& d) {
     Settings s;
     s.spp = int(d.integer("spp"));
     s.time_limit = d.number("time_limit");
+    s.sample_cap = int(d.integer("sample_cap"));
     s.max_bounces = int(d.integer("max_bounces"));
     s.seed = uint64_t(d.integer("seed"));
     s.threads = int(d.integer("threads"));
@@ -371,10 +379,7 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
 
     // The method's structure: decomposition methods tune it for a control; auto for whichever
     // the cost model prefers (plan_scene then picks the method the structures were tuned for).
-    const Tuning tuning = st.method == Method::Auto ? Tuning::Choose
-                          : st.method == Method::Decomposition || st.method == Method::SpectralDecomposition
-                              ? Tuning::Control
-                              : Tuning::Plain;
+    const Tuning tuning = tuning_of(st.method);
     std::vector<Volume> out;
     auto add = [&](Volume&& vol, const Affine& index_to_world) {
         stage("building '" + vol.name + "'");
@@ -537,10 +542,36 @@ void parse_world(const Obj& w, Scene& scene) {
         }
     if (bad) scene.warnings.push_back("the environment map has " + std::to_string(bad) +
                                       " NaN/Inf values; they were set to 0");
-    scene.environment = EnvironmentMap(wd, h, std::move(px));
+    if (!px.empty()) scene.environment = std::make_shared<const EnvironmentMap>(wd, h, std::move(px));
 }
 
 }  // namespace
+
+void set_resolution(const Obj& d, Camera& cam) {
+    ArrayView res = d.array("resolution");
+    cam.width = int(res.data[0]);
+    cam.height = int(res.data[1]);
+}
+
+// The built scene seen through its camera and settings: a zero-area view frame
+// (orthographic scale 0, say) sees no volume, and Cycles shows the world there; then the
+// plan for the settings. `built` keeps everything as built, for other views.
+std::shared_ptr<Scene> finish_view(std::shared_ptr<const Scene> built, const Camera& camera, const Settings& settings) {
+    auto scene = std::make_shared<Scene>(*built);  // volumes share their grids and structures
+    scene->built = built;
+    scene->camera = camera;
+    scene->settings = settings;
+    scene->plan = Plan();
+    if (camera.degenerate_frame()) {
+        scene->warnings.push_back("the camera's view frame has zero area (orthographic scale 0?); only the world "
+                                  "is rendered");
+        scene->volumes.clear();
+        for (LocalLight& l : scene->lights) l.visible_camera = false;
+        for (SunLight& s : scene->suns) s.visible_camera = false;
+    }
+    plan_scene(*scene);
+    return scene;
+}
 
 std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress_in) {
     validate_scene(desc);
@@ -552,11 +583,7 @@ std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress_in
 
     Camera& cam = scene->camera;
     parse_camera(d.child("camera"), cam);
-    if (d.has("resolution")) {
-        ArrayView res = d.array("resolution");
-        cam.width = int(res.data[0]);
-        cam.height = int(res.data[1]);
-    }
+    if (d.has("resolution")) set_resolution(d, cam);
     parse_world(d.child("world"), *scene);
     for (const Obj& s : d.children("suns")) {
         SunLight sun;
@@ -603,21 +630,44 @@ std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress_in
         for (std::string& w : warnings) scene->warnings.push_back(std::move(w));
     }
     progress.set(1.0, "planning");
-
-    if (cam.degenerate_frame()) {
-        // A zero-area view frame (orthographic scale 0, say) sees no volume:
-        // Cycles shows the world there.
-        scene->warnings.push_back("the camera's view frame has zero area (orthographic scale 0?); only the world "
-                                  "is rendered");
-        scene->volumes.clear();
-        for (LocalLight& l : scene->lights) l.visible_camera = false;
-        for (SunLight& s : scene->suns) s.visible_camera = false;
-    }
     for (const Volume& v : scene->volumes) {
         if (!v.coeff.grey()) scene->chromatic = true;
         if (v.emits()) scene->emissive = true;
     }
-    plan_scene(*scene);
+    return finish_view(scene, scene->camera, scene->settings);
+}
+
+std::shared_ptr<Scene> view_scene(const Scene& base, const Value& view) {
+    validate_view(view);
+    const Obj d = view_root(view);
+    Camera camera = base.camera;
+    Settings settings = base.settings;
+    if (d.has("camera")) {
+        Camera c;
+        parse_camera(d.child("camera"), c);
+        c.width = camera.width, c.height = camera.height;
+        camera = c;
+    }
+    if (d.has("resolution")) set_resolution(d, camera);
+    if (d.has("settings")) {
+        const Obj so = d.child("settings");
+        const Settings st = parse_settings(so);
+        const Settings& b = base.settings;
+        auto fixed = [&](const char* key, bool same, const std::string& was, const std::string& now) {
+            if (!same)
+                throw SchemaError(so.at(key) + ": the scene's majorant structures were built for " + was + ", not " +
+                                  now + "; build the scene again for that (SceneLoader)");
+        };
+        fixed("method", tuning_of(st.method) == tuning_of(b.method), "method '" + method_name(b.method) + "'",
+              "'" + method_name(st.method) + "'");
+        fixed("octree_depth", st.octree_depth == b.octree_depth, std::to_string(b.octree_depth),
+              std::to_string(st.octree_depth));
+        fixed("octree_visit_cost", st.octree_visit_cost == b.octree_visit_cost, std::to_string(b.octree_visit_cost),
+              std::to_string(st.octree_visit_cost));
+        settings = st;
+    }
+    auto scene = finish_view(base.built ? base.built : std::make_shared<const Scene>(base), camera, settings);
+    scene->load_seconds = scene->build_seconds = 0.0;  // a view reads and builds nothing
     return scene;
 }
 

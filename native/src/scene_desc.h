@@ -20,6 +20,14 @@ namespace nimbus {
 // `progress` is cancelled.
 std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress = nullptr);
 
+// The built scene `base` seen through another view (the "view" kind: camera, resolution,
+// sampling settings), sharing its grids and majorant structures: no file is read and no
+// structure built, so a viewport follows an orbit or a resize in microseconds. Settings
+// the structures were built for (the method's tuning, octree depth and visit cost) must
+// not change (SchemaError naming the key: that needs build_scene). The plan is resolved
+// again for the new settings.
+std::shared_ptr<Scene> view_scene(const Scene& base, const Value& view);
+
 class SceneLoader {
 public:
     // Validates `desc` at once (throws SchemaError), then builds in the background.

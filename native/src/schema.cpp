@@ -83,10 +83,21 @@ std::vector<KindSpec> make_schema() {
         object("world", KeyType::Object, "world", "the background"),
         object("settings", KeyType::Object, "settings", "render settings"),
     }});
+    s.push_back({"view", "What Scene.with_view changes on a built scene: the camera, the image size and the "
+                 "sampling settings (the volumes, lights and world stay as built).", {
+        in_words(key("resolution", KeyType::Resolution, "image width and height in pixels"), "the scene's"),
+        object("camera", KeyType::Object, "camera", "the camera (absent: the scene's)"),
+        object("settings", KeyType::Object, "settings",
+               "render settings, replacing the scene's (absent: the scene's); those the scene's structures were "
+               "built for (the method's majorant tuning, octree depth and visit cost) must stay the same"),
+    }});
     s.push_back({"settings", "How to render.", {
         integer("spp", 16, 1, 1 << 24, "samples per pixel (the target in progressive mode)", "samples per pixel"),
         num("time_limit", 0, 0, 7 * 24 * 3600.0, "seconds; > 0 renders progressively until the limit",
             "time limit"),
+        integer("sample_cap", 0, 0, 1 << 24,
+                "progressive mode: no pass past this many samples per pixel (0: the time limit alone ends it)",
+                "sample cap"),
         integer("max_bounces", 8, 0, 100000, "Cycles' meaning: up to max_bounces + 1 scattering vertices",
                 "max bounces"),
         integer("seed", 0, -9.2e18, 9.2e18, "random seed (streams are per pixel and sample)"),
@@ -601,6 +612,10 @@ const char* key_type_name(KeyType t) {
 void validate_scene(const Value& scene) { validate_object(scene, schema_kind("scene"), ""); }
 
 Obj scene_root(const Value& scene) { return Obj(&scene, &schema_kind("scene"), ""); }
+
+void validate_view(const Value& view) { validate_object(view, schema_kind("view"), "view"); }
+
+Obj view_root(const Value& view) { return Obj(&view, &schema_kind("view"), "view"); }
 
 // ---------------------------------------------------------------- Obj
 

@@ -117,5 +117,8 @@ private:
 };
 
 Obj scene_root(const Value& scene);
+// A view for Scene.with_view (the "view" kind): checked, then read.
+void validate_view(const Value& view);
+Obj view_root(const Value& view);
 
 }  // namespace nimbus

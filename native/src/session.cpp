@@ -117,6 +117,12 @@ void Session::worker(int) {
             tile = int(item % ntiles);
             s0 = int(pass) * pass_spp_;
             s1 = s0 + pass_spp_;
+            // At the cap the render ends: every pixel has exactly that many samples, the same
+            // image whatever the timing (a viewport stops at its target without wasted passes).
+            if (st.sample_cap > 0) {
+                if (s0 >= st.sample_cap) break;
+                s1 = std::min(s1, st.sample_cap);
+            }
         } else {
             if (item >= ntiles) break;
             tile = int(item);

@@ -1,4 +1,5 @@
 #include "volume.h"
+#include <atomic>
 #include <chrono>
 #include <tuple>
 #include <stdexcept>
@@ -112,6 +113,12 @@ bool MajorantCache::Key::operator<(const Key& o) const {
                                                            o.visit_cost, o.max_depth, o.control, o.choose);
 }
 
+namespace {
+std::atomic<uint64_t> g_structure_builds{0};
+}  // namespace
+
+uint64_t majorant_builds() { return g_structure_builds.load(std::memory_order_relaxed); }
+
 void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, float visit_cost, Tuning tuning,
                      MajorantCache& cache, const BuildProgress* progress) {
     v.index_to_world = index_to_world;
@@ -142,6 +149,7 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
     } else {
         v.majorants = v.grid ? std::make_shared<const Majorants>(*v.grid, p)
                              : std::make_shared<const Majorants>(v.box, 1.0f, p);
+        g_structure_builds.fetch_add(1, std::memory_order_relaxed);
         cache.built[key] = v.majorants;
     }
     v.build_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();

@@ -136,6 +136,10 @@ enum class Tuning { Plain, Control, Choose };
 // Build the derived data (majorants, inverse transform) once the grid, its
 // index->world map and the coefficients are set. `progress` (optional) is checked for
 // cancel during the long loops.
+// Majorant structures built in this process so far (a structure shared by instances
+// counts once): tests and the benchmark count rebuilds with it.
+uint64_t majorant_builds();
+
 void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, float visit_cost, Tuning tuning,
                      MajorantCache& cache, const BuildProgress* progress = nullptr);
 

@@ -154,6 +154,48 @@ def test_edit_restarts_releases_old_session_and_shows_edit(core, grey_desc):
     assert ps.image() == (None, 0) and not ps.running
 
 
+def test_view_changes_render_the_built_scene_without_loading(core, grey_desc):
+    """An orbit and a resize restart the render from the scene already built (no grid read,
+    no structure built, no loader), and the image is the one a full build of that view gives.
+    A material edit builds again but reads no grid that stayed; stop() frees the scene."""
+    grids_before = core.native.grid_cache()["grids"]
+    ps = viewport.ProgressiveSession()
+    desc = with_settings(grey_desc, spp=6)
+    assert ps.start(desc) and ps.loads == 1
+    converge(ps)
+    loads = core.native.grid_cache()["loads"]
+    moved = copy.deepcopy(desc)
+    m = np.array(moved["camera"]["matrix"], float)
+    m[:3, 3] += 0.4 * m[:3, 0]
+    moved["camera"]["matrix"] = m.tolist()
+    for view in (moved, dict(moved, resolution=(40, 30))):
+        builds = core.native.majorant_builds()
+        assert ps.restart_view(view)
+        assert not ps.loading and ps.running  # rendering at once: nothing to load
+        converge(ps)
+        assert core.native.majorant_builds() == builds
+        img, n = ps.image()
+        full = viewport.ProgressiveSession()  # the same view built from scratch
+        assert full.start(view)
+        converge(full)
+        np.testing.assert_array_equal(img, full.image()[0])
+        full.stop()
+    assert ps.loads == 1 and ps.starts == 3
+    assert core.native.grid_cache()["loads"] == loads  # (the full builds found the grid held)
+
+    # A setting the structures were built for: built again (the grid is still held: not read).
+    assert ps.restart_view(with_settings(moved, method="decomposition", spp=2)) and ps.loads == 2
+    converge(ps)
+    edited = with_settings(moved, spp=2)
+    edited["volumes"][0]["density_scale"] *= 0.5  # a material edit: update_scene builds again
+    assert ps.restart(edited) and ps.loads == 3
+    converge(ps)
+    assert core.native.grid_cache()["loads"] == loads
+    ps.stop()
+    gc.collect()
+    assert core.native.grid_cache()["grids"] == grids_before
+
+
 def test_stop_and_restarts_free_native_memory():
     """In a fresh process: a large viewport's session (accumulation buffers of
     64 MB) is freed by stop(), and restarts do not accumulate sessions."""

@@ -1,0 +1,118 @@
+"""A built scene seen through other views (issue 12, item 1): Scene.with_view changes the
+camera, the image size and the sampling settings without reading a grid or building a
+structure, and renders exactly what a scene built for that view renders."""
+import numpy as np
+import pytest
+from scenes import camera_looking_along_y, scene, vdb_grid
+
+MATERIAL = {"density": 3.0, "color": (0.8, 0.7, 0.6), "absorption_color": (0.1, 0.1, 0.1)}
+
+
+def render(core, s):
+    sess = core.Session(s)
+    sess.start()
+    sess.wait()
+    return sess.image(), sess
+
+
+def built(core, desc):
+    loader = core.native.SceneLoader(desc)
+    assert loader.wait(60)
+    return loader.scene()
+
+
+def file_scene(core, tmp_path, **settings):
+    med = vdb_grid(core, tmp_path, MATERIAL)
+    return scene([med.volume], res=(12, 10), suns=[{"to_light": (0.3, -1, 0.5), "irradiance": (2, 2, 2)}],
+                 **settings)
+
+
+def counts(core):
+    return core.native.grid_cache()["loads"], core.native.majorant_builds()
+
+
+def test_a_view_renders_what_a_scene_built_for_it_renders(core, tmp_path):
+    desc = file_scene(core, tmp_path, method="auto")
+    base = built(core, desc)
+    cam = camera_looking_along_y(distance=4.0, ortho=False, half=0.6)
+    settings = dict(desc["settings"], spp=3, seed=7, max_bounces=3)
+    view = base.with_view({"camera": cam, "resolution": (9, 7), "settings": settings})
+    fresh = dict(desc, camera=cam, resolution=(9, 7), settings=settings)
+    a, sa = render(core, view)
+    b, sb = render(core, fresh)
+    assert a.shape == (7, 9, 4)
+    np.testing.assert_array_equal(a, b)
+    timing = ("load_seconds", "build_seconds")
+    assert {k: v for k, v in sa.plan.items() if k not in timing} == {k: v for k, v in sb.plan.items() if k not in timing}
+    assert sa.plan["load_seconds"] == 0 and sa.plan["build_seconds"] == 0  # the view read and built nothing
+    assert a[..., :3].max() > 0  # the volume is in view
+
+
+def test_a_view_reads_no_grid_and_builds_no_structure(core, tmp_path):
+    desc = file_scene(core, tmp_path)
+    base = built(core, desc)
+    before = counts(core)
+    for k in range(5):  # an orbit and a resize, as a viewport makes them
+        cam = camera_looking_along_y(distance=5.0 + k, ortho=False)
+        v = base.with_view({"camera": cam, "resolution": (8 + k, 6)})
+        img, _ = render(core, v)
+        assert img.shape == (6, 8 + k, 4)
+    assert counts(core) == before
+    # Dropping the first scene keeps what a view shares alive (the grids are referenced).
+    view = base.with_view({"resolution": (5, 5)})
+    del base
+    img, _ = render(core, view)
+    assert img[..., :3].max() > 0
+
+
+def test_sampling_settings_change_and_replan(core, tmp_path):
+    desc = file_scene(core, tmp_path, method="delta")
+    base = built(core, desc)
+    v = base.with_view({"settings": dict(desc["settings"], method="spectral", spp=2)})
+    assert v.plan["method"] == "spectral" and base.plan["method"] == "delta"
+    # The structures were built without a control: decomposition needs a new build.
+    with pytest.raises(RuntimeError, match=r"view.settings.method: .*built for method 'delta', not 'decomposition'"):
+        base.with_view({"settings": dict(desc["settings"], method="decomposition")})
+    with pytest.raises(RuntimeError, match=r"view.settings.octree_depth"):
+        base.with_view({"settings": dict(desc["settings"], octree_depth=3)})
+
+
+def test_a_view_takes_only_view_keys(core, tmp_path):
+    base = built(core, file_scene(core, tmp_path))
+    with pytest.raises(RuntimeError, match=r"view: unknown key 'volumes'"):
+        base.with_view({"volumes": []})
+    with pytest.raises(RuntimeError, match=r"view.settings: unknown key 'sppp'"):
+        base.with_view({"settings": {"sppp": 4}})
+    with pytest.raises(RuntimeError, match=r"view.resolution"):
+        base.with_view({"resolution": (0, 4)})
+
+
+def test_a_view_that_sees_nothing_keeps_the_volumes_for_the_next(core, tmp_path):
+    desc = file_scene(core, tmp_path)
+    blind = dict(camera_looking_along_y(), frame=[(0.0, 0.0, -1.0)] * 4)
+    world = (0.25, 0.5, 0.75)
+    desc["world"] = {"color": world}
+    base = built(core, dict(desc, camera=blind))
+    img, s = render(core, base)
+    np.testing.assert_allclose(img[..., :3], np.broadcast_to(world, img[..., :3].shape), rtol=1e-6)
+    assert any("view frame has zero area" in w for w in s.warnings)
+    seeing = base.with_view({"camera": desc["camera"]})
+    a, sa = render(core, seeing)
+    b, _ = render(core, desc)
+    np.testing.assert_array_equal(a, b)
+    assert not any("view frame has zero area" in w for w in sa.warnings)
+    back = seeing.with_view({"camera": blind})
+    c, _ = render(core, back)
+    np.testing.assert_allclose(c[..., :3], np.broadcast_to(world, c[..., :3].shape), rtol=1e-6)
+
+
+def test_a_progressive_render_stops_at_its_sample_cap(core, tmp_path):
+    """The viewport's cap (issue 12, item 3): progressive passes end at sample_cap by
+    themselves, every pixel with exactly that many samples: the image of a fixed-sample
+    render, whatever the timing."""
+    desc = file_scene(core, tmp_path, spp=5, seed=3)
+    fixed, _ = render(core, desc)
+    capped = dict(desc, settings=dict(desc["settings"], time_limit=3600.0, sample_cap=5))
+    img, s = render(core, capped)  # wait() returns: the render ended at the cap, not the hour
+    assert s.samples == 5 and s.done
+    np.testing.assert_array_equal(img, fixed)
