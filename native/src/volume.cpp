@@ -1,5 +1,8 @@
 #include "volume.h"
 #include <atomic>
+#include <cmath>
+#include <map>
+#include <mutex>
 #include <chrono>
 #include <tuple>
 #include <stdexcept>
@@ -115,6 +118,26 @@ bool MajorantCache::Key::operator<(const Key& o) const {
 
 namespace {
 std::atomic<uint64_t> g_structure_builds{0};
+
+// Structures alive anywhere in the process (weakly held), so that a scene built again after
+// an edit (a material, a light, another frame) finds those its grids already have. The key
+// fully determines the structure, so a structure found here is the one a build would make.
+struct SharedStructures {
+    std::mutex mutex;
+    std::map<MajorantCache::Key, std::weak_ptr<const Majorants>> alive;
+};
+SharedStructures& shared_structures() {
+    static SharedStructures* s = new SharedStructures;  // never destroyed: scenes may outlive statics
+    return *s;
+}
+
+// The cost model's rate, rounded to the nearest power of two (in log terms): an edit that
+// changes extinction by less than about a factor of 1.4 keeps the structure (none is built),
+// and a fresh build makes the same one (the choice depends on the rounded rate only).
+double rate_bucket(double rate) {
+    if (!(rate > 0.0) || !std::isfinite(rate)) return rate;
+    return std::exp2(std::round(std::log2(rate)));
+}
 }  // namespace
 
 uint64_t majorant_builds() { return g_structure_builds.load(std::memory_order_relaxed); }
@@ -131,9 +154,11 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
     MajorantParams p;
     p.max_depth = max_depth;
     p.visit_cost = visit_cost;
-    // An emitter's "majorant" is its collision rate wherever it may emit.
-    p.sigma_max = v.emits() ? v.emitter.rate : v.coeff.sigma_t.max();
-    p.world_scale = v.voxel_length;
+    // An emitter's "majorant" is its collision rate wherever it may emit. The cost model
+    // reads only the rate per voxel (sigma_max x world_scale), rounded (rate_bucket).
+    const double rate = double(v.emits() ? v.emitter.rate : v.coeff.sigma_t.max()) * double(v.voxel_length);
+    p.sigma_max = float(rate_bucket(rate));
+    p.world_scale = 1.0f;
     // A control needs coefficients known without lookups (no colour grid); emitters have none.
     // Auto tracks a chromatic medium with spectral decomposition, which always uses the control.
     const bool can = !v.emits() && !v.colored();
@@ -147,9 +172,22 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
     if (it != cache.built.end()) {
         v.majorants = it->second;
     } else {
-        v.majorants = v.grid ? std::make_shared<const Majorants>(*v.grid, p)
-                             : std::make_shared<const Majorants>(v.box, 1.0f, p);
-        g_structure_builds.fetch_add(1, std::memory_order_relaxed);
+        SharedStructures& shared = shared_structures();
+        {
+            std::lock_guard<std::mutex> lock(shared.mutex);
+            auto f = shared.alive.find(key);
+            if (f != shared.alive.end()) v.majorants = f->second.lock();
+        }
+        if (!v.majorants) {
+            // (Built outside the lock: builds of other scenes run meanwhile.)
+            v.majorants = v.grid ? std::make_shared<const Majorants>(*v.grid, p)
+                                 : std::make_shared<const Majorants>(v.box, 1.0f, p);
+            g_structure_builds.fetch_add(1, std::memory_order_relaxed);
+            std::lock_guard<std::mutex> lock(shared.mutex);
+            for (auto e = shared.alive.begin(); e != shared.alive.end();)  // forget the dead
+                e = e->second.expired() ? shared.alive.erase(e) : std::next(e);
+            shared.alive[key] = v.majorants;
+        }
         cache.built[key] = v.majorants;
     }
     v.build_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();

@@ -1,6 +1,8 @@
 """A built scene seen through other views (issue 12, item 1): Scene.with_view changes the
 camera, the image size and the sampling settings without reading a grid or building a
 structure, and renders exactly what a scene built for that view renders."""
+import gc
+
 import numpy as np
 import pytest
 from scenes import camera_looking_along_y, scene, vdb_grid
@@ -116,3 +118,24 @@ def test_a_progressive_render_stops_at_its_sample_cap(core, tmp_path):
     img, s = render(core, capped)  # wait() returns: the render ended at the cap, not the hour
     assert s.samples == 5 and s.done
     np.testing.assert_array_equal(img, fixed)
+
+
+def test_an_edit_reuses_the_structures_its_grids_have(core, tmp_path):
+    """Issue 12, item 2: a scene built again after a material edit finds the majorant
+    structures alive in the process (no build) unless the edit moves the extinction to
+    another power of two, and the structure found is the one a fresh build makes (the same
+    image as when nothing was cached)."""
+    desc = file_scene(core, tmp_path, method="delta")
+    first = built(core, desc)
+    builds = core.native.majorant_builds()
+    edited = dict(desc, volumes=[dict(desc["volumes"][0], material=dict(MATERIAL, color=(0.5, 0.9, 0.3)))])
+    with_first_alive = render(core, built(core, edited))[0]
+    assert core.native.majorant_builds() == builds  # found, not built
+    denser = dict(desc, volumes=[dict(desc["volumes"][0], material=dict(MATERIAL, density=12.0))])
+    built(core, denser)
+    assert core.native.majorant_builds() == builds + 1  # four times the extinction: built for it
+    del first
+    gc.collect()
+    alone = render(core, built(core, edited))[0]  # nothing alive to find now
+    assert core.native.majorant_builds() == builds + 2
+    np.testing.assert_array_equal(with_first_alive, alone)
