@@ -299,14 +299,16 @@ def render(args):
         return report([rec], args, blend)
     first, last = args.frames
     records = []
-    for frame in range(first, last + 1):
-        scene.frame_set(frame)
-        rec = render_frame(args, scene, ns, frame_output(scene, out, frame), frame)
-        print(f"frame {frame}: seconds={rec['seconds']:.3f} spp={rec['spp']} lookups={rec['lookups']} "
-              f"method={rec['method']}", flush=True)
-        records.append(rec)
-        if rec["interrupted"]:
-            break
+    from nimbus import engine as nimbus_engine
+    with nimbus_engine.FRAME_HOLD.pinned():  # one render job per frame: hold the scene across them
+        for frame in range(first, last + 1):
+            scene.frame_set(frame)
+            rec = render_frame(args, scene, ns, frame_output(scene, out, frame), frame)
+            print(f"frame {frame}: seconds={rec['seconds']:.3f} spp={rec['spp']} lookups={rec['lookups']} "
+                  f"method={rec['method']}", flush=True)
+            records.append(rec)
+            if rec["interrupted"]:
+                break
     return report(records, args, blend)
 
 
@@ -337,6 +339,8 @@ def render_frame(args, scene, ns, out, frame=None):
             out.unlink()
     except OSError as e:
         raise SystemExit(f"nimbus: error: {where}cannot write {out}: {e.strerror or e}")
+    from nimbus import core
+    loads = core.native.grid_cache()["loads"]
     t0 = time.perf_counter()
     try:
         bpy.ops.render.render(write_still=True)
@@ -366,7 +370,8 @@ def render_frame(args, scene, ns, out, frame=None):
               file=sys.stderr, flush=True)
     return {"frame": frame if frame is not None else scene.frame_current, "file": str(out), "seconds": seconds,
             "interrupted": interrupted, "spp": spp, "lookups": lookups, "method": method, "stats": info.get("stats", {}),
-            "plan": info.get("plan", {}), "warnings": info.get("warnings", []), "errors": errors}
+            "plan": info.get("plan", {}), "warnings": info.get("warnings", []), "errors": errors,
+            "grid_loads": core.native.grid_cache()["loads"] - loads}  # grids read from files for this frame
 
 
 def _sum_stats(all_stats):

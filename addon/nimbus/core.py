@@ -35,10 +35,11 @@ Cancelled = native.Cancelled  # a RuntimeError: loading was cancelled
 SceneLoader = native.SceneLoader
 
 
-def load_scene(desc, on_progress=None, should_cancel=None, poll_s=0.1):
+def load_scene(desc, on_progress=None, should_cancel=None, poll_s=0.1, on_scene=None):
     """A Session for scene description `desc`, loaded on the core's thread while this one
     reports progress: on_progress(fraction 0..1, stage text) about every poll_s seconds, and
-    cancels the load once should_cancel() is true (checked as often). Raises ValueError,
+    cancels the load once should_cancel() is true (checked as often). on_scene(scene) gets the
+    built Scene (to hold it for the next frame, say). Raises ValueError,
     TypeError or RuntimeError (the message is for the user) on a bad description, and
     Cancelled (a RuntimeError) when cancelled. Also cancels the load when this thread is
     interrupted (KeyboardInterrupt), so no loader keeps running behind a failure."""
@@ -57,6 +58,8 @@ def load_scene(desc, on_progress=None, should_cancel=None, poll_s=0.1):
         raise Cancelled("cancelled")
     if on_progress is not None:
         on_progress(1.0, "starting")
+    if on_scene is not None:
+        on_scene(scene)
     return Session(scene)
 
 

@@ -1,4 +1,5 @@
 """The Nimbus render engine: export, run the native session, stream tiles."""
+import contextlib
 import sys
 import threading
 import time
@@ -214,7 +215,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         for name, _ in LIGHT_PASSES:
             self.add_pass(name, 3, "RGB")
         try:
-            session = core.load_scene(desc, self._show_loading, lambda: self._user_cancelled())
+            session = core.load_scene(desc, self._show_loading, lambda: self._user_cancelled(),
+                                      on_scene=FRAME_HOLD.hold)
         except core.Cancelled:
             LAST_RENDER.update(cancelled=True, interrupted=INTERRUPT.is_set(), spp=0)
             self._report("WARNING", "render cancelled while loading the scene")
@@ -323,9 +325,53 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             pass
 
 
+class FrameHold:
+    """The last frame's built scene, held until the render job ends, so that the next frame of
+    an animation finds in the core's caches the grids and structures that stay (a static VDB
+    is read once for the whole animation). Only the last one is held: it is replaced once the
+    next frame's scene is built, so a VDB sequence holds at most two frames' grids. Released
+    when the job completes or is cancelled (render_complete, render_cancel), unless pinned:
+    the command line's --frames renders one job per frame and pins it across them."""
+
+    def __init__(self):
+        self.scene = None
+        self.pins = 0
+
+    def hold(self, scene):
+        self.scene = scene
+
+    def release(self):
+        if self.pins == 0:
+            self.scene = None
+
+    @contextlib.contextmanager
+    def pinned(self):
+        self.pins += 1
+        try:
+            yield
+        finally:
+            self.pins -= 1
+            self.release()
+
+
+FRAME_HOLD = FrameHold()
+
+
+@bpy.app.handlers.persistent  # (handlers that are not persistent are dropped when a file opens)
+def _render_job_ended(*_):
+    FRAME_HOLD.release()
+
+
 def register():
     bpy.utils.register_class(NimbusRenderEngine)
+    for handlers in (bpy.app.handlers.render_complete, bpy.app.handlers.render_cancel):
+        if _render_job_ended not in handlers:
+            handlers.append(_render_job_ended)
 
 
 def unregister():
+    for handlers in (bpy.app.handlers.render_complete, bpy.app.handlers.render_cancel):
+        while _render_job_ended in handlers:
+            handlers.remove(_render_job_ended)
+    FRAME_HOLD.scene = None
     bpy.utils.unregister_class(NimbusRenderEngine)

@@ -280,3 +280,44 @@ def test_procedural_volumes_use_evaluated_grids_and_clean_up(tmp_path):
     # Three separate volumes in a row: each third of the image differs from the black world.
     for third in np.array_split(img, 3, axis=1):
         assert third.max() > 0.02
+
+
+def test_frames_share_what_stays_and_free_what_goes(tmp_path):
+    """Issue 12, item 2: over an animation, a static VDB is read once (the engine holds the last
+    frame's scene until the job ends); a VDB sequence reads one grid per frame and holds at most
+    two frames' grids (the previous one is freed once the next is built); both are freed when
+    the job completes. Counts from the core's grid cache, in Blender's animation render and in
+    the command line's --frames loop."""
+    r = run_bpy_json(bpy_script(f"""
+        def animate(blend, frames, mode=None):
+            bpy.ops.wm.open_mainfile(filepath=blend)
+            scene = bpy.context.scene
+            scene.render.engine = "NIMBUS"
+            scene.nimbus.samples = 1
+            scene.render.resolution_x, scene.render.resolution_y = 16, 12
+            if mode:
+                for v in bpy.data.volumes:
+                    v.sequence_mode = mode
+            scene.frame_start, scene.frame_end = 1, frames
+            scene.render.image_settings.file_format = "OPEN_EXR"
+            scene.render.filepath = {str(tmp_path / "f_####.exr")!r}
+            alive = []
+            post = lambda *a: alive.append(core.native.grid_cache()["grids"])
+            bpy.app.handlers.render_post.append(post)
+            loads = core.native.grid_cache()["loads"]
+            bpy.ops.render.render(animation=True)
+            bpy.app.handlers.render_post.remove(post)
+            return {{"loads": core.native.grid_cache()["loads"] - loads, "alive": alive,
+                     "after": core.native.grid_cache()["grids"]}}
+        static = animate({str(SCENES / 'grey_small.blend')!r}, 10)
+        sequence = animate({str(SCENES / 'plume_sequence.blend')!r}, 20, "REPEAT")
+        result(static=static, sequence=sequence)
+    """))
+    s, q = r["static"], r["sequence"]
+    assert s["loads"] == 1 and s["alive"] == [1] * 10 and s["after"] == 0, s
+    # plume_0001..0004 repeated: no frame finds its grid held (only the previous frame's is).
+    assert q["loads"] == 20 and max(q["alive"]) <= 2 and q["after"] == 0, q
+    # The command line renders one job per frame: it holds the scene across them.
+    stats = tmp_path / "s.json"
+    render_cli("grey_small", "--frames", "1-4", "--spp", "1", "--out", tmp_path / "c_##.exr", "--stats", stats)
+    assert [f["grid_loads"] for f in json.loads(stats.read_text())["frames"]] == [1, 0, 0, 0]
