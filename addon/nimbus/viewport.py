@@ -218,6 +218,7 @@ class ProgressiveSession:
         limit = float(settings.get("time_limit") or 0.0)
         settings["time_limit"] = limit if limit > 0.0 else MAX_TIME_LIMIT  # progressive mode
         settings["spp"] = settings["sample_cap"] = target  # the core stops at the target by itself
+        settings["light_passes"] = False  # the viewport shows Combined only
         settings["tile_size"] = viewport_tile_size(width, height, int(settings.get("threads", 0) or 0))
         desc["settings"] = settings
         with self._lock:
@@ -493,10 +494,13 @@ class ViewportRender:
             if (severity, msg) not in self._printed:
                 self._printed.add((severity, msg))
                 print(f"Nimbus viewport {severity.lower()}: {msg}", flush=True)
-        if self.scene is not None and _same(desc, self.scene) and not _volume_geometry_updated(depsgraph):
+        geometry = _volume_geometry_updated(depsgraph)
+        if self.scene is not None and _same(desc, self.scene) and not geometry:
             return False
+        # Only sampling settings changed (samples, seed, bounces): a new view of the built scene.
+        view_only = self.scene is not None and not geometry and _same(_without_view(desc), _without_view(self.scene))
         self.scene = desc
-        return self._restart()
+        return self._restart(view_only=view_only)
 
     def update_view(self, camera, resolution):
         """Before drawing: restart when the view or the region size changed."""

@@ -36,6 +36,7 @@ Settings parse_settings(const Obj& d) {
     s.spp = int(d.integer("spp"));
     s.time_limit = d.number("time_limit");
     s.sample_cap = int(d.integer("sample_cap"));
+    s.light_passes = d.flag("light_passes");
     s.max_bounces = int(d.integer("max_bounces"));
     s.seed = uint64_t(d.integer("seed"));
     s.threads = int(d.integer("threads"));

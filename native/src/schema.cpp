@@ -95,6 +95,9 @@ std::vector<KindSpec> make_schema() {
         integer("spp", 16, 1, 1 << 24, "samples per pixel (the target in progressive mode)", "samples per pixel"),
         num("time_limit", 0, 0, 7 * 24 * 3600.0, "seconds; > 0 renders progressively until the limit",
             "time limit"),
+        flag("light_passes", true,
+             "keep the Volume Direct, Volume Indirect and Emission passes (off: Combined only, 36 bytes less "
+             "per pixel; the viewport reads none)"),
         integer("sample_cap", 0, 0, 1 << 24,
                 "progressive mode: no pass past this many samples per pixel (0: the time limit alone ends it)",
                 "sample cap"),

@@ -1,4 +1,5 @@
 #include "session.h"
+#include <stdexcept>
 
 namespace nimbus {
 
@@ -8,7 +9,8 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
     for (int y = 0; y < cam.height; y += ts)
         for (int x = 0; x < cam.width; x += ts)
             tiles_.push_back({x, y, std::min(ts, cam.width - x), std::min(ts, cam.height - y)});
-    accum_.assign(size_t(cam.width) * cam.height * 3 * kPassCount, 0.0f);
+    passes_ = scene_->settings.light_passes ? kPassCount : 1;
+    accum_.assign(size_t(cam.width) * cam.height * 3 * passes_, 0.0f);
     lookups_.assign(size_t(cam.width) * cam.height, 0.0f);
     valid_.assign(size_t(cam.width) * cam.height, 0u);
     tile_samples_.assign(tiles_.size(), 0);
@@ -86,7 +88,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
             const size_t pixel = size_t(t.y + y) * cam.width + (t.x + x);
             const size_t local = size_t(y) * t.w + x;
             const size_t image = size_t(cam.width) * cam.height;
-            for (int p = 0; p < kPassCount; ++p)
+            for (int p = 0; p < passes_; ++p)
                 for (int c = 0; c < 3; ++c) accum_[(p * image + pixel) * 3 + c] += sums[(p * npix + local) * 3 + c];
             lookups_[pixel] += looks[local];
             valid_[pixel] += valid[local];
@@ -168,6 +170,8 @@ std::vector<Tile> Session::poll(double timeout_s) {
 }
 
 void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
+    if (pass < 0 || pass >= passes_)
+        throw std::runtime_error("this session keeps no light passes (settings.light_passes is off)");
     const int width = scene_->camera.width;
     const size_t offset = size_t(pass) * width * scene_->camera.height * 3;
     size_t idx = 0;

@@ -37,8 +37,10 @@ public:
     const std::vector<Tile>& tiles() const { return tiles_; }
     // Mean radiance of a pixel rectangle in one pass over the pixel's finite
     // samples (NaN/Inf samples are dropped and not counted; a pixel without a
-    // finite sample reads 0), RGBA rows top-down (alpha = 1).
+    // finite sample reads 0), RGBA rows top-down (alpha = 1). A light pass the session does
+    // not keep (settings.light_passes off) throws std::runtime_error.
     void read_pixels(const Tile& t, float* rgba, int pass = kCombined) const;
+    bool has_light_passes() const { return passes_ > 1; }
     Stats stats() const;
     std::vector<float> lookups_per_pixel() const;
     // Samples every pixel has received (progressive renders finish whole passes).
@@ -59,6 +61,7 @@ private:
     std::vector<uint32_t> valid_;  // finite samples per pixel (the divisor of its mean)
     // One lock per tile: in progressive mode two passes of a tile may be in flight.
     std::unique_ptr<std::mutex[]> tile_locks_;
+    int passes_ = kPassCount;  // passes kept in accum_ (Combined only without light passes)
     int nthreads_ = 1;
     int pass_spp_ = 1;  // samples per tile per work item in progressive mode
 

@@ -548,6 +548,11 @@ ENGINE_SCRIPT = """
     draw_until_converged(eng, moved, dg)
     res["samples_moved"] = save(eng, "moved")
     draw_until_converged(eng, ctx, dg)  # back in camera view
+    res["loads_views"] = vp.progressive.loads  # the view changes built nothing
+    scene.nimbus.seed += 1  # a sampling setting: a view of the built scene too
+    E.view_update(eng, ctx, dg)
+    res["starts_seed"], res["loads_seed"] = vp.progressive.starts, vp.progressive.loads
+    draw_until_converged(eng, ctx, dg)
     node = bpy.data.objects["Cloud"].active_material.node_tree.nodes["Principled Volume"]
     node.inputs["Density"].default_value = 0.5  # was 6
     dg = bpy.context.evaluated_depsgraph_get()
@@ -583,7 +588,8 @@ def test_engine_view_update_and_view_draw(core, tmp_path, grey_desc):
     assert r["starts_before_draw"] == 0 and r["starts_1"] == 1
     assert r["released_at_target"] and r["samples"] >= 48 and "48/48" in r["status"], r
     assert r["starts_no_change"] == 1, "an update that changes nothing must not restart"
-    assert r["starts_view"] == 2 and r["starts_same_view"] == 2 and r["starts_edit"] == 4
+    assert r["starts_view"] == 2 and r["starts_same_view"] == 2 and r["starts_edit"] == 5
+    assert r["loads_views"] == 1 and r["starts_seed"] == 4 and r["loads_seed"] == 1, r
     assert r["freed"], "freeing the engine must free the native session"
     assert r["no_camera_error"] is None
 

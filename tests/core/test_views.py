@@ -139,3 +139,16 @@ def test_an_edit_reuses_the_structures_its_grids_have(core, tmp_path):
     alone = render(core, built(core, edited))[0]  # nothing alive to find now
     assert core.native.majorant_builds() == builds + 2
     np.testing.assert_array_equal(with_first_alive, alone)
+
+
+def test_light_passes_can_be_left_out(core, tmp_path):
+    """Issue 12, item 3: without light passes a session keeps Combined only (the viewport's
+    case), the same Combined image; asking it for a light pass is an error, not zeros."""
+    desc = file_scene(core, tmp_path)
+    full, with_passes = render(core, desc)
+    lean, without = render(core, dict(desc, settings=dict(desc["settings"], light_passes=False)))
+    np.testing.assert_array_equal(lean, full)
+    h, w = full.shape[:2]
+    assert with_passes.read(0, 0, w, h, "volume_direct")[..., :3].max() > 0
+    with pytest.raises(RuntimeError, match="keeps no light passes"):
+        without.read(0, 0, w, h, "volume_direct")
