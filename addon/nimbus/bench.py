@@ -66,7 +66,8 @@ PROFILES = {
 # runs, the cloud's throughput and unit costs, the seed's depth table, lookups per
 # collision (cloud, fog_box), the production-size Scale section, cancel latency, cancel
 # while loading, consecutive renders and the stress media.
-SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "cancel", "load_cancel", "renders", "stability"]
+SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "viewport", "cancel", "load_cancel", "renders",
+            "stability"]
 LOOKUP_SCENES = ["cloud", "fog_box"]  # lookups per collision; decomposition against delta
 SCALE_SPP = 1
 # Acceptance of issue #10 (benchmark figures, not timed tests)
@@ -75,6 +76,11 @@ SHADOW_LOOKUPS_TARGET = 2.0  # lookups per shadow ray, delta (ratio tracking)
 NATIVE_MEMORY_TARGET = 1.25  # grids + hierarchy against the NanoVDB grids' bytes
 STEP_NS_TARGET = 10.0  # one node/cell step
 RAY_LOOKUP_NS_TARGET = 40.0  # a lookup along rays on the production cloud
+# Acceptance of issue #12: the viewport, driven headless (seconds to the first refreshed pixels)
+VIEW_CHANGE_TARGET_S = {"cloud": 0.05, "production": 0.1}
+EDIT_TARGET_S = 0.1
+VIEWPORT_VIEWS = 8  # camera steps of an orbit
+SEQUENCE_FRAMES = 20
 CANCEL_SPP = 1_000_000
 CANCEL_TARGET_S = 0.2
 LOAD_CANCEL_TARGET_S = 1.0  # loading and building check for cancel at least once a second
@@ -552,6 +558,128 @@ def scale_section(b, dims, res):
     return out
 
 
+def viewport_section(b, dims, res):
+    """The add-on's viewport (nimbus.viewport.ViewportRender), driven headless as Blender
+    drives it, each scene in a fresh process: the shipped cloud and the production cloud."""
+    info = production_cloud(dims)
+    out = {}
+    for name, blend in (("cloud", str(GENERATED / "cloud.blend")), ("production", info["blend"])):
+        log(f"viewport: {name}")
+        out[name] = run_worker({"mode": "viewport", "blend": blend, "res": list(res), "threads": b.threads,
+                                "animation": name == "cloud"})
+    out["production_dims"] = list(dims)
+    return out
+
+
+def viewport_worker(cfg):
+    """(In its own process.) Seconds from an action to the viewport's first refreshed pixels:
+    the first view (loading the scene), camera steps of an orbit and a resize (views of the
+    built scene), a material colour edit in Blender (export and build, grids from the cache),
+    and a reload after the viewport closed; grid loads and structure builds counted per step.
+    With `animation`: a 10-frame render over the static VDB, and a 20-frame VDB sequence with
+    the grids alive and resident memory after each frame."""
+    import gc
+    import bpy
+    import nimbus
+    nimbus.register()
+    from nimbus import core, viewport
+    from nimbus import engine as nimbus_engine
+    from nimbus.export import export_scene
+    now = time.perf_counter
+    bpy.ops.wm.open_mainfile(filepath=cfg["blend"])
+    scene = bpy.context.scene
+    w, h = cfg["res"]
+    settings = nimbus_engine.render_settings(scene)
+    settings.update(spp=16, max_bounces=BOUNCES, threads=cfg.get("threads") or 0)
+    counts = lambda: (core.native.grid_cache()["loads"], core.native.majorant_builds())  # noqa: E731
+    vr = viewport.ViewportRender()
+    ps = vr.progressive
+
+    def first_pixels(t0, before):
+        while not ps.update(0.0005):
+            if ps.error:
+                raise RuntimeError(ps.error)
+        after = counts()
+        return {"seconds": now() - t0, "loads": after[0] - before[0], "builds": after[1] - before[1]}
+
+    dg = bpy.context.evaluated_depsgraph_get()
+    camera = export_scene(dg, settings)[0]["camera"]
+    out = {}
+    c, t0 = counts(), now()
+    vr.update_scene(dg, settings)
+    vr.update_view(camera, (w, h))
+    out["first_view"] = first_pixels(t0, c)
+    m = np.array(camera["matrix"], float)
+    views = []
+    for k in range(1, VIEWPORT_VIEWS + 1):  # an orbit about the world's z axis, 4 degrees a step
+        a = np.radians(4.0 * k)
+        rz = np.array([[np.cos(a), -np.sin(a), 0, 0], [np.sin(a), np.cos(a), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+        cam = dict(camera, matrix=(rz @ m).tolist())
+        c, t0 = counts(), now()
+        vr.update_view(cam, (w, h))
+        views.append(first_pixels(t0, c))
+    out["views"] = views
+    c, t0 = counts(), now()
+    vr.update_view(cam, (w * 3 // 4, h * 3 // 4))
+    out["resize"] = first_pixels(t0, c)
+    nodes = [n for mat in bpy.data.materials if mat.node_tree for n in mat.node_tree.nodes
+             if n.type == "PRINCIPLED_VOLUME"]
+    if nodes:
+        nodes[0].inputs["Color"].default_value = (0.9, 0.5, 0.3, 1.0)
+        dg = bpy.context.evaluated_depsgraph_get()
+        c, t0 = counts(), now()
+        vr.update_scene(dg, settings)  # what view_update does: export, then build (grids from the cache)
+        out["colour_edit"] = first_pixels(t0, c)
+    ps.stop()  # the viewport closes: everything is freed
+    gc.collect()
+    out["grids_after_close"] = core.native.grid_cache()["grids"]
+    c, t0 = counts(), now()
+    ps.start(dict(vr.scene, camera=cam, resolution=(w, h)))
+    out["reload"] = first_pixels(t0, c)
+    ps.stop()
+    vr.free()
+    out["res"] = [w, h]
+    out["self_max_rss"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    out["children_max_rss"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
+    if cfg.get("animation"):
+        out["animation"] = animation_counts(bpy, core, scene, 10)
+        bpy.ops.wm.open_mainfile(filepath=str(GENERATED / "plume_sequence.blend"))
+        for v in bpy.data.volumes:
+            v.sequence_mode = "REPEAT"
+        out["sequence"] = animation_counts(bpy, core, bpy.context.scene, SEQUENCE_FRAMES)
+    Path(cfg["result"]).write_text(json.dumps(out, default=float))
+    return 0
+
+
+def animation_counts(bpy, core, scene, frames):
+    """An animation render of `frames` frames at 16x12, 1 spp: grid loads over it, and after
+    each frame the grids alive and this process' resident memory."""
+    import tempfile as tf
+    scene.render.engine = "NIMBUS"
+    scene.nimbus.samples = 1
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 16, 12, 100
+    scene.frame_start, scene.frame_end = 1, frames
+    scene.render.image_settings.file_format = "OPEN_EXR"
+    alive, rss = [], []
+
+    def post(*_):
+        alive.append(core.native.grid_cache()["grids"])
+        rss.append(_self_rss())
+    with tf.TemporaryDirectory() as tmp:
+        scene.render.filepath = str(Path(tmp) / "f_####.exr")
+        bpy.app.handlers.render_post.append(post)
+        loads = core.native.grid_cache()["loads"]
+        bpy.ops.render.render(animation=True)
+        bpy.app.handlers.render_post.remove(post)
+    return {"frames": frames, "loads": core.native.grid_cache()["loads"] - loads, "alive": alive, "rss": rss,
+            "grids_after": core.native.grid_cache()["grids"]}
+
+
+def _self_rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
 def cancel_latency(b, descs):
     """Per scene: a render at 1e6 spp, cancelled after some sampling; seconds from
     cancel() until the session is done (all workers stopped)."""
@@ -806,12 +934,80 @@ def targets(results):
         worst = max(r["cancel_seconds"] for r in lc.values())
         t.append((f"Cancel while loading and building, worst over the benchmark scenes and a dense grid, <= "
                   f"{LOAD_CANCEL_TARGET_S} s (measured {worst:.4f} s)", worst <= LOAD_CANCEL_TARGET_S))
+    vp = results.get("viewport")
+    if vp:
+        t += viewport_targets(vp)
     rr = results.get("renders")
     if rr:
         g = max(rr["core_growth_bytes"], rr["engine_growth_bytes"])
         t.append((f"{rr['core_renders']} core and {rr['engine_renders']} engine renders in one process: resident "
                   f"memory growth after the second <= 1 MB (measured {g / 1e6:.3f} MB)", g <= RSS_TARGET_BYTES))
     return t
+
+
+VIEWPORT_NAMES = {"cloud": "Shipped cloud", "production": "Production cloud"}
+
+
+def viewport_targets(vp):
+    """Issue #12's acceptance, from the Viewport section."""
+    t = []
+    for name in ("cloud", "production"):
+        r = vp.get(name)
+        if not r:
+            continue
+        label, target = VIEWPORT_NAMES[name], VIEW_CHANGE_TARGET_S[name]
+        worst = max(v["seconds"] for v in r["views"] + [r["resize"]])
+        built = sum(v["loads"] + v["builds"] for v in r["views"] + [r["resize"]])
+        t.append((f"{label}: a view change to the first refreshed pixels <= {target * 1e3:g} ms, with no grid read "
+                  f"and no structure built (worst of {len(r['views'])} orbit steps and a resize: "
+                  f"{worst * 1e3:.1f} ms, {built} loads and builds; a reload takes {r['reload']['seconds'] * 1e3:.0f} ms)",
+                  worst <= target and built == 0))
+        e = r.get("colour_edit")
+        if e:
+            t.append((f"{label}: a material colour edit to the first refreshed pixels <= {EDIT_TARGET_S * 1e3:g} ms, "
+                      f"no grid reloaded (measured {e['seconds'] * 1e3:.1f} ms, {e['loads']} loads, "
+                      f"{e['builds']} structures built)", e["seconds"] <= EDIT_TARGET_S and e["loads"] == 0))
+        t.append((f"{label}: a closed viewport frees every grid ({r['grids_after_close']} alive after)",
+                  r["grids_after_close"] == 0))
+    a, q = (vp.get("cloud") or {}).get("animation"), (vp.get("cloud") or {}).get("sequence")
+    if a:
+        t.append((f"An animation of {a['frames']} frames over one static VDB reads the grid once (measured "
+                  f"{a['loads']} loads)", a["loads"] == 1))
+    if q:
+        growth = max(q["rss"][2:]) - q["rss"][2] if len(q["rss"]) > 2 else 0
+        t.append((f"A VDB sequence of {q['frames']} frames reads one grid per frame and frees the previous: "
+                  f"{q['loads']} loads, at most {max(q['alive'])} grids alive, resident memory growth after the "
+                  f"third frame {growth / 1e6:.2f} MB (<= 1 MB)",
+                  q["loads"] == q["frames"] and max(q["alive"]) <= 2 and growth <= RSS_TARGET_BYTES))
+    return t
+
+
+def viewport_report(vp, base):
+    ms = lambda r: f"{r['seconds'] * 1e3:.1f} ms ({r['loads']} loads, {r['builds']} builds)"  # noqa: E731
+    L = ["## Viewport", "", f"Command: `{base} --sections viewport`", "",
+         "The add-on's viewport (`nimbus.viewport.ViewportRender`) driven headless as Blender drives it "
+         "(view_update, then the view with each draw), in a fresh process per scene, "
+         f"{'x'.join(map(str, vp['cloud']['res']))} pixels, a "
+         "16 samples target. Each figure is the time from the action to the viewport's first refreshed pixels "
+         "(the first tile of the new render), with the grids read and majorant structures built on the way.", "",
+         "| action | " + " | ".join(VIEWPORT_NAMES[n] for n in ("cloud", "production") if n in vp) + " |",
+         "|---|" + "---|" * sum(n in vp for n in ("cloud", "production"))]
+    rows = [("first view (the scene loads)", lambda r: ms(r["first_view"])),
+            (f"orbit: {VIEWPORT_VIEWS} camera steps, median", lambda r: ms(sorted(r["views"], key=lambda v: v["seconds"])[len(r["views"]) // 2])),
+            ("orbit: the slowest step", lambda r: ms(max(r["views"], key=lambda v: v["seconds"]))),
+            ("resize of the region", lambda r: ms(r["resize"])),
+            ("material colour edit (export and build)", lambda r: ms(r["colour_edit"]) if "colour_edit" in r else "n/a"),
+            ("reload, after the viewport closed", lambda r: ms(r["reload"]))]
+    for label, f in rows:
+        L.append(f"| {label} | " + " | ".join(f(vp[n]) for n in ("cloud", "production") if n in vp) + " |")
+    c = vp.get("cloud", {})
+    if "animation" in c:
+        a, q = c["animation"], c["sequence"]
+        L += ["", f"Animation (Blender's animation render, 16x12, 1 spp): {a['frames']} frames over the shipped cloud's "
+              f"static VDB read {a['loads']} grid(s); the {q['frames']}-frame plume sequence (its 4 files repeated) read "
+              f"{q['loads']}, with at most {max(q['alive'])} grid(s) alive after any frame and resident memory from "
+              f"{min(q['rss']) / 1e6:.0f} to {max(q['rss']) / 1e6:.0f} MB; {q['grids_after']} grid(s) alive after the job."]
+    return L + [""]
 
 
 def scale_report(sc, base):
@@ -969,6 +1165,8 @@ def report(out, results, figs, cmd):
     sc = results.get("scale")
     if sc:
         L += scale_report(sc, results.get("base_cmd", cmd))
+    if results.get("viewport"):
+        L += viewport_report(results["viewport"], results.get("base_cmd", cmd))
     if results.get("cancel"):
         L += ["## Cancel latency", "", f"Command: `{cmd}`", "",
               f"Each scene renders at {CANCEL_SPP:,} spp; after some seconds of sampling, `cancel()`; the time is from "
@@ -1020,8 +1218,9 @@ def parse_dims(text):
 
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["--scale-worker"]:  # one render of the Scale section, in its own process
-        return scale_worker(json.loads(argv[1]))
+    if argv[:1] == ["--scale-worker"]:  # one render of the Scale section (or a viewport run), in its own process
+        cfg = json.loads(argv[1])
+        return viewport_worker(cfg) if cfg.get("mode") == "viewport" else scale_worker(cfg)
     ap = argparse.ArgumentParser(prog="build.py bench")
     ap.add_argument("--quick", action="store_true", help="small images and budgets (a smoke run, < 5 minutes)")
     ap.add_argument("--scenes", default=",".join(SCENES), help="comma-separated: " + ", ".join(SCENES))
@@ -1088,6 +1287,8 @@ def main(argv=None):
         results["lookups"] = lookups_section(b, {s: (cloud if s == "cloud" else b.export(s)) for s in LOOKUP_SCENES})
     if "scale" in sections:
         results["scale"] = scale_section(b, scale_dims, p["scale_res"])
+    if "viewport" in sections:
+        results["viewport"] = viewport_section(b, scale_dims, p["scale_res"])
     if "cancel" in sections and descs:
         log("cancel latency")
         results["cancel"] = cancel_latency(b, descs)

@@ -219,6 +219,7 @@ class ProgressiveSession:
         settings["time_limit"] = limit if limit > 0.0 else MAX_TIME_LIMIT  # progressive mode
         settings["spp"] = settings["sample_cap"] = target  # the core stops at the target by itself
         settings["light_passes"] = False  # the viewport shows Combined only
+        settings["reuse_structures"] = True  # an edit builds no structure its grids have
         settings["tile_size"] = viewport_tile_size(width, height, int(settings.get("threads", 0) or 0))
         desc["settings"] = settings
         with self._lock:

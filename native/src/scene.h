@@ -41,6 +41,7 @@ struct Settings {
     double time_limit = 0.0;  // seconds; > 0 renders progressively until the limit
     int sample_cap = 0;       // progressive: no pass past this many samples per pixel (0: none)
     bool light_passes = true; // keep the light passes (else Combined only)
+    bool reuse_structures = false;  // take alive structures tuned otherwise (finalize_volume)
     int max_bounces = 8;      // Cycles' meaning: up to max_bounces + 1 scattering vertices
     uint64_t seed = 0;
     int threads = 0;  // 0: all cores

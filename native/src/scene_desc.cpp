@@ -37,6 +37,7 @@ Settings parse_settings(const Obj& d) {
     s.time_limit = d.number("time_limit");
     s.sample_cap = int(d.integer("sample_cap"));
     s.light_passes = d.flag("light_passes");
+    s.reuse_structures = d.flag("reuse_structures");
     s.max_bounces = int(d.integer("max_bounces"));
     s.seed = uint64_t(d.integer("seed"));
     s.threads = int(d.integer("threads"));
@@ -388,7 +389,8 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
             fail("its extinction overflows (density x density scale is too large)");
         if (vol.emits() && !(vol.emitter.radiance.max() < 1e30f && finite(vol.emitter.radiance)))
             fail("its emission overflows");
-        finalize_volume(vol, index_to_world, st.octree_depth, st.octree_visit_cost, tuning, majorants, &progress);
+        finalize_volume(vol, index_to_world, st.octree_depth, st.octree_visit_cost, tuning, majorants, &progress,
+                        st.reuse_structures);
         // Extinction beyond float range (sigma x density over ~1e34 per unit length) would
         // overflow inside the tracker, where clamping mu_t and mu_s apart loses the albedo.
         // Scaling both down keeps the albedo, and the medium stays as opaque: its free paths

@@ -143,7 +143,7 @@ double rate_bucket(double rate) {
 uint64_t majorant_builds() { return g_structure_builds.load(std::memory_order_relaxed); }
 
 void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, float visit_cost, Tuning tuning,
-                     MajorantCache& cache, const BuildProgress* progress) {
+                     MajorantCache& cache, const BuildProgress* progress, bool any_tuning) {
     v.index_to_world = index_to_world;
     double det = v.index_to_world.det3();
     if (!(std::abs(det) > 1e-30) || !std::isfinite(det))
@@ -177,6 +177,12 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
             std::lock_guard<std::mutex> lock(shared.mutex);
             auto f = shared.alive.find(key);
             if (f != shared.alive.end()) v.majorants = f->second.lock();
+            for (auto e = shared.alive.begin(); any_tuning && !v.majorants && e != shared.alive.end(); ++e) {
+                MajorantCache::Key k = e->first;
+                // The same in all but what its cell size was tuned for (extinction, control).
+                k.sigma_max = key.sigma_max, k.control = key.control, k.choose = key.choose;
+                if (!(k < key) && !(key < k)) v.majorants = e->second.lock();
+            }
         }
         if (!v.majorants) {
             // (Built outside the lock: builds of other scenes run meanwhile.)

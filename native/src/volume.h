@@ -140,7 +140,11 @@ enum class Tuning { Plain, Control, Choose };
 // counts once): tests and the benchmark count rebuilds with it.
 uint64_t majorant_builds();
 
+// `any_tuning`: where no structure alive in the process matches exactly, take one of the same
+// grid built for another extinction or control (still conservative: bounds are in density
+// units; only its cell size was chosen for those). An edit in the viewport then builds
+// nothing, but the structure depends on what was alive: final renders leave it off.
 void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, float visit_cost, Tuning tuning,
-                     MajorantCache& cache, const BuildProgress* progress = nullptr);
+                     MajorantCache& cache, const BuildProgress* progress = nullptr, bool any_tuning = false);
 
 }  // namespace nimbus

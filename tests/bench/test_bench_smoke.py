@@ -63,6 +63,29 @@ def test_quick_benchmark(tmp_path):
         assert text in report, text
 
 
+def test_viewport_section(tmp_path):
+    """The Viewport section (issue 12) drives the add-on's viewport on the shipped cloud and the
+    (quick: tiny) generated cloud: view changes read and build nothing, a closed viewport keeps
+    no grid, an animation over a static VDB reads it once (counts, no speed assertions)."""
+    out = tmp_path / "bench"
+    run_python(["-m", "nimbus.bench", "--quick", "--sections", "viewport", "--out", str(out)], timeout=600)
+    report = (out / "report.md").read_text()
+    vp = json.loads((out / "results.json").read_text())["viewport"]
+    assert "## Viewport" in report and vp["production_dims"] == [64, 32, 64]
+    for name in ("cloud", "production"):
+        r = vp[name]
+        assert r["first_view"]["loads"] == 1 and r["reload"]["loads"] == 1
+        assert all(v["loads"] == 0 and v["builds"] == 0 for v in r["views"] + [r["resize"]])
+        assert r["colour_edit"]["loads"] == 0 and r["grids_after_close"] == 0
+        assert all(0 < v["seconds"] < 60 for v in r["views"])
+    a, q = vp["cloud"]["animation"], vp["cloud"]["sequence"]
+    assert a["loads"] == 1 and a["grids_after"] == 0
+    assert q["loads"] == q["frames"] == 20 and max(q["alive"]) <= 2 and q["grids_after"] == 0
+    for text in ("Shipped cloud: a view change to the first refreshed pixels <= 50 ms",
+                 "Production cloud: a material colour edit", "A VDB sequence of 20 frames"):
+        assert text in report, text
+
+
 def test_sections(tmp_path):
     """--sections runs only what it names; an unknown one is an error."""
     out = tmp_path / "bench"

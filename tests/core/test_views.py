@@ -152,3 +152,30 @@ def test_light_passes_can_be_left_out(core, tmp_path):
     assert with_passes.read(0, 0, w, h, "volume_direct")[..., :3].max() > 0
     with pytest.raises(RuntimeError, match="keeps no light passes"):
         without.read(0, 0, w, h, "volume_direct")
+
+
+def test_the_viewport_takes_any_structure_its_grid_has(core, tmp_path):
+    """settings.reuse_structures (the viewport's): an edit that changes what the structure's
+    cell size is tuned for (here grey to chromatic, a control, and 8 times the extinction) builds nothing while a
+    structure of that grid is alive; without it the edit builds one. Either image is unbiased:
+    the reused one agrees with a fresh build within the noise (a 4-sigma test per pixel)."""
+    desc = file_scene(core, tmp_path, method="auto", spp=1)
+    desc["volumes"][0]["material"] = dict(MATERIAL, color=(0.7, 0.7, 0.7))  # grey: tuned with or without a control
+    first = built(core, desc)
+    chromatic = dict(MATERIAL, color=(0.9, 0.5, 0.3), density=24.0)
+    edit = dict(desc, volumes=[dict(desc["volumes"][0], material=chromatic)])
+    builds = core.native.majorant_builds()
+    reused = built(core, dict(edit, settings=dict(edit["settings"], reuse_structures=True)))
+    assert core.native.majorant_builds() == builds
+    fresh = built(core, edit)
+    assert core.native.majorant_builds() == builds + 1
+    assert fresh.plan["volumes"] != reused.plan["volumes"]  # tuned otherwise: another structure
+
+    def mean_and_se(s, n=24):
+        imgs = np.stack([render(core, s.with_view({"settings": dict(edit["settings"], spp=1, seed=k)}))[0][..., :3]
+                         for k in range(n)]).astype(np.float64)
+        return imgs.mean(0), imgs.std(0, ddof=1) / np.sqrt(n)
+    (ma, sa), (mb, sb) = mean_and_se(reused), mean_and_se(fresh)
+    z = np.abs(ma - mb) / np.sqrt(sa ** 2 + sb ** 2 + 1e-12)
+    assert (z < 4).mean() > 0.99 and ma.mean() > 0
+    del first
