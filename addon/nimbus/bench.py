@@ -630,6 +630,13 @@ def viewport_worker(cfg):
         c, t0 = counts(), now()
         vr.update_scene(dg, settings)  # what view_update does: export, then build (grids from the cache)
         out["colour_edit"] = first_pixels(t0, c)
+    volumes = [o for o in scene.objects if o.type == "VOLUME"]
+    if volumes:
+        volumes[0].location.x += 0.05  # a moved object: a new transform, the same grids
+        dg = bpy.context.evaluated_depsgraph_get()
+        c, t0 = counts(), now()
+        vr.update_scene(dg, settings)
+        out["object_move"] = first_pixels(t0, c)
     ps.stop()  # the viewport closes: everything is freed
     gc.collect()
     out["grids_after_close"] = core.native.grid_cache()["grids"]
@@ -997,6 +1004,7 @@ def viewport_report(vp, base):
             ("orbit: the slowest step", lambda r: ms(max(r["views"], key=lambda v: v["seconds"]))),
             ("resize of the region", lambda r: ms(r["resize"])),
             ("material colour edit (export and build)", lambda r: ms(r["colour_edit"]) if "colour_edit" in r else "n/a"),
+            ("volume object moved (export and build)", lambda r: ms(r["object_move"]) if "object_move" in r else "n/a"),
             ("reload, after the viewport closed", lambda r: ms(r["reload"]))]
     for label, f in rows:
         L.append(f"| {label} | " + " | ".join(f(vp[n]) for n in ("cloud", "production") if n in vp) + " |")
