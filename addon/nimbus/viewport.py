@@ -127,9 +127,9 @@ class ProgressiveSession:
     camera, resolution or sampling settings only, renders the scene last built through
     the new view (Scene.with_view): no grid is read and no structure built. The last
     built scene is held until the next build has finished (grids that stay are then
-    found in the grid cache) and released by stop(). update() collects what the render finished since the
-    last call, without blocking unless asked to, and once the target is reached
-    cancels the native session, keeps the final image and releases the session.
+    found in the grid cache) and released by stop(). update() collects what the render
+    finished since the last call, without blocking unless asked to, and once the target is
+    reached cancels the native session, keeps the final image and releases the session.
     image() is the latest image at any time; a restart keeps showing the previous
     image where the new render has not reached yet (no flashing to black on edits).
     stop() cancels and releases everything.
