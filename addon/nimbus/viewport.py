@@ -143,7 +143,7 @@ class ProgressiveSession:
 
     def __init__(self, factory=None, loader=None):
         self._factory = factory or core.Session
-        self._loader_factory = loader or (_Loaded if factory is not None else core.SceneLoader)
+        self._loader_factory = loader or (_Ready if factory is not None else core.SceneLoader)
         self._lock = threading.RLock()
         self._loader = None    # the scene loader while the scene loads
         self._session = None   # the native session while it renders
@@ -362,7 +362,8 @@ class ProgressiveSession:
 
 
 class _Ready:
-    """A loader whose scene is already there (a view of the built scene)."""
+    """A loader whose scene is already there: a view of the built scene, or, for stand-in
+    sessions, the description itself."""
 
     def __init__(self, scene):
         self._scene = scene
@@ -382,22 +383,6 @@ def _without_view(desc):
     """What a scene is built from: the description less its view (camera, resolution, settings)."""
     return {k: v for k, v in desc.items() if k not in ("camera", "resolution", "settings")}
 
-
-class _Loaded:
-    """A loader for stand-in sessions: the description is the scene, loaded at once."""
-
-    def __init__(self, desc):
-        self._desc = desc
-        self.done, self.progress, self.stage = True, 1.0, ""
-
-    def cancel(self):
-        pass
-
-    def wait(self, timeout_s):
-        return True
-
-    def scene(self):
-        return self._desc
 
 
 # ---------------------------------------------------------------------------- export
