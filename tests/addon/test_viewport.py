@@ -367,13 +367,17 @@ def test_texture_drawer_with_stand_in_gpu_modules(monkeypatch):
     engine = types.SimpleNamespace(bind_display_space_shader=lambda scene: calls.append(("bind", scene)),
                                    unbind_display_space_shader=lambda: calls.append(("unbind",)))
     image = np.random.default_rng(1).random((3, 5, 4)).astype(np.float32)
+    image[1, 2, :3] = (7.5, 0.25, 40.0)  # scene-referred radiance above 1: uploaded as is, linear
     drawer = viewport.TextureDrawer()
     drawer.draw(engine, "scene", image, 7, 5, 3)
     kinds = [c[0] for c in calls]
     assert kinds == ["buffer", "texture", "blend", "bind", "draw", "unbind", "blend"], kinds
     _, fmt, n, data = calls[0]
     assert fmt == "FLOAT" and n == 60 and data.dtype == np.float32
-    np.testing.assert_array_equal(data.reshape(3, 5, 4), image[::-1])  # bottom row first
+    # Bottom row first, linear and unclamped: colour management (view transform, look, exposure)
+    # is the display-space shader's, bound around the draw (order checked above).
+    np.testing.assert_array_equal(data.reshape(3, 5, 4), image[::-1])
+    assert data.max() == 40.0
     assert calls[1][1:] == ((5, 3), "RGBA16F", ("buf", 60))
     assert calls[4][1:] == (("tex", (5, 3)), (0, 0), 5, 3)
     assert calls[2] == ("blend", "ALPHA_PREMULT") and calls[-1] == ("blend", "NONE")
