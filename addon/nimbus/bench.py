@@ -661,7 +661,6 @@ def viewport_worker(cfg):
 def animation_counts(bpy, core, scene, frames):
     """An animation render of `frames` frames at 16x12, 1 spp: grid loads over it, and after
     each frame the grids alive and this process' resident memory."""
-    import tempfile as tf
     scene.render.engine = "NIMBUS"
     scene.nimbus.samples = 1
     scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 16, 12, 100
@@ -671,8 +670,8 @@ def animation_counts(bpy, core, scene, frames):
 
     def post(*_):
         alive.append(core.native.grid_cache()["grids"])
-        rss.append(_self_rss())
-    with tf.TemporaryDirectory() as tmp:
+        rss.append(rss_bytes())
+    with tempfile.TemporaryDirectory() as tmp:
         scene.render.filepath = str(Path(tmp) / "f_####.exr")
         bpy.app.handlers.render_post.append(post)
         loads = core.native.grid_cache()["loads"]
@@ -680,11 +679,6 @@ def animation_counts(bpy, core, scene, frames):
         bpy.app.handlers.render_post.remove(post)
     return {"frames": frames, "loads": core.native.grid_cache()["loads"] - loads, "alive": alive, "rss": rss,
             "grids_after": core.native.grid_cache()["grids"]}
-
-
-def _self_rss():
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
 def cancel_latency(b, descs):

@@ -384,7 +384,6 @@ def _without_view(desc):
     return {k: v for k, v in desc.items() if k not in ("camera", "resolution", "settings")}
 
 
-
 # ---------------------------------------------------------------------------- export
 def export_view_scene(depsgraph, settings):
     """The scene description without its camera and resolution (the view supplies
@@ -483,10 +482,10 @@ class ViewportRender:
         geometry = _volume_geometry_updated(depsgraph)
         if self.scene is not None and _same(desc, self.scene) and not geometry:
             return False
-        # Only sampling settings changed (samples, seed, bounces): a new view of the built scene.
-        view_only = self.scene is not None and not geometry and _same(_without_view(desc), _without_view(self.scene))
         self.scene = desc
-        return self._restart(view_only=view_only)
+        # restart_view renders the built scene through the new view where only the view or sampling
+        # settings changed, and builds otherwise; changed grids behind the same files always build.
+        return self._restart(view_only=not geometry)
 
     def update_view(self, camera, resolution):
         """Before drawing: restart when the view or the region size changed."""

@@ -100,7 +100,7 @@ std::vector<KindSpec> make_schema() {
              "per pixel; the viewport reads none)"),
         flag("reuse_structures", false,
              "take a majorant structure alive in the process that was built for the same grid at another "
-             "extinction (an edit then builds nothing; the image then depends on what was alive: the viewport's "
+             "extinction or control (an edit then builds nothing; the image then depends on what was alive: the viewport's "
              "choice, not a final render's)"),
         integer("sample_cap", 0, 0, 1 << 24,
                 "progressive mode: no pass past this many samples per pixel (0: the time limit alone ends it)",

@@ -133,14 +133,13 @@ struct MajorantCache {
 // control (decomposition: sigma (max - min)), or for whichever costs less (auto).
 enum class Tuning { Plain, Control, Choose };
 
-// Build the derived data (majorants, inverse transform) once the grid, its
-// index->world map and the coefficients are set. `progress` (optional) is checked for
-// cancel during the long loops.
 // Majorant structures built in this process so far (a structure shared by instances
 // counts once): tests and the benchmark count rebuilds with it.
 uint64_t majorant_builds();
 
-// `any_tuning`: where no structure alive in the process matches exactly, take one of the same
+// Build the derived data (majorants, inverse transform) once the grid, its
+// index->world map and the coefficients are set. `progress` (optional) is checked for
+// cancel during the long loops. `any_tuning`: where no structure alive in the process matches exactly, take one of the same
 // grid built for another extinction or control (still conservative: bounds are in density
 // units; only its cell size was chosen for those). An edit in the viewport then builds
 // nothing, but the structure depends on what was alive: final renders leave it off.

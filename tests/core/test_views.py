@@ -10,13 +10,6 @@ from scenes import camera_looking_along_y, scene, vdb_grid
 MATERIAL = {"density": 3.0, "color": (0.8, 0.7, 0.6), "absorption_color": (0.1, 0.1, 0.1)}
 
 
-def render(core, s):
-    sess = core.Session(s)
-    sess.start()
-    sess.wait()
-    return sess.image(), sess
-
-
 def built(core, desc):
     loader = core.native.SceneLoader(desc)
     assert loader.wait(60)
@@ -40,8 +33,8 @@ def test_a_view_renders_what_a_scene_built_for_it_renders(core, tmp_path):
     settings = dict(desc["settings"], spp=3, seed=7, max_bounces=3)
     view = base.with_view({"camera": cam, "resolution": (9, 7), "settings": settings})
     fresh = dict(desc, camera=cam, resolution=(9, 7), settings=settings)
-    a, sa = render(core, view)
-    b, sb = render(core, fresh)
+    a, sa = core.render(view)
+    b, sb = core.render(fresh)
     assert a.shape == (7, 9, 4)
     np.testing.assert_array_equal(a, b)
     timing = ("load_seconds", "build_seconds")
@@ -57,13 +50,13 @@ def test_a_view_reads_no_grid_and_builds_no_structure(core, tmp_path):
     for k in range(5):  # an orbit and a resize, as a viewport makes them
         cam = camera_looking_along_y(distance=5.0 + k, ortho=False)
         v = base.with_view({"camera": cam, "resolution": (8 + k, 6)})
-        img, _ = render(core, v)
+        img, _ = core.render(v)
         assert img.shape == (6, 8 + k, 4)
     assert counts(core) == before
     # Dropping the first scene keeps what a view shares alive (the grids are referenced).
     view = base.with_view({"resolution": (5, 5)})
     del base
-    img, _ = render(core, view)
+    img, _ = core.render(view)
     assert img[..., :3].max() > 0
 
 
@@ -95,16 +88,16 @@ def test_a_view_that_sees_nothing_keeps_the_volumes_for_the_next(core, tmp_path)
     world = (0.25, 0.5, 0.75)
     desc["world"] = {"color": world}
     base = built(core, dict(desc, camera=blind))
-    img, s = render(core, base)
+    img, s = core.render(base)
     np.testing.assert_allclose(img[..., :3], np.broadcast_to(world, img[..., :3].shape), rtol=1e-6)
     assert any("view frame has zero area" in w for w in s.warnings)
     seeing = base.with_view({"camera": desc["camera"]})
-    a, sa = render(core, seeing)
-    b, _ = render(core, desc)
+    a, sa = core.render(seeing)
+    b, _ = core.render(desc)
     np.testing.assert_array_equal(a, b)
     assert not any("view frame has zero area" in w for w in sa.warnings)
     back = seeing.with_view({"camera": blind})
-    c, _ = render(core, back)
+    c, _ = core.render(back)
     np.testing.assert_allclose(c[..., :3], np.broadcast_to(world, c[..., :3].shape), rtol=1e-6)
 
 
@@ -113,9 +106,9 @@ def test_a_progressive_render_stops_at_its_sample_cap(core, tmp_path):
     themselves, every pixel with exactly that many samples: the image of a fixed-sample
     render, whatever the timing."""
     desc = file_scene(core, tmp_path, spp=5, seed=3)
-    fixed, _ = render(core, desc)
+    fixed, _ = core.render(desc)
     capped = dict(desc, settings=dict(desc["settings"], time_limit=3600.0, sample_cap=5))
-    img, s = render(core, capped)  # wait() returns: the render ended at the cap, not the hour
+    img, s = core.render(capped)  # wait() returns: the render ended at the cap, not the hour
     assert s.samples == 5 and s.done
     np.testing.assert_array_equal(img, fixed)
 
@@ -129,14 +122,14 @@ def test_an_edit_reuses_the_structures_its_grids_have(core, tmp_path):
     first = built(core, desc)
     builds = core.native.majorant_builds()
     edited = dict(desc, volumes=[dict(desc["volumes"][0], material=dict(MATERIAL, color=(0.5, 0.9, 0.3)))])
-    with_first_alive = render(core, built(core, edited))[0]
+    with_first_alive = core.render(built(core, edited))[0]
     assert core.native.majorant_builds() == builds  # found, not built
     denser = dict(desc, volumes=[dict(desc["volumes"][0], material=dict(MATERIAL, density=12.0))])
     built(core, denser)
     assert core.native.majorant_builds() == builds + 1  # four times the extinction: built for it
     del first
     gc.collect()
-    alone = render(core, built(core, edited))[0]  # nothing alive to find now
+    alone = core.render(built(core, edited))[0]  # nothing alive to find now
     assert core.native.majorant_builds() == builds + 2
     np.testing.assert_array_equal(with_first_alive, alone)
 
@@ -145,8 +138,8 @@ def test_light_passes_can_be_left_out(core, tmp_path):
     """Issue 12, item 3: without light passes a session keeps Combined only (the viewport's
     case), the same Combined image; asking it for a light pass is an error, not zeros."""
     desc = file_scene(core, tmp_path)
-    full, with_passes = render(core, desc)
-    lean, without = render(core, dict(desc, settings=dict(desc["settings"], light_passes=False)))
+    full, with_passes = core.render(desc)
+    lean, without = core.render(dict(desc, settings=dict(desc["settings"], light_passes=False)))
     np.testing.assert_array_equal(lean, full)
     h, w = full.shape[:2]
     assert with_passes.read(0, 0, w, h, "volume_direct")[..., :3].max() > 0
@@ -172,7 +165,7 @@ def test_the_viewport_takes_any_structure_its_grid_has(core, tmp_path):
     assert fresh.plan["volumes"] != reused.plan["volumes"]  # tuned otherwise: another structure
 
     def mean_and_se(s, n=24):
-        imgs = np.stack([render(core, s.with_view({"settings": dict(edit["settings"], spp=1, seed=k)}))[0][..., :3]
+        imgs = np.stack([core.render(s.with_view({"settings": dict(edit["settings"], spp=1, seed=k)}))[0][..., :3]
                          for k in range(n)]).astype(np.float64)
         return imgs.mean(0), imgs.std(0, ddof=1) / np.sqrt(n)
     (ma, sa), (mb, sb) = mean_and_se(reused), mean_and_se(fresh)
