@@ -200,7 +200,8 @@ std::vector<KindSpec> make_schema() {
         choice("precision", "full", {"full", "half", "variable"},
                "scalar grids' storage (Volume render precision): float, or 16-bit codes per leaf as Cycles' "
                "Half; variable is held at half", "precision"),
-        num("emission_rate", 1, 0.01, 1000, "tentative collisions per voxel, at least, where it emits",
+        num("emission_rate", 1, 0.01, 1000,
+            "tentative collisions per voxel, at least, where it emits most (each cell: in proportion to its emission)",
             "emission rate"),
         in_words(object("shader", KeyType::ClosureList, "", "closures (as Add/Mix Shader combine them)"),
                  "one principled closure from 'material'"),

@@ -390,7 +390,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             ce.cs = p.vol->coeff.sigma_s;
             ce.em = RGB(0.0f);
             if (p.vol->emits()) {
-                emit_rate = std::max(emit_rate, p.vol->emitter.rate);
+                emit_rate = std::max(emit_rate, p.vol->emitter.rate_at(p.b.dmax));
                 ce.x = re.x = 0.0f;  // emitters add no extinction
                 continue;
             }

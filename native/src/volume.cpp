@@ -196,6 +196,10 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
         }
         cache.built[key] = v.majorants;
     }
+    if (v.emits()) {  // the emission at the grid's largest value (a domain's 1), for rate_at
+        const RGB e = v.emitter.at(v.majorants->global().dmax);
+        v.emitter.peak = std::max(std::abs(e[0]), std::max(std::abs(e[1]), std::abs(e[2])));
+    }
     v.build_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
 

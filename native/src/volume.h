@@ -51,14 +51,27 @@ struct Emitter {
     float temperature = 1000.0f, intensity = 1.0f;  // Temperature: T = temperature * max(grid, 0)
     RGB tint{1.0f};
     float weight = 1.0f;  // Cycles' object density factor, which scales emission too
-    float rate = 1.0f;    // tentative collisions, at least, where it may emit: per voxel until
+    float rate = 1.0f;    // tentative collisions, at least, where it emits most: per voxel until
                           // finalize_volume, per world unit after
+    float peak = 0.0f;    // (finalize_volume) the largest emission channel at the grid's largest value
     // Emission where the domain or every voxel around has this value.
     RGB at(float value) const {
         if (kind == Domain) return value > 0.5f ? radiance : RGB(0.0f);
         const float T = temperature * std::max(value, 0.0f);
         return T > 0.0f ? blackbody_emission(T, intensity, tint) * weight : RGB(0.0f);
     }
+    // The collision rate where the values are at most vmax: `rate` scaled by the emission
+    // there against the peak (a tighter emission majorant per cell). Any rate > 0 where the
+    // emission may be non-zero keeps the collision estimator unbiased; a rate in proportion
+    // to the emission puts the lookups where the emission is (a fire's cool smoke needs
+    // few, its core many). kMinShare keeps it from rounding to 0 where a cell may emit.
+    float rate_at(float vmax) const {
+        if (!(peak > 0.0f)) return rate;
+        const RGB e = at(vmax);
+        const float m = std::max(std::abs(e[0]), std::max(std::abs(e[1]), std::abs(e[2])));
+        return rate * std::min(1.0f, std::max(m / peak, kMinShare));
+    }
+    static constexpr float kMinShare = 1.0f / 1024.0f;
 };
 
 struct Volume {

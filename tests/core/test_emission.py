@@ -88,6 +88,29 @@ def test_blackbody_temperature_grid_quadrature(core):
     assert np.all(np.abs(mean - expect) <= 4 * se + 1e-4 * np.abs(expect)), (mean, expect, se)
 
 
+def test_emitter_collisions_follow_the_emission(core):
+    # An emitter's collision rate in a cell is its rate scaled by the emission there against
+    # the grid's peak (a tighter emission majorant per cell): a cool half, emitting about 1 %
+    # of the hot half, takes about 1 % of the hot half's tentative collisions. (The image stays
+    # the integral: the quadrature test above has cells of every share.)
+    n, voxel = 16, 0.1
+    def render(cool):
+        temp = np.full((n, n, n), 2.0, np.float32)
+        temp[:, : n // 2] = cool
+        vol = grid_volume(np.zeros((n, n, n), np.float32), voxel=voxel)
+        vol["grids"] = {"temperature": temp}
+        vol["material"] = {"density": 0.0, "blackbody_intensity": 1.0, "temperature": 1500.0,
+                           "temperature_grid": "temperature"}
+        _, s = core.render(scene([vol], res=(8, 8), spp=32, camera=camera_looking_along_y(half=0.5)))
+        return s.stats()["null_collisions"]
+    hot, mixed = render(2.0), render(0.6)
+    e = lambda t: max(abs(c) for c in core.native.blackbody_emission(1500.0 * t, 1.0, (1.0, 1.0, 1.0)))
+    share = e(0.6) / e(2.0)
+    assert share < 0.05
+    # Half the ray at the full rate, half at `share` of it; cells on the boundary hold both.
+    assert hot > 10000 and mixed < (0.5 + share + 2.0 / n) * hot, (hot, mixed, share)
+
+
 def test_blackbody_matches_stefan_boltzmann_scaling(core):
     bb = core.native.blackbody_emission
     a, b = np.array(bb(2000.0)), np.array(bb(4000.0))
