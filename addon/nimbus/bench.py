@@ -45,13 +45,14 @@ METHODS = [
     ("auto", {"method": "auto"}),
     # The ablation of issue 11's switches: auto with each one on.
     ("auto-sobol", {"method": "auto", "sampler": "sobol"}),
-    ("auto-reservoir", {"method": "auto", "scatter": "reservoir"}),
+    ("auto-reservoir", {"method": "auto", "scatter": "reservoir"}),  # auto picks it per scene; forced here
+    ("auto-free-path", {"method": "auto", "scatter": "free-path"}),  # and forced off
     ("auto-distance", {"method": "auto", "volume_sampling": "distance"}),  # equiangular MIS off
 ]
 # Cycles at the fair settings of docs/cycles.md, and the same with its path guiding on (users
 # turn it on; the comparison issue 11 asks for beside the fair one).
 CYCLES_ROWS = ["cycles", "cycles-guided"]
-ABLATION = ["auto", "auto-sobol", "auto-reservoir", "auto-distance"]
+ABLATION = ["auto", "auto-sobol", "auto-reservoir", "auto-free-path", "auto-distance"]
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6, 1.2], "ref_spp": 256, "cycles_ref_spp": 128,
               "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000,
@@ -223,6 +224,12 @@ def reference(b, scene, desc):
     return ref, cyc, secs, False, noise
 
 
+def _auto_scatter(scene_result):
+    """The scatter sampling auto used on a scene (from its convergence rows)."""
+    rows = [r for r in scene_result.get("convergence", []) if r["method"] == "auto"]
+    return rows[0].get("scatter", "?") if rows else "?"
+
+
 def convergence(b, scene, desc, ref, noise=0.0):
     """Relative MSE of every method and Cycles row at each time limit, less the reference's own noise."""
     rows = []
@@ -231,7 +238,8 @@ def convergence(b, scene, desc, ref, noise=0.0):
             img, st, plan, wall, spp = b.nimbus(desc, dict(settings, time_limit=budget, spp=1 << 20,
                                                            max_bounces=bounces(scene)))
             rows.append({"method": name, "budget": budget, "seconds": wall, "spp": spp,
-                         "rel_mse": rel_mse(img, ref) - noise, "lookups": st["lookups"], "chosen": plan["method"]})
+                         "rel_mse": rel_mse(img, ref) - noise, "lookups": st["lookups"], "chosen": plan["method"],
+                         "scatter": plan["scatter"]})
         log(f"{scene}: {name} done")
     for name in CYCLES_ROWS:
         for budget in b.p["budgets"]:
@@ -1104,8 +1112,10 @@ def report(out, results, figs, cmd):
               f"{results['equal_time_budget']} s (> 1: Nimbus is ahead). Cycles runs at the fair settings "
               "(same bounces, no clamping, denoising or adaptive sampling, box filter, no guiding); "
               "`cycles-guided` adds its path guiding (OpenPGL, volumes included). `auto` as the defaults are; "
-              "`auto-sobol` and `auto-reservoir` turn one switch on; `auto-distance` turns equiangular "
-              "sampling of local lights off.", "",
+              "`auto-sobol` turns one switch on; `auto-reservoir` and `auto-free-path` force the scatter "
+              "sampling that auto picks per scene (here: " +
+              ", ".join(f"{s} {_auto_scatter(r)}" for s, r in results["scenes"].items()) +
+              "); `auto-distance` turns equiangular sampling of local lights off.", "",
               "| row | " + " | ".join(f"{s}: vs Cycles / guided" for s in results["scenes"]) + " |",
               "|---|" + "---|" * len(results["scenes"])]
         for name in ABLATION:

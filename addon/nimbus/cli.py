@@ -3,7 +3,7 @@
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
         [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
         [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio|unbiased-ray-marching]
-        [--sampler random|sobol] [--scatter free-path|reservoir] [--volume-sampling distance|multiple-importance] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
+        [--sampler random|sobol] [--scatter auto|free-path|reservoir] [--volume-sampling distance|multiple-importance] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
         [--frames A-B | --frames N] [--out FILE.exr] [--stats FILE.json]
 
 The last line printed is the summary that scripts parse:
@@ -129,9 +129,10 @@ def build_parser():
                    "spectral-decomposition, weighted-delta, ray-marching)")
     p.add_argument("--spectral-scheme", choices=("max", "average", "history"))
     p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio", "unbiased-ray-marching"))
-    p.add_argument("--scatter", choices=("free-path", "reservoir"),
+    p.add_argument("--scatter", choices=("auto", "free-path", "reservoir"),
                    help="Nimbus' scatter vertices: where the free path collides, or one per segment from its "
-                        "ratio-tracked tentative collisions (reservoir)")
+                        "ratio-tracked tentative collisions (reservoir); auto (default): the reservoir under "
+                        "--method auto where it pays")
     p.add_argument("--volume-sampling", choices=("distance", "multiple-importance"),
                    help="Nimbus' single scattering from point, spot and area lights: at the free path's "
                         "vertices only, or also at an equiangular point per segment, weighted against them "

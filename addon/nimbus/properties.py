@@ -31,6 +31,8 @@ SHADOW_ITEMS = [
 
 
 SCATTER_ITEMS = [
+    ("auto", "Auto", "Reservoir under method Auto where it pays (emitters, chromatic media, optically thin "
+     "media without local lights), else Free Path"),
     ("free-path", "Free Path", "Scatter where the sampled free path collides"),
     ("reservoir", "Reservoir", "One scatter vertex per segment, picked from its ratio-tracked tentative collisions"),
 ]
@@ -61,7 +63,7 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                          default="auto")
     tile_size: IntProperty(name="Tile Size", description="Tile edge in pixels", default=64,
                           min=LIMITS["tile_size"][0], max=LIMITS["tile_size"][1])
-    scatter: EnumProperty(name="Scatter Sampling", items=SCATTER_ITEMS, default="free-path",
+    scatter: EnumProperty(name="Scatter Sampling", items=SCATTER_ITEMS, default="auto",
                           description="Where paths scatter: where the free path collides, or one vertex per "
                           "segment chosen from its tentative collisions (direct light on every segment)")
     volume_sampling: EnumProperty(name="Volume Sampling", items=VOLUME_SAMPLING_ITEMS,

@@ -245,7 +245,7 @@ py::dict plan_dict(const Scene& s) {
     d["spectral"] = s.plan.spectral;
     d["scheme"] = scheme_name(s.settings.scheme);
     d["sampler"] = s.settings.sobol ? "sobol" : "random";
-    d["scatter"] = s.settings.reservoir ? "reservoir" : "free-path";
+    d["scatter"] = s.plan.reservoir ? "reservoir" : "free-path";
     d["volume_sampling"] = s.settings.equiangular ? "multiple-importance" : "distance";
     d["equiangular"] = s.plan.equiangular;  // whether it runs (a local light reaches the media)
     d["majorant_scale"] = s.settings.majorant_scale;

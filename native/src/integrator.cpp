@@ -125,7 +125,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         L[kEmission] += seen;
         L[kCombined] += seen;
     }
-    const bool reservoir = scene.settings.reservoir;
+    const bool reservoir = scene.plan.reservoir;
     const bool equiangular = scene.plan.equiangular;
     PointMedium at;
     for (int vertex = 1;; ++vertex) {

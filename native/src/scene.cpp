@@ -7,6 +7,10 @@
 namespace nimbus {
 namespace {
 
+// Below this optical depth across a volume (Volume::typical_depth) a free path through it
+// mostly leaves without a vertex: there auto scatters by reservoir (see plan_scene).
+constexpr double kThinDepth = 3.0;
+
 const std::pair<Method, const char*> kMethods[] = {
     {Method::Auto, "auto"},
     {Method::Delta, "delta"},
@@ -145,6 +149,29 @@ void plan_scene(Scene& scene) {
     }
     plan.equiangular = st.equiangular && scatters && total > 0.0 && std::isfinite(total);
     for (float& p : plan.equiangular_pick) p = plan.equiangular ? float(p / total) : 0.0f;
+
+    // Scatter vertices. The reservoir gives every segment through a medium a vertex (and its
+    // direct light) and collects emission along the whole segment, at the price of walking
+    // the segment to its end: it pays where the free path's vertices are few or noisy, not
+    // in a dense grey medium, where a free path collides early. Measured on the benchmark
+    // (efficiency against the free path): the emissive fire 1.4x, the chromatic cloud 1.2x,
+    // the thin sun-lit fog (optical depth ~1.8 across) 1.2x; the dense cloud (~5.6) 0.84x,
+    // its HDRI-lit twin 0.7x, and a thin fog lit by a point light 0.7x (equiangular points
+    // already give its segments their direct light).
+    switch (st.scatter) {
+        case ScatterChoice::FreePath: plan.reservoir = false; break;
+        case ScatterChoice::Reservoir: plan.reservoir = true; break;
+        case ScatterChoice::Auto: {
+            double depth = 0.0;  // the largest optical depth of a scattering volume, across its mean chord
+            for (const Volume& v : scene.volumes) {
+                if (v.emits() || v.coeff.sigma_s.is_zero()) continue;
+                depth = std::max(depth, v.typical_depth());
+            }
+            plan.reservoir = st.method == Method::Auto && !scene.volumes.empty() &&
+                             (scene.emissive || scene.chromatic || (depth < kThinDepth && !plan.equiangular));
+            break;
+        }
+    }
 
     switch (st.shadow) {
         case ShadowChoice::TrackLength: plan.shadow = ShadowEstimator::TrackLength; break;

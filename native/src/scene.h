@@ -35,6 +35,7 @@ struct SunLight {
 enum class Method { Auto, Delta, Decomposition, Spectral, SpectralDecomposition, WeightedDelta, RayMarching };
 enum class SpectralScheme { Max, Average, History };
 enum class ShadowChoice { Auto, TrackLength, Ratio, ResidualRatio, UnbiasedRayMarching };
+enum class ScatterChoice { Auto, FreePath, Reservoir };
 
 struct Settings {
     int spp = 16;
@@ -54,7 +55,7 @@ struct Settings {
     float majorant_scale = 1.0f;  // < 1 makes majorants non-bounding on purpose
     float step = 1.0f;            // ray marching step, voxels
     bool sobol = false;           // structured dimensions from Owen-scrambled Sobol (rng.h)
-    bool reservoir = false;       // scatter vertices by reservoir over each segment (sample_segment)
+    ScatterChoice scatter = ScatterChoice::Auto;  // scatter vertices: free path, or reservoir per segment
     bool equiangular = true;      // local lights: also equiangular points, MIS with the free path (equiangular.h)
 };
 
@@ -66,6 +67,7 @@ struct Plan {
     ShadowEstimator shadow = ShadowEstimator::Ratio;
     bool spectral = false;  // one path for all channels (else one channel per path if chromatic)
     bool equiangular = false;  // settings.equiangular and a local light reaches the volumes
+    bool reservoir = false;    // scatter vertices by reservoir over each segment (sample_segment)
     std::vector<float> equiangular_pick;  // per local light: the probability its equiangular point is drawn
     std::vector<std::string> volume_models;  // per volume, for stats: "grey, decomposition (...)"
 };

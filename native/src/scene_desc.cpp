@@ -47,7 +47,9 @@ Settings parse_settings(const Obj& d) {
     s.method = parse_method(d.str("method"));
     s.scheme = parse_scheme(d.str("spectral_scheme"));
     s.sobol = d.str("sampler") == "sobol";
-    s.reservoir = d.str("scatter") == "reservoir";
+    const std::string scatter = d.str("scatter");
+    s.scatter = scatter == "reservoir" ? ScatterChoice::Reservoir
+                                       : (scatter == "free-path" ? ScatterChoice::FreePath : ScatterChoice::Auto);
     s.equiangular = d.str("volume_sampling") == "multiple-importance";
     s.shadow = parse_shadow(d.str("shadow"));
     s.majorant_scale = float(d.number("majorant_scale"));

@@ -117,10 +117,11 @@ std::vector<KindSpec> make_schema() {
         num("octree_visit_cost", 0.25, 0.01, 1000, "majorant cell step cost in lookups, for the choice of cell size",
             "octree visit cost"),
         choice("method", "auto", method_choices(), "free-path sampling method", "method"),
-        choice("scatter", "free-path", {"free-path", "reservoir"},
+        choice("scatter", "auto", {"auto", "free-path", "reservoir"},
                "scatter vertices: where the free path collides, or chosen per segment from its ratio-tracked "
-               "tentative collisions (reservoir; direct light on every segment; steps with the majorant, "
-               "without a control)", "scatter sampling"),
+               "tentative collisions (reservoir; direct light on every segment); auto: the reservoir under "
+               "method auto where it pays (emitters, chromatic media, optically thin media without local "
+               "lights), else the free path", "scatter sampling"),
         choice("volume_sampling", "multiple-importance", {"distance", "multiple-importance"},
                "single scattering from point, spot and area lights: at the free path's vertices only "
                "(distance), or also at an equiangular point per segment and light, weighted against them "

@@ -663,12 +663,15 @@ SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_sca
         for (int k = 0; k < 3; ++k) T.v[k] *= d[k];
         return (c >= 0 ? std::abs(T.v[c]) : T.max_abs()) > 0.0f;
     };
-    // At least kRate residual tentative collisions per voxel where the medium varies: in a
-    // thin medium the majorant alone would give a segment a candidate only now and then,
-    // and W's relative variance falls as one over their number.
-    constexpr float kRate = 0.25f;
+    // At least kCandidates residual tentative collisions per mean chord of a volume where the
+    // medium varies: in a thin medium the majorant alone would give a segment a candidate
+    // only now and then, and W's relative variance falls as one over their number. Per
+    // chord, not per voxel: a finer grid of the same medium needs no more (measured on the
+    // benchmark's fog: 2 to 4 per chord are best; 0.25 per voxel, about 11 per chord there,
+    // spent twice the lookups for 10 % less variance).
+    constexpr float kCandidates = 4.0f;
     track(vols, ray, tmin, tmax, c, ControlMode::ClosedForm, majorant_scale, rng, stats, collide, piece, cell,
-          emitted != nullptr, kRate);
+          emitted != nullptr, kCandidates);
     out.through = w * T.rgb();
     if (chosen_s > 0.0) {
         ++stats.real_collisions;

@@ -288,13 +288,15 @@ inline double expected_length(double rate, double len) { return rate > 0.0 ? -st
 // reads the same coefficients, so the rest of the cell is a homogeneous medium
 // and cell(t, medium, length) passes it in closed form (returns false if it
 // stopped there). That bounds the work per segment by its float cells, at any
-// density, and stays exact for the medium as the lookups see it. rate_floor > 0 raises
-// the residual majorant to at least that many tentative collisions per voxel where the
-// residual is not zero (a reservoir's candidates). Returns false if a callback stopped it.
+// density, and stays exact for the medium as the lookups see it. chord_floor > 0 raises
+// the residual majorant to at least that many tentative collisions per mean chord of each
+// volume (Volume::mean_chord) where the residual is not zero (a reservoir's candidates: so
+// many per ray through the volume, at any grid resolution). Returns false if a callback
+// stopped it.
 template <class Collide, class OnSegment, class Cell>
 bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c, ControlMode cm,
            float majorant_scale, Rng& rng, Stats& stats, Collide&& collide, OnSegment&& on_segment, Cell&& cell,
-           bool emitters = false, float rate_floor = 0.0f) {
+           bool emitters = false, float chord_floor = 0.0f) {
     SegmentStream stream(vols, ray, tmin, tmax, emitters);
     Segment seg;
     Mix control, residual;
@@ -312,11 +314,11 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
     float sig_c = 0.0f;  // the tracked channel's extinction per unit density
     const Volume* sv = nullptr;
     int sv_index = -1;
-    float sv_floor = 0.0f;  // rate_floor in the single volume's voxels
+    float sv_floor = 0.0f;  // chord_floor as a rate in the single volume
     if (single) {
         sv = &stream.single_volume();
         sv_index = stream.single_index();
-        sv_floor = rate_floor / stream.single_volume().voxel_length;
+        sv_floor = chord_floor / stream.single_volume().mean_chord;
         sig_c = reduce_max(sv->coeff.sigma_t, c);
     }
     // on_segment(t0, t1, mu_c, mu_s_c) instead of on_segment(tau): the control's pieces one by
@@ -334,7 +336,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             if (tau_pending && reduce_max(ctl_tau, c) >= kFlushDepth) return false;
         const float base = use_control && !sv->colored() ? b.dmin : 0.0f;
         float mu_r = std::min(majorant_scale * std::min(sig_c * (b.dmax - base), kMaxRate), kMaxRate);
-        if (rate_floor > 0.0f && b.dmax > base) mu_r = std::max(mu_r, sv_floor);
+        if (chord_floor > 0.0f && b.dmax > base) mu_r = std::max(mu_r, sv_floor);
         const double len = double(e) - double(a);
         const double tr = double(mu_r) * len;
         if (mu_r > 0.0f && !(depth_r >= tr)) return false;
@@ -407,9 +409,9 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         bound = clamp_rate(bound);
         ctl = clamp_rate(ctl);
         float mu_r = std::min(std::max(majorant_scale * reduce_max(bound, c), emit_rate), kMaxRate);
-        if (rate_floor > 0.0f && bound.max() > 0.0f) {
+        if (chord_floor > 0.0f && bound.max() > 0.0f) {
             float floor = 0.0f;
-            for (int i = 0; i < n; ++i) floor = std::max(floor, rate_floor / seg.part[i].vol->voxel_length);
+            for (int i = 0; i < n; ++i) floor = std::max(floor, chord_floor / seg.part[i].vol->mean_chord);
             mu_r = std::max(mu_r, floor);
         }
         float mu_c = 0.0f;

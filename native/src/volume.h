@@ -83,6 +83,13 @@ struct Volume {
     Coefficients coeff;
     Emitter emitter;  // kind != None: this entry only emits (its grid is a domain or temperatures)
     float voxel_length = 1.0f;  // world length of one voxel (geometric mean over axes)
+    // World length of the mean chord of the data box (4 volume / surface): how far a ray
+    // crossing the volume typically runs inside it.
+    float mean_chord = 1.0f;
+    // The majorant's optical depth along that chord, at its mean over the data box (largest
+    // channel): how thick the volume is to a ray through it (plan_scene's choice of scatter).
+    double depth_across = 0.0;
+    double typical_depth() const { return depth_across; }
     double build_seconds = 0.0;
 
     bool nearest() const { return !grid; }

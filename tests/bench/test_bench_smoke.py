@@ -34,7 +34,9 @@ def test_quick_benchmark(tmp_path):
     assert not bad, bad[:10]
     for scene in results["scenes"].values():
         assert {"cycles", "cycles-guided", "auto", "delta", "spectral-decomposition", "auto-sobol", "auto-reservoir",
-                "auto-distance"} <= set(scene["equal_time"])
+                "auto-free-path", "auto-distance"} <= set(scene["equal_time"])
+        scatter = {r["method"]: r["scatter"] for r in scene["convergence"] if "scatter" in r}
+        assert scatter["auto-reservoir"] == "reservoir" and scatter["auto-free-path"] == "free-path"
     assert "### Ablation: efficiency against Cycles" in report
     assert "auto's efficiency at least 4x Cycles' on every benchmark scene" in report
     assert "met" in report and len(results["depth_table"]) == 8
