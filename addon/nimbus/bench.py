@@ -54,7 +54,7 @@ METHODS = [
 CYCLES_ROWS = ["cycles", "cycles-guided"]
 ABLATION = ["auto", "auto-sobol", "auto-reservoir", "auto-free-path", "auto-distance"]
 PROFILES = {
-    "quick": {"res": (96, 54), "budgets": [0.3, 0.6, 1.2], "ref_spp": 256, "cycles_ref_spp": 128,
+    "quick": {"res": (96, 54), "budgets": [0.3, 0.6], "ref_spp": 256, "cycles_ref_spp": 128,
               "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000,
               "cancel_after": 0.2, "renders": 6, "engine_renders": 4, "load_grid": 96,
               "lookup_spp": 2, "scale_dims": (64, 32, 64), "scale_res": (96, 54), "unit_cost_n": 500_000},

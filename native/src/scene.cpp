@@ -7,7 +7,7 @@
 namespace nimbus {
 namespace {
 
-// Below this optical depth across a volume (Volume::typical_depth) a free path through it
+// Below this optical depth across a volume (Volume::depth_across) a free path through it
 // mostly leaves without a vertex: there auto scatters by reservoir (see plan_scene).
 constexpr double kThinDepth = 3.0;
 
@@ -165,10 +165,10 @@ void plan_scene(Scene& scene) {
             double depth = 0.0;  // the largest optical depth of a scattering volume, across its mean chord
             for (const Volume& v : scene.volumes) {
                 if (v.emits() || v.coeff.sigma_s.is_zero()) continue;
-                depth = std::max(depth, v.typical_depth());
+                depth = std::max(depth, v.depth_across);
             }
-            plan.reservoir = st.method == Method::Auto && !scene.volumes.empty() &&
-                             (scene.emissive || scene.chromatic || (depth < kThinDepth && !plan.equiangular));
+            plan.reservoir = st.method == Method::Auto && (scene.emissive || scene.chromatic ||
+                                                           (scatters && depth < kThinDepth && !plan.equiangular));
             break;
         }
     }

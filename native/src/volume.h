@@ -89,7 +89,6 @@ struct Volume {
     // The majorant's optical depth along that chord, at its mean over the data box (largest
     // channel): how thick the volume is to a ray through it (plan_scene's choice of scatter).
     double depth_across = 0.0;
-    double typical_depth() const { return depth_across; }
     double build_seconds = 0.0;
 
     bool nearest() const { return !grid; }
