@@ -138,7 +138,12 @@ void plan_scene(Scene& scene) {
     // Equiangular points only where a local light reaches a medium that scatters: one point
     // per segment, for a light picked by its power (so many lights cost no more rays).
     bool scatters = false;
-    for (const Volume& v : scene.volumes) scatters |= !v.emits() && !v.coeff.sigma_s.is_zero();
+    double depth = 0.0;  // the largest optical depth of a scattering volume across its mean chord (below)
+    for (const Volume& v : scene.volumes) {
+        if (v.emits() || v.coeff.sigma_s.is_zero()) continue;
+        scatters = true;
+        depth = std::max(depth, v.depth_across);
+    }
     plan.equiangular_pick.assign(scene.lights.size(), 0.0f);
     double total = 0.0;
     for (size_t i = 0; i < scene.lights.size(); ++i) {
@@ -161,16 +166,10 @@ void plan_scene(Scene& scene) {
     switch (st.scatter) {
         case ScatterChoice::FreePath: plan.reservoir = false; break;
         case ScatterChoice::Reservoir: plan.reservoir = true; break;
-        case ScatterChoice::Auto: {
-            double depth = 0.0;  // the largest optical depth of a scattering volume, across its mean chord
-            for (const Volume& v : scene.volumes) {
-                if (v.emits() || v.coeff.sigma_s.is_zero()) continue;
-                depth = std::max(depth, v.depth_across);
-            }
+        case ScatterChoice::Auto:
             plan.reservoir = st.method == Method::Auto && (scene.emissive || scene.chromatic ||
                                                            (scatters && depth < kThinDepth && !plan.equiangular));
             break;
-        }
     }
 
     switch (st.shadow) {

@@ -197,28 +197,25 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
         cache.built[key] = v.majorants;
     }
     {
-        // The data box's sides in world units (the index axes' lengths), and its mean chord.
-        double side[3];
+        // The data box: its volume in voxels, its sides in world units (the index axes'
+        // lengths), and its mean chord.
+        double box = 1.0, side[3];
         for (int a = 0; a < 3; ++a) {
             Vec3 e(0.0f, 0.0f, 0.0f);
             e[a] = 1.0f;
             const Vec3 w = v.index_to_world.vector(e);
-            side[a] = std::max(0.0, double(v.majorants->data_hi()[a]) - double(v.majorants->data_lo()[a])) *
-                      std::sqrt(double(dot(w, w)));
+            const double extent = std::max(0.0, double(v.majorants->data_hi()[a]) - double(v.majorants->data_lo()[a]));
+            box *= extent;
+            side[a] = extent * std::sqrt(double(dot(w, w)));
         }
         const double vol = side[0] * side[1] * side[2];
         const double half_surface = side[0] * side[1] + side[1] * side[2] + side[2] * side[0];
         v.mean_chord = half_surface > 0.0 && vol > 0.0 ? float(2.0 * vol / half_surface) : v.voxel_length;
-        double box = 1.0;  // the data box in voxels
-        for (int a = 0; a < 3; ++a)
-            box *= std::max(0.0, double(v.majorants->data_hi()[a]) - double(v.majorants->data_lo()[a]));
         const double mean_max = box > 0.0 ? v.majorants->sum_max_volume() / box : 0.0;
         v.depth_across = double(v.coeff.sigma_t.max()) * mean_max * double(v.mean_chord);
     }
-    if (v.emits()) {  // the emission at the grid's largest value (a domain's 1), for rate_at
-        const RGB e = v.emitter.at(v.majorants->global().dmax);
-        v.emitter.peak = std::max(std::abs(e[0]), std::max(std::abs(e[1]), std::abs(e[2])));
-    }
+    // The emission at the grid's largest value (a domain's 1), for rate_at.
+    if (v.emits()) v.emitter.peak = v.emitter.at(v.majorants->global().dmax).max_abs();
     v.build_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
 

@@ -67,9 +67,7 @@ struct Emitter {
     // few, its core many). kMinShare keeps it from rounding to 0 where a cell may emit.
     float rate_at(float vmax) const {
         if (!(peak > 0.0f)) return rate;
-        const RGB e = at(vmax);
-        const float m = std::max(std::abs(e[0]), std::max(std::abs(e[1]), std::abs(e[2])));
-        return rate * std::min(1.0f, std::max(m / peak, kMinShare));
+        return rate * std::min(1.0f, std::max(at(vmax).max_abs() / peak, kMinShare));
     }
     static constexpr float kMinShare = 1.0f / 1024.0f;
 };
