@@ -37,6 +37,7 @@ void Session::cancel() {
     // Under the lock, so that a poll() about to wait cannot miss the wake-up.
     std::lock_guard<std::mutex> lock(mutex_);
     cv_.notify_all();
+    commit_cv_.notify_all();
 }
 
 void Session::wait() {
@@ -82,6 +83,13 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
             looks[local] = float(stats.lookups - lookups_before);
         }
     }
+    {
+        // Wait for the tile's earlier passes (rare: only when a later pass of the tile
+        // finishes first). A time limit may drop a claimed pass, so it ends the wait too.
+        std::unique_lock<std::mutex> lock(mutex_);
+        commit_cv_.wait(lock, [&] { return tile_samples_[tile] == s0 || cancelled_ || out_of_time_; });
+        if (cancelled_) return;
+    }
     std::lock_guard<std::mutex> tile_lock(tile_locks_[tile]);
     for (int y = 0; y < t.h; ++y)
         for (int x = 0; x < t.w; ++x) {
@@ -93,8 +101,11 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
             lookups_[pixel] += looks[local];
             valid_[pixel] += valid[local];
         }
-    std::lock_guard<std::mutex> lock(mutex_);
-    tile_samples_[tile] += s1 - s0;  // passes of one tile may finish out of order
+    {
+        std::lock_guard<std::mutex> lock(mutex_);
+        tile_samples_[tile] += s1 - s0;
+    }
+    commit_cv_.notify_all();
 }
 
 void Session::worker(int) {
@@ -113,7 +124,11 @@ void Session::worker(int) {
             int64_t pass = item / ntiles;
             double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t_start_).count();
             if (pass > 0 && elapsed >= st.time_limit) {
-                out_of_time_ = true;
+                {
+                    std::lock_guard<std::mutex> lock(mutex_);
+                    out_of_time_ = true;
+                }
+                commit_cv_.notify_all();
                 break;
             }
             tile = int(item % ntiles);

@@ -75,6 +75,9 @@ private:
 
     mutable std::mutex mutex_;
     std::condition_variable cv_;
+    // A tile's passes are added to accum_ in sample order (floating-point sums depend on
+    // their order), so an image does not depend on which pass finished first.
+    std::condition_variable commit_cv_;
     std::deque<int> finished_;
     Stats stats_;
     std::chrono::steady_clock::time_point t_start_, t_end_;

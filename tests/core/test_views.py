@@ -113,6 +113,20 @@ def test_a_progressive_render_stops_at_its_sample_cap(core, tmp_path):
     np.testing.assert_array_equal(img, fixed)
 
 
+def test_progressive_passes_of_one_tile_add_in_sample_order(core, tmp_path):
+    """Eight threads on one tile keep eight of its passes in flight, and they finish in any
+    order. They are added in sample order (a float sum depends on its order), so the capped
+    image is the fixed-sample render's bit for bit, every time (CI once saw 1-ulp
+    differences in a viewport test when a later pass came first)."""
+    desc = file_scene(core, tmp_path, spp=24, seed=5, threads=8, tile_size=16)
+    fixed, _ = core.render(desc)
+    capped = dict(desc, settings=dict(desc["settings"], time_limit=3600.0, sample_cap=24))
+    for _ in range(4):
+        img, s = core.render(capped)
+        assert s.samples == 24 and s.threads == 8
+        np.testing.assert_array_equal(img, fixed)
+
+
 def test_an_edit_reuses_the_structures_its_grids_have(core, tmp_path):
     """Issue 12, item 2: a scene built again after a material edit finds the majorant
     structures alive in the process (no build) unless the edit moves the extinction to
