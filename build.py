@@ -44,7 +44,7 @@ MANIFEST = PACKAGE / "blender_manifest.toml"
 # Repository tools in the package that an installed extension does not ship: they find
 # scenes and tests through the repository and import the package as `nimbus`, while
 # Blender imports an installed extension as `bl_ext.<repository>.nimbus`.
-PACKAGE_DEV_ONLY = ("cli.py", "bench.py")
+PACKAGE_DEV_ONLY = ("cli.py", "bench.py", "farm")
 PACKAGE_PLATFORM = "linux-x64"
 
 # Debian packages whose headers OpenVDB's C++ headers include.
@@ -59,6 +59,7 @@ PY_REQUIREMENTS = [
     "pytest==9.2.0",
     "matplotlib==3.11.2",
     "hypothesis==6.173.2",
+    "ray==2.61.0",  # the farm (build.py farm): tasks, retries and the object store
 ]
 CXXFLAGS = ["-std=c++17", "-O3", "-fPIC", "-Wall", "-Wno-deprecated-declarations",
             "-fno-math-errno", "-DNDEBUG", "-pthread"]
@@ -478,7 +479,7 @@ def package_files():
             continue
         if any(part == "__pycache__" or part.startswith(".") for part in rel.parts):
             continue
-        if path.suffix in (".pyc", ".pyo", ".o", ".zip") or str(rel) in PACKAGE_DEV_ONLY:
+        if path.suffix in (".pyc", ".pyo", ".o", ".zip") or rel.parts[0] in PACKAGE_DEV_ONLY:
             continue
         if path.suffix == ".so" and path != native:  # native modules built for other Pythons
             continue
@@ -559,6 +560,9 @@ def main(argv):
         # Chosen test files or node ids replace the default of the whole suite.
         chosen = any(Path(a.split("::")[0]).exists() for a in rest if not a.startswith("-"))
         venv_exec(["-m", "pytest", "-q", "-p", "no:cacheprovider"] + ([] if chosen else ["tests"]) + rest)
+    if cmd == "farm":
+        setup()
+        venv_exec(["-m", "nimbus.farm"] + rest)
     if cmd == "bench":
         setup()
         venv_exec(["-m", "nimbus.bench"] + rest)
@@ -575,7 +579,7 @@ def main(argv):
         log(f"package written: {path}")
         print(path)
         return 0
-    sys.exit(f"[build] unknown command '{cmd}' (setup, render, test, fuzz, bench, package)")
+    sys.exit(f"[build] unknown command '{cmd}' (setup, render, farm, test, fuzz, bench, package)")
 
 
 if __name__ == "__main__":

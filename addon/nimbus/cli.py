@@ -1,10 +1,10 @@
 """Headless renders from the command line (run by `python3 build.py render`).
 
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
-        [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
+        [--sample-offset S0] [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
         [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio|unbiased-ray-marching]
         [--sampler random|sobol] [--scatter auto|free-path|reservoir] [--volume-sampling distance|multiple-importance] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
-        [--frames A-B | --frames N] [--out FILE.exr] [--stats FILE.json]
+        [--frames A-B | --frames N] [--out FILE.exr] [--multilayer] [--stats FILE.json]
 
 The last line printed is the summary that scripts parse:
     nimbus: engine=<name> seconds=<s> spp=<n> lookups=<n, -1 for cycles> method=<name>
@@ -120,6 +120,9 @@ def build_parser():
     g.add_argument("--spp", type=ranged(int, *LIMITS["spp"]), help="samples per pixel")
     g.add_argument("--time-limit", type=ranged(float, *LIMITS["time_limit"], "seconds", lo_open=True),
                    help="render for this many seconds")
+    p.add_argument("--sample-offset", type=ranged(int, *LIMITS["sample_offset"]), metavar="S0",
+                   help="Nimbus renders samples [S0, S0 + spp) of every pixel: renders of one seed over "
+                        "adjoining ranges merge into the render of their union (default 0)")
     p.add_argument("--max-bounces", type=ranged(int, *LIMITS["max_bounces"]), help="volume bounces (Cycles' meaning)")
     p.add_argument("--res", type=parse_res, help="resolution WxH")
     p.add_argument("--seed", type=ranged(int, 0, MAX_SEED),
@@ -152,6 +155,9 @@ def build_parser():
                         "(default: the scene's current frame)")
     p.add_argument("--out", help="output EXR (a PNG preview is written beside it); with --frames, '#'s in the "
                    "file name are the frame number, or _0001 is added before the extension")
+    p.add_argument("--multilayer", action="store_true",
+                   help="write a multilayer EXR with every pass (Combined, the light passes, Lookups, Sample "
+                        "Count) instead of Combined alone")
     p.add_argument("--stats", help="write render counters to this JSON file")
     return p
 
@@ -189,8 +195,13 @@ def write_png_preview(exr_path, png_path):
     from PIL import Image
 
     with OpenEXR.File(str(exr_path)) as f:
-        ch = f.parts[0].channels
-        rgb = ch["RGBA"].pixels[..., :3] if "RGBA" in ch else ch["RGB"].pixels
+        # A multilayer EXR (--multilayer, the farm's) has a part per pass: take Combined's.
+        part = next((p for p in f.parts if p.name().endswith(".Combined")), f.parts[0])
+        ch = part.channels
+        if "RGBA" in ch or "RGB" in ch:
+            rgb = ch["RGBA"].pixels[..., :3] if "RGBA" in ch else ch["RGB"].pixels
+        else:
+            rgb = next(iter(ch.values())).pixels[..., :3]
     rgb = np.nan_to_num(np.asarray(rgb, np.float64), nan=0.0, posinf=1.0, neginf=0.0)
     srgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(np.clip(rgb, 0.0031308, None), 1 / 2.4) - 0.055)
     Image.fromarray((np.clip(srgb, 0, 1) * 255 + 0.5).astype(np.uint8)).save(png_path)
@@ -231,7 +242,9 @@ def _on_sigint(signum, frame):
           file=sys.stderr, flush=True)
 
 
-def render(args):
+def render(args, after_open=None):
+    """Render as the flags say; after_open(scene) runs once the .blend is open (the farm's worker
+    points its datablocks at local copies there)."""
     import signal
 
     import bpy
@@ -254,6 +267,8 @@ def render(args):
     nimbus.register()
     bpy.ops.wm.open_mainfile(filepath=str(blend))
     scene = bpy.context.scene
+    if after_open is not None:
+        after_open(scene)
     if res:
         for name, value in zip(("resolution_x", "resolution_y", "resolution_percentage"), res):
             _set(scene.render, name, value, "--res")
@@ -276,6 +291,10 @@ def render(args):
         if args.method not in core.METHODS:
             raise SystemExit(f"nimbus: error: unknown method '{args.method}' (available: {', '.join(core.METHODS)})")
         ns.method = args.method
+    if args.sample_offset is not None:
+        if args.engine == "cycles":
+            scene.cycles.sample_offset = args.sample_offset
+        _set(ns, "sample_offset", args.sample_offset, "--sample-offset")
     for opt in ("spectral_scheme", "shadow", "sampler", "scatter", "volume_sampling", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
         if getattr(args, opt) is not None:
             _set(ns, opt, getattr(args, opt), "--" + opt.replace("_", "-"))
@@ -288,7 +307,9 @@ def render(args):
         scene.render.engine = "NIMBUS"
 
     im = scene.render.image_settings
-    im.file_format = "OPEN_EXR"
+    # Blender 5 names multilayer a media type, whose one file format is OPEN_EXR_MULTILAYER.
+    im.media_type = "MULTI_LAYER_IMAGE" if args.multilayer else "IMAGE"
+    im.file_format = "OPEN_EXR_MULTILAYER" if args.multilayer else "OPEN_EXR"
     im.color_depth = "32"
     im.exr_codec = "ZIP"
     scene.render.use_file_extension = False

@@ -12,7 +12,7 @@ METHODS = tuple(native.methods)
 # The core's limits on the render settings, read from its scene-description schema: the add-on's
 # properties and the command line check the same ranges, so a value is refused with a message
 # rather than clamped by Blender.
-_INT_SETTINGS = ("spp", "max_bounces", "tile_size", "octree_depth")
+_INT_SETTINGS = ("spp", "max_bounces", "tile_size", "octree_depth", "sample_offset")
 LIMITS = {e["key"]: tuple(int(v) if e["key"] in _INT_SETTINGS else float(v) for v in e["range"])
           for e in native.schema()
           if e["kind"] == "settings" and e["key"] in _INT_SETTINGS + (

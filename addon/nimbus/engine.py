@@ -32,6 +32,7 @@ def render_settings(scene):
         "time_limit": s.time_limit,
         "max_bounces": s.max_bounces,
         "seed": s.seed,
+        "sample_offset": s.sample_offset,
         "method": s.method,
         "spectral_scheme": s.spectral_scheme,
         "sampler": s.sampler,
@@ -67,9 +68,10 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             viewport.free()
 
     # ------------------------------------------------------------------ helpers
-    def _write_rect(self, x, y, pixels, height, lookups=None, light=None):
+    def _write_rect(self, x, y, pixels, height, lookups=None, light=None, samples=None):
         """pixels: h x w x 4 rows top-down at (x, y) from the top; Blender counts rows bottom-up.
-        lookups: h x w density lookups per pixel for the Lookups pass; light: {pass name: h x w x 4}."""
+        lookups: h x w density lookups per pixel for the Lookups pass; light: {pass name: h x w x 4};
+        samples: h x w finite samples per pixel for the Sample Count pass."""
         h, w = pixels.shape[:2]
         result = self.begin_result(x, height - y - h, w, h)
         passes = result.layers[0].passes
@@ -77,6 +79,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         passes["Combined"].rect.foreach_set(rect.ravel())
         if lookups is not None and "Lookups" in passes:
             passes["Lookups"].rect.foreach_set(np.ascontiguousarray(lookups[::-1], dtype=np.float32).ravel())
+        if samples is not None and "Sample Count" in passes:
+            passes["Sample Count"].rect.foreach_set(np.ascontiguousarray(samples[::-1], dtype=np.float32).ravel())
         for name, px in (light or {}).items():
             if name in passes:
                 passes[name].rect.foreach_set(np.ascontiguousarray(px[::-1, :, :3], dtype=np.float32).ravel())
@@ -86,25 +90,25 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
     def _write_strips(self, width, height, read):
         """Write a whole-frame result in strips of at most STRIP_PIXELS pixels, so that no
         full-frame array is made here (a frame too large for memory fails in Blender, not in
-        one numpy allocation). read(y, h) -> (pixels, lookups, light) of rows y..y+h."""
+        one numpy allocation). read(y, h) -> (pixels, lookups, light, samples) of rows y..y+h."""
         rows = max(1, min(height, STRIP_PIXELS // max(1, width)))
         for y in range(0, height, rows):
             h = min(rows, height - y)
-            pixels, lookups, light = read(y, h)
-            self._write_rect(0, y, pixels, height, lookups, light)
+            pixels, lookups, light, samples = read(y, h)
+            self._write_rect(0, y, pixels, height, lookups, light, samples)
 
     def _write_empty(self, width, height):
         """A transparent result (Blender 5.0.1 crashes writing an EXR without one)."""
         rows = max(1, min(height, STRIP_PIXELS // max(1, width)))
         zeros = np.zeros((rows, width, 4), np.float32)
-        self._write_strips(width, height, lambda y, h: (zeros[:h], None, None))
+        self._write_strips(width, height, lambda y, h: (zeros[:h], None, None, None))
 
     def _write_session(self, session, width, height):
         """Everything the session rendered so far, every pass."""
-        lookups = session.lookups_image()
+        lookups, samples = session.lookups_image(), session.samples_image()
         self._write_strips(width, height, lambda y, h: (
             session.read(0, y, width, h), lookups[y:y + h],
-            {name: session.read(0, y, width, h, key) for name, key in LIGHT_PASSES}))
+            {name: session.read(0, y, width, h, key) for name, key in LIGHT_PASSES}, samples[y:y + h]))
 
     def _report(self, severity, msg):
         """The one place messages reach the user: Blender's report (status bar,
@@ -212,6 +216,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
 
         self.update_stats("Nimbus", "Loading volumes")
         self.add_pass("Lookups", 1, "X")
+        self.add_pass("Sample Count", 1, "X")
         for name, _ in LIGHT_PASSES:
             self.add_pass(name, 3, "RGB")
         try:
@@ -243,10 +248,11 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             done = session.done  # read first: every tile finished before `done` is then drained below
             tiles = session.poll(0.0 if done else 0.1)
             if tiles:
-                lookups = session.lookups_image()
+                lookups, samples = session.lookups_image(), session.samples_image()
             for (x, y, w, h) in tiles:
                 self._write_rect(x, y, session.read(x, y, w, h), height, lookups[y:y + h, x:x + w],
-                                 {name: session.read(x, y, w, h, key) for name, key in LIGHT_PASSES})
+                                 {name: session.read(x, y, w, h, key) for name, key in LIGHT_PASSES},
+                                 samples[y:y + h, x:x + w])
                 streamed += 1
             if tiles or done:
                 st = session.stats()
@@ -279,6 +285,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
     def update_render_passes(self, scene=None, renderlayer=None):
         self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
         self.register_pass(scene, renderlayer, "Lookups", 1, "X", "VALUE")
+        self.register_pass(scene, renderlayer, "Sample Count", 1, "X", "VALUE")
         for name, _ in LIGHT_PASSES:
             self.register_pass(scene, renderlayer, name, 3, "RGB", "COLOR")
 

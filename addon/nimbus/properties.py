@@ -59,6 +59,10 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                              "Bounces (0 = single scattering)", default=8, min=LIMITS["max_bounces"][0],
                              max=LIMITS["max_bounces"][1])
     seed: IntProperty(name="Seed", description="Random seed", default=0, min=0, max=2 ** 31 - 1)
+    sample_offset: IntProperty(name="Sample Offset", description="Render samples from this index on (as "
+                               "Cycles' Sample Offset): renders of one seed over adjoining ranges merge into "
+                               "the render of their union, as the farm does", default=0,
+                               min=LIMITS["sample_offset"][0], max=LIMITS["sample_offset"][1])
     method: EnumProperty(name="Method", description="Free-path sampling method", items=METHOD_ITEMS,
                          default="auto")
     tile_size: IntProperty(name="Tile Size", description="Tile edge in pixels", default=64,

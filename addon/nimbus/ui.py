@@ -25,6 +25,7 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
         col.prop(settings, "time_limit")
         col.prop(settings, "max_bounces")
         col.prop(settings, "seed")
+        col.prop(settings, "sample_offset")
         col.prop(settings, "sampler")
         col.prop(settings, "scatter")
         col.prop(settings, "volume_sampling")

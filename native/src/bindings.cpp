@@ -387,6 +387,13 @@ PYBIND11_MODULE(_nimbus_core, m) {
                  std::copy(v.begin(), v.end(), out.mutable_data());
                  return out;
              })
+        .def("samples_image",
+             [](const Session& s) {
+                 auto v = s.samples_per_pixel();
+                 py::array_t<uint32_t> out({s.scene().camera.height, s.scene().camera.width});
+                 std::copy(v.begin(), v.end(), out.mutable_data());
+                 return out;
+             })
         .def("stats", [](const Session& s) { return stats_dict(s.stats()); })
         .def_property_readonly("done", &Session::done)
         .def_property_readonly("cancelled", &Session::cancelled)

@@ -41,6 +41,7 @@ struct Settings {
     int spp = 16;
     double time_limit = 0.0;  // seconds; > 0 renders progressively until the limit
     int sample_cap = 0;       // progressive: no pass past this many samples per pixel (0: none)
+    int sample_offset = 0;    // the first sample index of every pixel (ranges merge exactly)
     bool light_passes = true; // keep the light passes (else Combined only)
     bool reuse_structures = false;  // take alive structures tuned otherwise (finalize_volume)
     int max_bounces = 8;      // Cycles' meaning: up to max_bounces + 1 scattering vertices

@@ -36,6 +36,7 @@ Settings parse_settings(const Obj& d) {
     s.spp = int(d.integer("spp"));
     s.time_limit = d.number("time_limit");
     s.sample_cap = int(d.integer("sample_cap"));
+    s.sample_offset = int(d.integer("sample_offset"));
     s.light_passes = d.flag("light_passes");
     s.reuse_structures = d.flag("reuse_structures");
     s.max_bounces = int(d.integer("max_bounces"));

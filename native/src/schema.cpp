@@ -105,6 +105,10 @@ std::vector<KindSpec> make_schema() {
         integer("sample_cap", 0, 0, 1 << 24,
                 "progressive mode: no pass past this many samples per pixel (0: the time limit alone ends it)",
                 "sample cap"),
+        integer("sample_offset", 0, 0, 1 << 24,
+                "render samples [sample_offset, sample_offset + spp) of every pixel: ranges of one seed "
+                "merge into the render of their union (a farm's ranges; Cycles' sample offset)",
+                "sample offset"),
         integer("max_bounces", 8, 0, 100000, "Cycles' meaning: up to max_bounces + 1 scattering vertices",
                 "max bounces"),
         integer("seed", 0, -9.2e18, 9.2e18, "random seed (streams are per pixel and sample)"),

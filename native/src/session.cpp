@@ -87,7 +87,8 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
         // Wait for the tile's earlier passes (rare: only when a later pass of the tile
         // finishes first). A time limit may drop a claimed pass, so it ends the wait too.
         std::unique_lock<std::mutex> lock(mutex_);
-        commit_cv_.wait(lock, [&] { return tile_samples_[tile] == s0 || cancelled_ || out_of_time_; });
+        const int first = s0 - scene_->settings.sample_offset;  // samples this tile has before this pass
+        commit_cv_.wait(lock, [&] { return tile_samples_[tile] == first || cancelled_ || out_of_time_; });
         if (cancelled_) return;
     }
     std::lock_guard<std::mutex> tile_lock(tile_locks_[tile]);
@@ -146,6 +147,8 @@ void Session::worker(int) {
             s0 = 0;
             s1 = st.spp;
         }
+        s0 += st.sample_offset;  // sample indices, so ranges of one seed merge exactly
+        s1 += st.sample_offset;
         render_tile(tile, s0, s1, stats);
         if (cancelled_) break;
         {
@@ -229,6 +232,20 @@ Stats Session::stats() const {
             for (int x = t.x; x < t.x + t.w; ++x) s.empty_pixels += valid_[size_t(y) * width + x] == 0;
     }
     return s;
+}
+
+std::vector<uint32_t> Session::samples_per_pixel() const {
+    std::vector<uint32_t> out(valid_.size());
+    for (size_t i = 0; i < tiles_.size(); ++i) {
+        std::lock_guard<std::mutex> tile_lock(tile_locks_[i]);
+        const Tile& t = tiles_[i];
+        for (int y = t.y; y < t.y + t.h; ++y)
+            for (int x = t.x; x < t.x + t.w; ++x) {
+                size_t p = size_t(y) * scene_->camera.width + x;
+                out[p] = valid_[p];
+            }
+    }
+    return out;
 }
 
 std::vector<float> Session::lookups_per_pixel() const {

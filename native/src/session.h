@@ -43,6 +43,8 @@ public:
     bool has_light_passes() const { return passes_ > 1; }
     Stats stats() const;
     std::vector<float> lookups_per_pixel() const;
+    // Finite samples per pixel, the divisor of its mean (a farm's merge weights ranges by it).
+    std::vector<uint32_t> samples_per_pixel() const;
     // Samples every pixel has received (progressive renders finish whole passes).
     int samples_done() const;
     double render_seconds() const;

@@ -93,3 +93,25 @@ def test_sobol_image_independent_of_threads_and_sample_split(core):
     np.testing.assert_array_equal(imgs[0], imgs[1])
     random, _ = core.render(lit_blob(spp=8, sampler="random"))
     assert not np.array_equal(imgs[0], random)
+
+
+@pytest.mark.parametrize("sampler", ["random", "sobol"])
+def test_sample_ranges_merge_into_the_render_of_their_union(core, sampler):
+    """Issue 13, item 1: a render of samples [s0, s0 + n) (settings.sample_offset) takes the
+    numbers of those sample indices, so ranges [0, 3) and [3, 8) weighted by their per-pixel
+    sample counts give the render of [0, 8) up to float rounding, with either sampler, on every
+    pass; a range from another offset is another image."""
+    full, s_full = core.render(lit_blob(spp=8, sampler=sampler))
+    a, s_a = core.render(lit_blob(spp=3, sampler=sampler))
+    b, s_b = core.render(lit_blob(spp=5, sampler=sampler, sample_offset=3))
+    na, nb = s_a.samples_image().astype(np.float64), s_b.samples_image().astype(np.float64)
+    assert (na == 3).all() and (nb == 5).all() and (s_full.samples_image() == 8).all()
+    for key in ("combined", "volume_direct", "volume_indirect"):
+        fa, fb = s_a.image(key).astype(np.float64), s_b.image(key).astype(np.float64)
+        merged = (fa * na[..., None] + fb * nb[..., None]) / (na + nb)[..., None]
+        ref = s_full.image(key).astype(np.float64)
+        np.testing.assert_allclose(merged[..., :3], ref[..., :3], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(s_a.lookups_image() + s_b.lookups_image(), s_full.lookups_image(), rtol=0)
+    shifted, _ = core.render(lit_blob(spp=3, sampler=sampler, sample_offset=5))
+    assert not np.array_equal(shifted, a)
+    assert a.std() > 0

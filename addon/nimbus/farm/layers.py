@@ -1,0 +1,107 @@
+"""Multilayer EXRs of sample ranges, and their exact merge.
+
+A range's EXR (written by `nimbus.cli render --multilayer`) holds every pass as the mean of
+that range's finite samples per pixel, and the Sample Count pass holds how many there were.
+Merging weights each range by its per-pixel count, in double precision, so the merge of
+ranges [0, a) and [a, n) is the render of [0, n) up to float rounding. Every pass needs a
+rule here: a pass without one is refused, never merged by guess."""
+from pathlib import Path
+
+import numpy as np
+
+# Pass name -> how ranges combine: "mean" (weighted by Sample Count) or "sum" (counts).
+MERGE_RULES = {
+    "Combined": "mean",
+    "VolumeDir": "mean",
+    "VolumeInd": "mean",
+    "Emit": "mean",
+    "Lookups": "sum",       # density lookups per pixel: the range's total
+    "Sample Count": "sum",  # finite samples per pixel
+}
+COUNT_PASS = "Sample Count"
+
+
+class LayerError(ValueError):
+    """An EXR that cannot be merged (a message for the user)."""
+
+
+def read_layers(path):
+    """{pass name: (array H x W x C float32, channel names)} of a Blender multilayer EXR, and
+    the header of its first part (the frame's metadata)."""
+    import OpenEXR
+
+    path = Path(path)
+    try:
+        f = OpenEXR.File(str(path))
+    except Exception as e:
+        raise LayerError(f"{path}: not a readable EXR ({e})") from None
+    passes, header = {}, None
+    with f:
+        for part in f.parts:
+            name = part.name()
+            header = header if header is not None else dict(part.header)
+            # Blender names parts "<view layer>.<pass>"; channels "<part>.<X>" or grouped "RGB(A)".
+            pass_name = name.split(".", 1)[1] if "." in name else name
+            if len(part.channels) != 1:
+                raise LayerError(f"{path}: part '{name}' has {len(part.channels)} channel groups")
+            (key, ch), = part.channels.items()
+            px = np.asarray(ch.pixels, np.float32)
+            if px.ndim == 2:
+                px = px[..., None]
+            passes[pass_name] = (px, key[len(name) + 1:] if key.startswith(name + ".") else key)
+    if COUNT_PASS not in passes or "Combined" not in passes:
+        raise LayerError(f"{path}: no {'Sample Count' if COUNT_PASS not in passes else 'Combined'} pass "
+                         "(ranges must be rendered with --multilayer)")
+    return passes, header
+
+
+def merge_layers(ranges):
+    """The merge of several ranges' read_layers() passes (one frame): means weighted by each
+    range's Sample Count per pixel, counts summed; all in float64."""
+    if not ranges:
+        raise LayerError("nothing to merge")
+    names = list(ranges[0])
+    for r in ranges[1:]:
+        if sorted(r) != sorted(names):
+            raise LayerError(f"ranges hold different passes: {sorted(names)} and {sorted(r)}")
+    for name in names:
+        if name not in MERGE_RULES:
+            raise LayerError(f"pass '{name}' has no merge rule (known: {', '.join(MERGE_RULES)})")
+    shape = ranges[0]["Combined"][0].shape[:2]
+    for r in ranges:
+        if r["Combined"][0].shape[:2] != shape:
+            raise LayerError(f"ranges differ in size: {shape} and {r['Combined'][0].shape[:2]}")
+    counts = [r[COUNT_PASS][0][..., 0].astype(np.float64) for r in ranges]
+    total = np.sum(counts, axis=0)
+    out = {}
+    for name in names:
+        chans = ranges[0][name][1]
+        if MERGE_RULES[name] == "sum":
+            merged = np.sum([r[name][0].astype(np.float64) for r in ranges], axis=0)
+        else:
+            acc = np.sum([r[name][0].astype(np.float64) * n[..., None] for r, n in zip(ranges, counts)], axis=0)
+            plain = np.mean([r[name][0].astype(np.float64) for r in ranges], axis=0)  # (alpha where no sample)
+            merged = np.where(total[..., None] > 0, acc / np.maximum(total, 1)[..., None], plain)
+        out[name] = (merged.astype(np.float32), chans)
+    return out
+
+
+def write_layers(path, passes, header=None, layer="ViewLayer"):
+    """A multilayer EXR as Blender writes it: one part per pass, named '<layer>.<pass>'."""
+    import OpenEXR
+
+    keep = {k: v for k, v in (header or {}).items()
+            if k not in ("channels", "dataWindow", "displayWindow", "name", "type", "chunkCount", "compression",
+                         "lineOrder", "colorInteropID")}
+    parts = []
+    for i, (name, (px, chans)) in enumerate(passes.items()):
+        part = f"{layer}.{name}"
+        data = px[..., 0] if px.shape[-1] == 1 else px
+        key = f"{part}.{chans}" if px.shape[-1] == 1 else part
+        head = dict(keep if i == 0 else {}, compression=OpenEXR.ZIP_COMPRESSION)
+        parts.append(OpenEXR.Part(head, {key: np.ascontiguousarray(data, np.float32)}, part))
+    path = Path(path)
+    tmp = path.with_name(path.name + ".part")
+    with OpenEXR.File(parts) as f:
+        f.write(str(tmp))
+    tmp.replace(path)  # whole or not at all: a resumed job trusts what it finds
