@@ -9,8 +9,8 @@ _modules = None
 
 
 def _blender_modules():
-    from . import engine, properties, ui
-    return (properties, engine, ui)
+    from . import engine, farm_ops, properties, ui
+    return (properties, engine, farm_ops, ui)
 
 
 def register():

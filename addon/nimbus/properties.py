@@ -1,6 +1,6 @@
 """Render settings stored on the scene (scene.nimbus)."""
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty
+from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 from .core import LIMITS
 
@@ -91,6 +91,14 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
     majorant_scale: FloatProperty(name="Majorant Scale", description="Multiplies every majorant; below 1 they "
                                   "no longer bound the medium (for stability studies)", default=1.0,
                                   min=LIMITS["majorant_scale"][0], max=LIMITS["majorant_scale"][1])
+    farm_address: StringProperty(name="Farm Address", default="",
+                                 description="The Ray cluster of Render on Farm ('auto': the one `ray start` runs on "
+                                 "this machine; HOST:PORT); empty: a cluster on this machine for this job")
+    farm_chunks: IntProperty(name="Sample Ranges", default=4, min=1, max=1 << 16,
+                             description="Sample ranges per frame on the farm (each a task)")
+    farm_output: StringProperty(name="Farm Output", default="//farm/frame_####.exr", subtype="FILE_PATH",
+                                description="Where the farm writes merged frames (multilayer EXR and PNG); the "
+                                "'#'s are the frame number")
     step: FloatProperty(name="Step", description="Ray marching step in voxels", default=1.0, min=LIMITS["step"][0],
                          max=LIMITS["step"][1])
 

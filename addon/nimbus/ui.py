@@ -41,6 +41,25 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
         col.prop(settings, "tile_size")
 
 
+class NIMBUS_PT_farm(bpy.types.Panel):
+    bl_label = "Farm"
+    bl_parent_id = "NIMBUS_PT_sampling"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "render"
+    bl_options = {"DEFAULT_CLOSED"}
+    COMPAT_ENGINES = {ENGINE}
+
+    @classmethod
+    def poll(cls, context):
+        return context.engine in cls.COMPAT_ENGINES
+
+    def draw(self, context):
+        from .farm_ops import draw_farm
+        self.layout.use_property_split = True
+        draw_farm(self.layout, context)
+
+
 # Built-in panels for the data Nimbus reads: camera, lights, world, volumes,
 # materials and output/format settings. Cycles' own settings panels are not.
 _CONTEXTS = {"data", "world", "material", "object", "output", "render", "view_layer", "scene"}
@@ -64,6 +83,7 @@ _added = []
 
 def register():
     bpy.utils.register_class(NIMBUS_PT_sampling)
+    bpy.utils.register_class(NIMBUS_PT_farm)
     for panel in _compatible_panels():
         panel.COMPAT_ENGINES.add(ENGINE)
         _added.append(panel)
@@ -73,4 +93,5 @@ def unregister():
     for panel in _added:
         panel.COMPAT_ENGINES.discard(ENGINE)
     _added.clear()
+    bpy.utils.unregister_class(NIMBUS_PT_farm)
     bpy.utils.unregister_class(NIMBUS_PT_sampling)

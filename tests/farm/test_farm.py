@@ -231,3 +231,54 @@ def test_refusals_name_what_cannot_be_merged(tmp_path):
                          (["--spp", "2", "--chunks", "3"], "--chunks 3")):
         proc = farm("grey_small", *flags, "--out", tmp_path / "x.exr", cache=tmp_path / "cache", check=False)
         assert proc.returncode == 1 and words in proc.stderr, (flags, proc.stderr)
+
+
+def test_render_on_farm_from_blender(cluster, tmp_path):
+    """Issue 13, item 6: the operator submits the saved .blend through the driver (a
+    subprocess: Ray stays out of Blender), shows its progress and loads the merged frame into
+    an Image; it refuses a file never saved and a time limit."""
+    from conftest import bpy_script, run_bpy_json
+    blend = copy_scene("grey_small.blend", ["small_cloud.vdb"], tmp_path / "scene")
+    out = tmp_path / "farm" / "frame_####.exr"
+    code = bpy_script(f"""
+        import time
+        from nimbus import farm_ops
+        refusals = []
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bpy.context.scene.render.engine = "NIMBUS"
+        try:
+            bpy.ops.nimbus.farm_render()  # a file never saved
+        except RuntimeError as e:
+            refusals.append(str(e))
+        bpy.ops.wm.open_mainfile(filepath={str(blend)!r})
+        scene = bpy.context.scene
+        ns = scene.nimbus
+        ns.samples, ns.farm_chunks, ns.farm_output, ns.farm_address = 8, 2, {str(out)!r}, {cluster['address']!r}
+        scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 40, 30, 100
+        ns.time_limit = 5.0
+        bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
+        try:
+            bpy.ops.nimbus.farm_render()
+        except RuntimeError as e:
+            refusals.append(str(e))
+        ns.time_limit = 0.0
+        bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
+        bpy.ops.nimbus.farm_render()
+        statuses = []
+        deadline = time.monotonic() + 300
+        while farm_ops._poll_job() is not None and time.monotonic() < deadline:
+            statuses.append(bpy.context.window_manager.nimbus_farm_status)
+            time.sleep(0.2)
+        img = bpy.data.images.get("Nimbus Farm 1")
+        result(refusals=refusals, statuses=statuses, final=bpy.context.window_manager.nimbus_farm_status,
+               image=img.filepath if img else None,
+               summary=farm_ops.JOB.summary, code=farm_ops.JOB.returncode)
+    """)
+    r = run_bpy_json(code, timeout=600)
+    assert "save the .blend first" in r["refusals"][0] and "time limit" in r["refusals"][1], r["refusals"]
+    assert r["code"] == 0 and r["final"] == "Farm: done (1 frames)", r
+    assert r["summary"].endswith("farm=2")
+    assert any("ranges" in s for s in r["statuses"])
+    frame = tmp_path / "farm" / "frame_0001.exr"
+    assert r["image"] == str(frame)
+    assert (layers.read_layers(frame)[0]["Sample Count"][0] == 8).all()
