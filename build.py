@@ -3,6 +3,7 @@
 
     python3 build.py setup      apt packages, .venv, native module, scenes (idempotent)
     python3 build.py render ... render a shipped scene or a .blend (see --help)
+    python3 build.py farm ...   render on a Ray cluster: frames x sample ranges, merged (see --help)
     python3 build.py test [PATHS] [PYTEST ARGS]
                                 run the test suite (or the chosen test files)
     python3 build.py test --sanitize [PATHS]

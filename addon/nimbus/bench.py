@@ -65,10 +65,11 @@ PROFILES = {
 }
 # What `--sections` selects (all by default): the per-scene convergence and equal-time
 # runs, the cloud's throughput and unit costs, the seed's depth table, lookups per
-# collision (cloud, fog_box), the production-size Scale section, cancel latency, cancel
-# while loading, consecutive renders and the stress media.
-SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "viewport", "cancel", "load_cancel", "renders",
-            "stability"]
+# collision (cloud, fog_box), the production-size Scale section, the viewport, the farm
+# (two Ray workers against one), cancel latency, cancel while loading, consecutive renders
+# and the stress media.
+SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "viewport", "farm", "cancel", "load_cancel",
+            "renders", "stability"]
 LOOKUP_SCENES = ["cloud", "fog_box"]  # lookups per collision; decomposition against delta
 SCALE_SPP = 1
 # Acceptance of issue #10 (benchmark figures, not timed tests)
@@ -946,6 +947,9 @@ def targets(results):
     vp = results.get("viewport")
     if vp:
         t += viewport_targets(vp)
+    if results.get("farm"):
+        from .farm.bench import farm_targets
+        t += farm_targets(results["farm"])
     rr = results.get("renders")
     if rr:
         g = max(rr["core_growth_bytes"], rr["engine_growth_bytes"])
@@ -1179,6 +1183,9 @@ def report(out, results, figs, cmd):
         L += scale_report(sc, results.get("base_cmd", cmd))
     if results.get("viewport"):
         L += viewport_report(results["viewport"], results.get("base_cmd", cmd))
+    if results.get("farm"):
+        from .farm.bench import farm_report
+        L += farm_report(results["farm"], results.get("base_cmd", cmd))
     if results.get("cancel"):
         L += ["## Cancel latency", "", f"Command: `{cmd}`", "",
               f"Each scene renders at {CANCEL_SPP:,} spp; after some seconds of sampling, `cancel()`; the time is from "
@@ -1301,6 +1308,9 @@ def main(argv=None):
         results["scale"] = scale_section(b, scale_dims, p["scale_res"])
     if "viewport" in sections:
         results["viewport"] = viewport_section(b, scale_dims, p["scale_res"])
+    if "farm" in sections:
+        from .farm.bench import farm_section
+        results["farm"] = farm_section(profile, log)
     if "cancel" in sections and descs:
         log("cancel latency")
         results["cancel"] = cancel_latency(b, descs)

@@ -59,6 +59,13 @@ def test_quick_benchmark(tmp_path):
     assert sc["nimbus"]["stats"]["lookups"] > 0 and sc["delta"]["real_collisions"] > 0
     assert sc["probe"]["unit_costs"]["lookup_ns"] > 0 and sc["probe"]["unit_costs"]["lookup_track_ns"] > 0
     assert "## Scale: a production-size cloud" in report
+    # The Farm section (issue 13): both runs rendered every range; a multi-frame job ships each file once
+    fm = results["farm"]
+    assert fm["runs"]["1"]["tasks"] == fm["runs"]["2"]["tasks"] == fm["ranges"]
+    assert fm["runs"]["2"]["pids"] == 2 and fm["throughput_ratio"] > 0 and 0 < fm["task_overhead_share"] < 1
+    f = fm["frames_job"]
+    assert f["tasks"] == f["frames"] and list(f["fetched_bytes_per_node"].values()) == [f["files_bytes"]]
+    assert "## Farm" in report and "Farm: throughput with 2 workers over 1" in report
     for text in ("Production cloud: Nimbus peak RSS <= Cycles'", "Production cloud: set-up (load + build)",
                  "Production cloud: native volume memory", "Delta, production cloud: lookups per shadow ray",
                  "a lookup inside a render (at a tracker's tentative collisions along its rays) <= 40 ns"):

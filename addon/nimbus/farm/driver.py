@@ -98,6 +98,7 @@ class Farm:
         self.refs = {}
         self.records = []
         self.tasks_run = 0
+        self.merge_seconds = {}  # frame -> seconds to read, merge and write its ranges
 
     @classmethod
     def from_argv(cls, argv):
@@ -267,6 +268,7 @@ class Farm:
         out = frame_file(self.out, frame, self.animation)
         if getattr(self, "_merged", set()) and frame in self._merged:
             return
+        t0 = time.perf_counter()
         parts = [layers.read_layers(self.part_path(*k)) for k in keys]
         merged = layers.merge_layers([p for p, _ in parts])
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -274,6 +276,7 @@ class Farm:
         png = out.with_suffix(".png")
         cli.write_png_preview(out, png)
         self._merged = getattr(self, "_merged", set()) | {frame}
+        self.merge_seconds[frame] = time.perf_counter() - t0
         seconds = sum(done[k].get("render_seconds", 0) for k in keys)
         print(f"frame {frame}: wrote {out} ({len(keys)} ranges, spp={self.spp}, render seconds={seconds:.3f})",
               flush=True)
@@ -295,7 +298,8 @@ class Farm:
             "job": self.job, "tasks": self.tasks_run, "resumed": len(getattr(self, "done", {})) - self.tasks_run,
             "frames": self.frames, "ranges": self.ranges, "spp": self.spp, "seconds": getattr(self, "seconds", 0.0),
             "shipped_bytes": sum(Path(p).stat().st_size for p in self.hashes) if not self.args.shared_fs else 0,
-            "fetched_bytes_per_node": per_node, "records": self.records}, indent=2))
+            "fetched_bytes_per_node": per_node, "merge_seconds": self.merge_seconds, "records": self.records},
+            indent=2))
 
 
 def layers_digest(path):
