@@ -33,6 +33,7 @@ SCENES = {
     "fog_lamp": "point light inside a thin fog (equiangular sampling's case)",
     "cloud_hdri": "dense cloud (albedo 0.99, g 0.85) lit by an HDRI, 64 bounces",
 }
+ADAPTIVE_THRESHOLD = 0.01  # Cycles' default noise threshold, for both renderers' adaptive rows
 METHODS = [
     ("delta", {"method": "delta"}),
     ("decomposition", {"method": "decomposition"}),
@@ -48,10 +49,11 @@ METHODS = [
     ("auto-reservoir", {"method": "auto", "scatter": "reservoir"}),  # auto picks it per scene; forced here
     ("auto-free-path", {"method": "auto", "scatter": "free-path"}),  # and forced off
     ("auto-distance", {"method": "auto", "volume_sampling": "distance"}),  # equiangular MIS off
+    ("auto-adaptive", {"method": "auto", "adaptive_threshold": ADAPTIVE_THRESHOLD}),  # issue 14: noise threshold
 ]
 # Cycles at the fair settings of docs/cycles.md, and the same with its path guiding on (users
 # turn it on; the comparison issue 11 asks for beside the fair one).
-CYCLES_ROWS = ["cycles", "cycles-guided"]
+CYCLES_ROWS = ["cycles", "cycles-guided", "cycles-adaptive"]
 ABLATION = ["auto", "auto-sobol", "auto-reservoir", "auto-free-path", "auto-distance"]
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6], "ref_spp": 256, "cycles_ref_spp": 128,
@@ -159,7 +161,7 @@ class Bench:
         st["render_seconds"] = sess.seconds
         return sess.image(), st, sess.plan, wall, sess.samples
 
-    def cycles(self, scene, spp=None, time_limit=None, guiding=False):
+    def cycles(self, scene, spp=None, time_limit=None, guiding=False, adaptive=False):
         import bpy
         from nimbus.cli import configure_cycles
         s = self.open(scene)
@@ -168,6 +170,10 @@ class Bench:
             s.cycles.use_guiding = True
             s.cycles.use_volume_guiding = True
             s.cycles.use_surface_guiding = True
+        if adaptive:  # its noise threshold, at Cycles' automatic minimum of samples
+            s.cycles.use_adaptive_sampling = True
+            s.cycles.adaptive_threshold = ADAPTIVE_THRESHOLD
+            s.cycles.adaptive_min_samples = 0
         s.render.threads_mode = "FIXED" if self.threads else "AUTO"
         if self.threads:
             s.render.threads = self.threads
@@ -244,7 +250,8 @@ def convergence(b, scene, desc, ref, noise=0.0):
         log(f"{scene}: {name} done")
     for name in CYCLES_ROWS:
         for budget in b.p["budgets"]:
-            img, wall = b.cycles(scene, time_limit=budget, guiding=name == "cycles-guided")
+            img, wall = b.cycles(scene, time_limit=budget, guiding=name == "cycles-guided",
+                                 adaptive=name == "cycles-adaptive")
             rows.append({"method": name, "budget": budget, "seconds": wall, "spp": -1,
                          "rel_mse": rel_mse(img, ref) - noise, "lookups": -1, "chosen": name})
         log(f"{scene}: {name} done")
@@ -1128,6 +1135,16 @@ def report(out, results, figs, cmd):
                 e = r["equal_time"]
                 cells.append(f"{e['cycles'] / e[name]:.2f} / {e['cycles-guided'] / e[name]:.2f}")
             L.append(f"| {name} | " + " | ".join(cells) + " |")
+        # Issue 14: adaptive sampling against fixed sampling, each renderer against itself.
+        L += ["", "### Adaptive sampling against fixed sampling", "",
+              f"Both renderers with their noise threshold at {ADAPTIVE_THRESHOLD} (Cycles' default, its automatic "
+              "minimum of samples) against the same renderer with fixed sampling, at the same time limit: "
+              "fixed relative MSE / adaptive (> 1: adaptive sampling helps).", "",
+              "| renderer | " + " | ".join(results["scenes"]) + " |", "|---|" + "---|" * len(results["scenes"]),
+              "| Nimbus (auto) | " + " | ".join(f"{r['equal_time']['auto'] / r['equal_time']['auto-adaptive']:.2f}"
+                                                for r in results["scenes"].values()) + " |",
+              "| Cycles | " + " | ".join(f"{r['equal_time']['cycles'] / r['equal_time']['cycles-adaptive']:.2f}"
+                                         for r in results["scenes"].values()) + " |"]
         L += ["", "## Convergence", ""]
         for scene in results["scenes"]:
             L += [f"Command: `{cmd.split(' --scenes')[0]} --scenes {scene}`", "", f"![{scene}]({figs[scene]})", ""]

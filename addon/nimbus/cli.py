@@ -1,7 +1,7 @@
 """Headless renders from the command line (run by `python3 build.py render`).
 
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
-        [--sample-offset S0] [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
+        [--sample-offset S0] [--adaptive-threshold T] [--adaptive-min-samples N] [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
         [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio|unbiased-ray-marching]
         [--sampler random|sobol] [--scatter auto|free-path|reservoir] [--volume-sampling distance|multiple-importance] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
         [--frames A-B | --frames N] [--out FILE.exr] [--multilayer] [--stats FILE.json]
@@ -123,6 +123,12 @@ def build_parser():
     p.add_argument("--sample-offset", type=ranged(int, *LIMITS["sample_offset"]), metavar="S0",
                    help="Nimbus renders samples [S0, S0 + spp) of every pixel: renders of one seed over "
                         "adjoining ranges merge into the render of their union (default 0)")
+    p.add_argument("--adaptive-threshold", type=ranged(float, *LIMITS["adaptive_threshold"]), metavar="T",
+                   help="adaptive sampling with noise threshold T (Cycles' test; 0.01 is Cycles' default): a pixel "
+                        "stops once converged, the render once all have; 0 turns it off (default: the scene's "
+                        "setting)")
+    p.add_argument("--adaptive-min-samples", type=ranged(int, *LIMITS["adaptive_min_samples"]), metavar="N",
+                   help="samples before adaptive sampling may stop a pixel (0: automatic, as Cycles)")
     p.add_argument("--max-bounces", type=ranged(int, *LIMITS["max_bounces"]), help="volume bounces (Cycles' meaning)")
     p.add_argument("--res", type=parse_res, help="resolution WxH")
     p.add_argument("--seed", type=ranged(int, 0, MAX_SEED),
@@ -295,6 +301,12 @@ def render(args, after_open=None):
         if args.engine == "cycles":
             scene.cycles.sample_offset = args.sample_offset
         _set(ns, "sample_offset", args.sample_offset, "--sample-offset")
+    if args.adaptive_threshold is not None:
+        ns.use_adaptive_sampling = args.adaptive_threshold > 0
+        if args.adaptive_threshold > 0:
+            _set(ns, "adaptive_threshold", args.adaptive_threshold, "--adaptive-threshold")
+    if args.adaptive_min_samples is not None:
+        _set(ns, "adaptive_min_samples", args.adaptive_min_samples, "--adaptive-min-samples")
     for opt in ("spectral_scheme", "shadow", "sampler", "scatter", "volume_sampling", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
         if getattr(args, opt) is not None:
             _set(ns, opt, getattr(args, opt), "--" + opt.replace("_", "-"))
@@ -303,6 +315,10 @@ def render(args, after_open=None):
         # Cycles renders without returning to Python, where a handler would run: Ctrl-C ends the process.
         signal.signal(signal.SIGINT, signal.SIG_DFL)
         configure_cycles(scene, ns.samples, args.time_limit, ns.max_bounces, args.threads or 0, args.seed or 0)
+        if ns.use_adaptive_sampling:  # the same adaptive sampling in Cycles (its own, with these settings)
+            scene.cycles.use_adaptive_sampling = True
+            scene.cycles.adaptive_threshold = ns.adaptive_threshold
+            scene.cycles.adaptive_min_samples = ns.adaptive_min_samples
     else:
         scene.render.engine = "NIMBUS"
 

@@ -12,11 +12,11 @@ METHODS = tuple(native.methods)
 # The core's limits on the render settings, read from its scene-description schema: the add-on's
 # properties and the command line check the same ranges, so a value is refused with a message
 # rather than clamped by Blender.
-_INT_SETTINGS = ("spp", "max_bounces", "tile_size", "octree_depth", "sample_offset")
+_INT_SETTINGS = ("spp", "max_bounces", "tile_size", "octree_depth", "sample_offset", "adaptive_min_samples")
 LIMITS = {e["key"]: tuple(int(v) if e["key"] in _INT_SETTINGS else float(v) for v in e["range"])
           for e in native.schema()
           if e["kind"] == "settings" and e["key"] in _INT_SETTINGS + (
-              "time_limit", "octree_visit_cost", "majorant_scale", "step")}
+              "time_limit", "octree_visit_cost", "majorant_scale", "step", "adaptive_threshold")}
 MAX_SIDE = 65536
 MAX_PIXELS = 400_000_000
 

@@ -33,6 +33,8 @@ def render_settings(scene):
         "max_bounces": s.max_bounces,
         "seed": s.seed,
         "sample_offset": s.sample_offset,
+        "adaptive_threshold": s.adaptive_threshold if s.use_adaptive_sampling else 0.0,
+        "adaptive_min_samples": s.adaptive_min_samples,
         "method": s.method,
         "spectral_scheme": s.spectral_scheme,
         "sampler": s.sampler,

@@ -122,6 +122,9 @@ def why_not(context, python):
         return "the .blend has unsaved changes: save it first (the farm renders the saved file)"
     if context.scene.nimbus.time_limit > 0:
         return "farm renders use a fixed sample count: a time limit cannot be merged across ranges; set Time Limit to 0"
+    if context.scene.nimbus.use_adaptive_sampling:
+        return ("adaptive sampling cannot be merged exactly across ranges: turn Noise Threshold off for farm "
+                "renders")
     if not python or not os.path.isfile(python):
         return f"the Farm Python '{python}' does not exist: set it in the Nimbus add-on's preferences"
     if JOB is not None and JOB.returncode is None:

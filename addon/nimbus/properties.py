@@ -1,6 +1,6 @@
 """Render settings stored on the scene (scene.nimbus)."""
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 from .core import LIMITS
 
@@ -59,6 +59,16 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                              "Bounces (0 = single scattering)", default=8, min=LIMITS["max_bounces"][0],
                              max=LIMITS["max_bounces"][1])
     seed: IntProperty(name="Seed", description="Random seed", default=0, min=0, max=2 ** 31 - 1)
+    use_adaptive_sampling: BoolProperty(name="Noise Threshold", default=False,
+                                        description="Adaptive sampling (as Cycles'): each pixel stops once its "
+                                        "noise estimate is below the threshold; the render ends when all have")
+    adaptive_threshold: FloatProperty(name="Noise Threshold", default=0.01, min=0.0001,
+                                      max=LIMITS["adaptive_threshold"][1], precision=4,
+                                      description="Noise level at which a pixel stops sampling (Cycles' default 0.01)")
+    adaptive_min_samples: IntProperty(name="Min Samples", default=0, min=LIMITS["adaptive_min_samples"][0],
+                                      max=LIMITS["adaptive_min_samples"][1],
+                                      description="Samples before a pixel may stop (0 = automatic, as Cycles: "
+                                      "64 at threshold 0.01)")
     sample_offset: IntProperty(name="Sample Offset", description="Render samples from this index on (as "
                                "Cycles' Sample Offset): renders of one seed over adjoining ranges merge into "
                                "the render of their union, as the farm does", default=0,

@@ -21,6 +21,14 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
         settings = context.scene.nimbus
         col = layout.column()
         col.prop(settings, "samples")
+        row = col.row(heading="Noise Threshold")
+        row.prop(settings, "use_adaptive_sampling", text="")
+        sub = row.row()
+        sub.active = settings.use_adaptive_sampling
+        sub.prop(settings, "adaptive_threshold", text="")
+        sub = col.column()
+        sub.active = settings.use_adaptive_sampling
+        sub.prop(settings, "adaptive_min_samples")
         col.prop(settings, "preview_samples")
         col.prop(settings, "time_limit")
         col.prop(settings, "max_bounces")

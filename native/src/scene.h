@@ -42,6 +42,8 @@ struct Settings {
     double time_limit = 0.0;  // seconds; > 0 renders progressively until the limit
     int sample_cap = 0;       // progressive: no pass past this many samples per pixel (0: none)
     int sample_offset = 0;    // the first sample index of every pixel (ranges merge exactly)
+    double adaptive_threshold = 0.0;  // adaptive sampling's noise threshold (0: off; Cycles' test)
+    int adaptive_min_samples = 0;     // samples before a pixel may stop (0: Cycles' automatic rule)
     bool light_passes = true; // keep the light passes (else Combined only)
     bool reuse_structures = false;  // take alive structures tuned otherwise (finalize_volume)
     int max_bounces = 8;      // Cycles' meaning: up to max_bounces + 1 scattering vertices

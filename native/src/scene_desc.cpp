@@ -37,6 +37,8 @@ Settings parse_settings(const Obj& d) {
     s.time_limit = d.number("time_limit");
     s.sample_cap = int(d.integer("sample_cap"));
     s.sample_offset = int(d.integer("sample_offset"));
+    s.adaptive_threshold = d.number("adaptive_threshold");
+    s.adaptive_min_samples = int(d.integer("adaptive_min_samples"));
     s.light_passes = d.flag("light_passes");
     s.reuse_structures = d.flag("reuse_structures");
     s.max_bounces = int(d.integer("max_bounces"));

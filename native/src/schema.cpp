@@ -109,6 +109,13 @@ std::vector<KindSpec> make_schema() {
                 "render samples [sample_offset, sample_offset + spp) of every pixel: ranges of one seed "
                 "merge into the render of their union (a farm's ranges; Cycles' sample offset)",
                 "sample offset"),
+        num("adaptive_threshold", 0, 0, 1,
+            "adaptive sampling (Cycles' Noise Threshold): a pixel stops once the difference between its mean and "
+            "the mean of its odd samples, over the square root of its brightness, is below this; 0: off, every "
+            "pixel takes spp samples", "noise threshold"),
+        integer("adaptive_min_samples", 0, 0, 1 << 24,
+                "samples before adaptive sampling may stop a pixel (0: Cycles' rule, ceil(16 / threshold^0.3), at "
+                "least 4)", "adaptive min samples"),
         integer("max_bounces", 8, 0, 100000, "Cycles' meaning: up to max_bounces + 1 scattering vertices",
                 "max bounces"),
         integer("seed", 0, -9.2e18, 9.2e18, "random seed (streams are per pixel and sample)"),

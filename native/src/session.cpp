@@ -1,4 +1,5 @@
 #include "session.h"
+#include <cmath>
 #include <stdexcept>
 
 namespace nimbus {
@@ -15,6 +16,16 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
     valid_.assign(size_t(cam.width) * cam.height, 0u);
     tile_samples_.assign(tiles_.size(), 0);
     tile_locks_.reset(new std::mutex[tiles_.size()]);
+    const Settings& st = scene_->settings;
+    if (st.adaptive_threshold > 0.0) {
+        const size_t n = size_t(cam.width) * cam.height;
+        odd_.assign(n * 3, 0.0f);
+        odd_valid_.assign(n, 0u);
+        converged_.reset(new std::atomic<uint8_t>[n]);
+        for (size_t i = 0; i < n; ++i) converged_[i].store(0, std::memory_order_relaxed);
+        unconverged_ = int64_t(n);
+        min_samples_ = adaptive_min_samples(st);
+    }
     unsigned hw = std::max(1u, std::thread::hardware_concurrency());
     nthreads_ = scene_->settings.threads > 0 ? scene_->settings.threads : int(hw);
 }
@@ -52,12 +63,25 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
     // Render into a local buffer and commit it whole, so a cancelled tile never
     // leaves half a pass in the image.
     const size_t npix = size_t(t.w) * t.h;
-    std::vector<float> sums(npix * 3 * kPassCount, 0.0f), looks(npix, 0.0f);
-    std::vector<uint32_t> valid(npix, 0u);
+    const bool adaptive = converged_ != nullptr;
+    const int first = s0 - scene_->settings.sample_offset;  // samples this tile has before this pass
+    auto wait_turn = [&] {
+        // Wait for the tile's earlier passes. A time limit may drop a claimed pass, so it
+        // ends the wait too. False: cancelled.
+        std::unique_lock<std::mutex> lock(mutex_);
+        commit_cv_.wait(lock, [&] { return tile_samples_[tile] == first || cancelled_ || out_of_time_; });
+        return !cancelled_;
+    };
+    // Adaptive sampling: a pass renders only after the tile's earlier passes decided which
+    // pixels converged, so which pixels sample never depends on timing.
+    if (adaptive && !wait_turn()) return;
+    std::vector<float> sums(npix * 3 * kPassCount, 0.0f), looks(npix, 0.0f), odd(adaptive ? npix * 3 : 0, 0.0f);
+    std::vector<uint32_t> valid(npix, 0u), odd_valid(adaptive ? npix : 0, 0u);
     for (int y = t.y; y < t.y + t.h; ++y) {
         for (int x = t.x; x < t.x + t.w; ++x) {
             const uint64_t pixel = uint64_t(y) * cam.width + x;
             const size_t local = size_t(y - t.y) * t.w + (x - t.x);
+            if (adaptive && converged_[pixel].load(std::memory_order_relaxed)) continue;
             uint64_t lookups_before = stats.lookups;
             for (int s = s0; s < s1; ++s) {
                 // Per sample (a relaxed load): cancel latency is one sample, not one pixel's samples.
@@ -79,18 +103,17 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 ++valid[local];
                 for (int p = 0; p < kPassCount; ++p)
                     for (int c = 0; c < 3; ++c) sums[(p * npix + local) * 3 + c] += ps.L[p][c];
+                if (adaptive && (s & 1)) {  // the half buffer of the error estimate: odd samples
+                    ++odd_valid[local];
+                    for (int c = 0; c < 3; ++c) odd[local * 3 + c] += ps.L[kCombined][c];
+                }
             }
             looks[local] = float(stats.lookups - lookups_before);
         }
     }
-    {
-        // Wait for the tile's earlier passes (rare: only when a later pass of the tile
-        // finishes first). A time limit may drop a claimed pass, so it ends the wait too.
-        std::unique_lock<std::mutex> lock(mutex_);
-        const int first = s0 - scene_->settings.sample_offset;  // samples this tile has before this pass
-        commit_cv_.wait(lock, [&] { return tile_samples_[tile] == first || cancelled_ || out_of_time_; });
-        if (cancelled_) return;
-    }
+    // Passes are added in sample order (rarely a wait: only when a later pass of the tile
+    // finished first).
+    if (!adaptive && !wait_turn()) return;
     std::lock_guard<std::mutex> tile_lock(tile_locks_[tile]);
     for (int y = 0; y < t.h; ++y)
         for (int x = 0; x < t.w; ++x) {
@@ -101,7 +124,12 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 for (int c = 0; c < 3; ++c) accum_[(p * image + pixel) * 3 + c] += sums[(p * npix + local) * 3 + c];
             lookups_[pixel] += looks[local];
             valid_[pixel] += valid[local];
+            if (adaptive) {
+                for (int c = 0; c < 3; ++c) odd_[pixel * 3 + c] += odd[local * 3 + c];
+                odd_valid_[pixel] += odd_valid[local];
+            }
         }
+    if (adaptive) check_convergence(t, first + (s1 - s0));
     {
         std::lock_guard<std::mutex> lock(mutex_);
         tile_samples_[tile] += s1 - s0;
@@ -113,18 +141,23 @@ void Session::worker(int) {
     const Settings& st = scene_->settings;
     const int64_t ntiles = int64_t(tiles_.size());
     const bool progressive = st.time_limit > 0.0;
+    const bool adaptive = converged_ != nullptr;
+    // Adaptive renders go in passes too: a pixel's convergence is checked between them.
+    const int step = progressive ? pass_spp_ : kAdaptiveStep;
+    const int cap = progressive ? st.sample_cap : st.spp;
     Stats stats;
     for (;;) {
         if (cancelled_ || out_of_time_) break;
+        if (adaptive && unconverged_.load() == 0) break;  // every pixel converged: the render is done
         int64_t item = next_item_++;
         int tile, s0, s1;
-        if (progressive) {
+        if (progressive || adaptive) {
             // Pass p renders samples [p*k, (p+1)*k) of every tile; passes never
             // start after the time limit, so each pixel gets whole passes
             // (tiles of the pass in flight may get one more than others).
             int64_t pass = item / ntiles;
             double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t_start_).count();
-            if (pass > 0 && elapsed >= st.time_limit) {
+            if (progressive && pass > 0 && elapsed >= st.time_limit) {
                 {
                     std::lock_guard<std::mutex> lock(mutex_);
                     out_of_time_ = true;
@@ -133,13 +166,13 @@ void Session::worker(int) {
                 break;
             }
             tile = int(item % ntiles);
-            s0 = int(pass) * pass_spp_;
-            s1 = s0 + pass_spp_;
+            s0 = int(pass) * step;
+            s1 = s0 + step;
             // At the cap the render ends: every pixel has exactly that many samples, the same
             // image whatever the timing (a viewport stops at its target without wasted passes).
-            if (st.sample_cap > 0) {
-                if (s0 >= st.sample_cap) break;
-                s1 = std::min(s1, st.sample_cap);
+            if (cap > 0) {
+                if (s0 >= cap) break;
+                s1 = std::min(s1, cap);
             }
         } else {
             if (item >= ntiles) break;
@@ -232,6 +265,42 @@ Stats Session::stats() const {
             for (int x = t.x; x < t.x + t.w; ++x) s.empty_pixels += valid_[size_t(y) * width + x] == 0;
     }
     return s;
+}
+
+int adaptive_min_samples(const Settings& st) {
+    if (st.adaptive_min_samples > 0) return st.adaptive_min_samples;
+    // Cycles' automatic rule: threshold 0.1 -> 32, 0.01 -> 64, 0.001 -> 128 samples.
+    return std::max(4, int(std::ceil(16.0 / std::pow(st.adaptive_threshold, 0.3))));
+}
+
+void Session::check_convergence(const Tile& t, int samples) {
+    // Called with the tile's lock held, after its pass was added. Cycles' test, every
+    // kAdaptiveStep samples from the minimum on: with I the pixel's mean and A the mean of its
+    // odd samples, error = sum_c |I_c - A_c| / (1e-4 + sqrt(sum_c I_c)) < threshold.
+    const Settings& st = scene_->settings;
+    const int cap = st.time_limit > 0.0 ? st.sample_cap : st.spp;
+    if (samples < min_samples_ || (samples % kAdaptiveStep != 0 && samples != cap)) return;
+    const int width = scene_->camera.width;
+    const float threshold = float(st.adaptive_threshold);
+    // Each pixel by its own samples alone (Cycles also keeps a pixel sampling while a neighbour
+    // does; here that would tie a pixel to its tile's borders and timing).
+    for (int y = 0; y < t.h; ++y)
+        for (int x = 0; x < t.w; ++x) {
+            const size_t p = size_t(t.y + y) * width + (t.x + x);
+            if (converged_[p].load(std::memory_order_relaxed)) continue;
+            const uint32_t n = valid_[p], m = odd_valid_[p];
+            if (n == 0 || m == 0) continue;
+            float diff = 0, intensity = 0;
+            for (int c = 0; c < 3; ++c) {
+                const float I = accum_[p * 3 + c] / float(n), A = odd_[p * 3 + c] / float(m);
+                diff += std::fabs(I - A);
+                intensity += I;
+            }
+            if (diff / (1e-4f + std::sqrt(std::max(0.0f, intensity))) < threshold) {
+                converged_[p].store(1, std::memory_order_relaxed);
+                --unconverged_;
+            }
+        }
 }
 
 std::vector<uint32_t> Session::samples_per_pixel() const {

@@ -18,8 +18,15 @@ struct Tile {
     int x, y, w, h;  // pixel rectangle; y counts from the top row
 };
 
+// Samples a pixel takes before adaptive sampling may stop it (settings.adaptive_min_samples,
+// or Cycles' automatic rule when that is 0).
+int adaptive_min_samples(const Settings& st);
+
 class Session {
 public:
+    // Adaptive sampling checks a pixel's convergence every this many samples (Cycles' step).
+    static constexpr int kAdaptiveStep = 16;
+
     explicit Session(std::shared_ptr<const Scene> scene);
     ~Session();
 
@@ -54,6 +61,7 @@ public:
 private:
     void worker(int id);
     void render_tile(int tile, int s0, int s1, Stats& stats);
+    void check_convergence(const Tile& t, int samples);
 
     std::shared_ptr<const Scene> scene_;
     std::vector<Tile> tiles_;
@@ -66,6 +74,13 @@ private:
     int passes_ = kPassCount;  // passes kept in accum_ (Combined only without light passes)
     int nthreads_ = 1;
     int pass_spp_ = 1;  // samples per tile per work item in progressive mode
+    // Adaptive sampling (settings.adaptive_threshold > 0; empty otherwise): the odd samples'
+    // Combined sums and counts (the half buffer of the error estimate), and which pixels stopped.
+    std::vector<float> odd_;
+    std::vector<uint32_t> odd_valid_;
+    std::unique_ptr<std::atomic<uint8_t>[]> converged_;
+    std::atomic<int64_t> unconverged_{0};
+    int min_samples_ = 0;
 
     std::vector<std::thread> workers_;
     std::atomic<int64_t> next_item_{0};

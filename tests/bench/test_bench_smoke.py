@@ -34,10 +34,11 @@ def test_quick_benchmark(tmp_path):
     assert not bad, bad[:10]
     for scene in results["scenes"].values():
         assert {"cycles", "cycles-guided", "auto", "delta", "spectral-decomposition", "auto-sobol", "auto-reservoir",
-                "auto-free-path", "auto-distance"} <= set(scene["equal_time"])
+                "auto-free-path", "auto-distance", "auto-adaptive", "cycles-adaptive"} <= set(scene["equal_time"])
         scatter = {r["method"]: r["scatter"] for r in scene["convergence"] if "scatter" in r}
         assert scatter["auto-reservoir"] == "reservoir" and scatter["auto-free-path"] == "free-path"
     assert "### Ablation: efficiency against Cycles" in report
+    assert "### Adaptive sampling against fixed sampling" in report
     assert "auto's efficiency at least 4x Cycles' on every benchmark scene" in report
     assert "met" in report and len(results["depth_table"]) == 8
     # Lookups per collision on the shipped cloud and the mesh-derived fog box

@@ -134,8 +134,10 @@ deadline = time.monotonic() + 120
 while time.monotonic() < deadline:
     for where in running().values():  # found through Ray: the worker that renders a range now
         try:
+            if not open("/proc/%%d/cmdline" %% where["pid"], "rb").read().startswith(b"ray::render_range"):
+                continue  # (not a Ray worker rendering a range: never kill another process)
             os.kill(where["pid"], signal.SIGKILL)
-        except ProcessLookupError:
+        except (ProcessLookupError, FileNotFoundError):
             continue  # it finished between the look and the kill
         print("KILLED " + json.dumps(where), flush=True)
         raise SystemExit(0)
@@ -228,7 +230,8 @@ print(f.summary())
 
 def test_refusals_name_what_cannot_be_merged(tmp_path):
     for flags, words in ((["--time-limit", "5"], "--time-limit"), (["--engine", "cycles"], "Nimbus"),
-                         (["--spp", "2", "--chunks", "3"], "--chunks 3")):
+                         (["--spp", "2", "--chunks", "3"], "--chunks 3"),
+                         (["--adaptive-threshold", "0.01"], "adaptive sampling")):
         proc = farm("grey_small", *flags, "--out", tmp_path / "x.exr", cache=tmp_path / "cache", check=False)
         assert proc.returncode == 1 and words in proc.stderr, (flags, proc.stderr)
 

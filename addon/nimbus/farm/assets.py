@@ -91,7 +91,7 @@ def link(job_dir, original, blob):
 def discover(blend, frames=None):
     """Open `blend` and list what it reads: {"files": [absolute paths], "remap": [{"kind",
     "name", "file"}] (the datablocks to point at local copies), "problems": [messages for what a
-    farm cannot ship], "scene": {frame_current, samples, time_limit}}. `frames` (first, last)
+    farm cannot ship], "scene": {frame_current, samples, time_limit, adaptive_threshold}}. `frames` (first, last)
     decides which files of a VDB sequence are needed (default: the current frame)."""
     import bpy
 
@@ -139,7 +139,8 @@ def discover(blend, frames=None):
     remap = [e for e in remap if e["file"] not in missing]
     ns = scene.nimbus
     return {"files": files, "missing": missing, "remap": remap, "problems": problems,
-            "scene": {"frame_current": scene.frame_current, "samples": ns.samples, "time_limit": ns.time_limit}}
+            "scene": {"frame_current": scene.frame_current, "samples": ns.samples, "time_limit": ns.time_limit,
+                      "adaptive_threshold": ns.adaptive_threshold if ns.use_adaptive_sampling else 0.0}}
 
 
 def remap(entries, job_dir):

@@ -69,7 +69,9 @@ def farm_section(profile, log=print):
         tmp = Path(tmp)
         for workers in (1, 2):
             log(f"farm: {p['ranges']} ranges of {p['range_spp']} spp on {workers} worker(s)")
-            cache = tmp / f"cache{workers}"  # each run ships its own files: the same work in both
+            # Each run a cluster with a node cache of its own (the cache is the workers', set when the
+            # cluster starts): both ship the same files, and the frames job below starts empty too.
+            cache = tmp / f"cache{workers}"
             with cluster(workers, cache) as address:
                 wall, st = farm_run(address, cache, tmp / f"out{workers}", job)
             recs = st["records"]

@@ -22,14 +22,15 @@ from pathlib import Path
 
 from .. import cli
 from . import layers
-from .tasks import SceneError
+from .tasks import SceneError, forget_running
 
 # Render flags a task passes on unchanged (argparse dest, flag).
 PASSED_FLAGS = (("max_bounces", "--max-bounces"), ("seed", "--seed"), ("method", "--method"),
                 ("spectral_scheme", "--spectral-scheme"), ("shadow", "--shadow"), ("scatter", "--scatter"),
                 ("volume_sampling", "--volume-sampling"), ("sampler", "--sampler"),
                 ("octree_depth", "--octree-depth"), ("octree_visit_cost", "--octree-visit-cost"),
-                ("majorant_scale", "--majorant-scale"), ("step", "--step"))
+                ("majorant_scale", "--majorant-scale"), ("step", "--step"),
+                ("adaptive_threshold", "--adaptive-threshold"), ("adaptive_min_samples", "--adaptive-min-samples"))
 
 
 class FarmError(RuntimeError):
@@ -115,7 +116,7 @@ class Farm:
             raise FarmError("the farm always writes multilayer EXRs; leave --multilayer out")
         found = discover(self.blend, a.frames)
         self.found = found
-        if found["problems"]:
+        if found["problems"] and not a.shared_fs:
             raise FarmError("; ".join(found["problems"]))
         if found["missing"] and not a.shared_fs:
             raise FarmError("; ".join(f"VDB or image file not found: {p}" for p in found["missing"]))
@@ -123,6 +124,10 @@ class Farm:
         if not a.spp and sc["time_limit"] > 0:
             raise FarmError(f"{self.blend.name} renders to a time limit ({sc['time_limit']:g} s), which cannot be "
                             "merged exactly across ranges; give --spp")
+        adaptive = a.adaptive_threshold if a.adaptive_threshold is not None else sc["adaptive_threshold"]
+        if adaptive > 0:
+            raise FarmError("adaptive sampling cannot be merged exactly across ranges (each range would stop its "
+                            "pixels by its own noise); give --adaptive-threshold 0 for a fixed sample count")
         self.spp = a.spp or sc["samples"]
         if a.chunks > self.spp:
             raise FarmError(f"--chunks {a.chunks} is more ranges than samples per pixel ({self.spp})")
@@ -213,6 +218,7 @@ class Farm:
         total = len(self.frames) * len(self.ranges)
         if done:
             print(f"farm: resuming job {self.job}: {len(done)} of {total} ranges already rendered", flush=True)
+        forget_running(self.job)  # what a killed driver of this job left in the cluster's store
         remote = ray.remote(render_range).options(num_cpus=self.threads, max_retries=self.args.retries,
                                                   retry_exceptions=False)
         pending = {}
@@ -257,6 +263,7 @@ class Farm:
             raise
         finally:
             progress.close()
+            forget_running(self.job)
         self.seconds = time.perf_counter() - t0
         self.done = done
         return self

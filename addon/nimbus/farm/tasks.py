@@ -85,6 +85,14 @@ def running(job=None):
     return out
 
 
+def forget_running(job):
+    """Drop the job's running entries (a driver that died left those of its tasks behind)."""
+    from ray.experimental import internal_kv
+
+    for key in internal_kv._internal_kv_list(f"nimbus-farm/{job}/running/".encode()):
+        internal_kv._internal_kv_del(key)
+
+
 def render_range(spec):
     """spec: {"job", "frame", "offset", "spp", "flags" (render flags), "shared_fs", and either
     "blend_path" (shared filesystem) or "blend"/"files"/"remap" (shipped: content hashes and
