@@ -1,7 +1,7 @@
 """Headless renders from the command line (run by `python3 build.py render`).
 
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
-        [--sample-offset S0] [--adaptive-threshold T] [--adaptive-min-samples N] [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
+        [--sample-offset S0] [--adaptive-threshold T] [--adaptive-min-samples N] [--denoise] [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
         [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio|unbiased-ray-marching]
         [--sampler random|sobol] [--scatter auto|free-path|reservoir] [--volume-sampling distance|multiple-importance] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
         [--frames A-B | --frames N] [--out FILE.exr] [--multilayer] [--stats FILE.json]
@@ -114,12 +114,14 @@ def parse_frames(text):
 def build_parser():
     LIMITS = _core().LIMITS
     p = argparse.ArgumentParser(prog="build.py render", description="Render a Blender volume scene.")
-    p.add_argument("scene", nargs="?", default=DEFAULT_SCENE, help="a .blend path or a shipped scene name")
-    p.add_argument("--engine", choices=("nimbus", "cycles"), default="nimbus")
+    p.add_argument("scene", nargs="?", default=DEFAULT_SCENE,
+                   help=f"a .blend path or a shipped scene name (default: {DEFAULT_SCENE})")
+    p.add_argument("--engine", choices=("nimbus", "cycles"), default="nimbus",
+                   help="the renderer (default: nimbus; cycles renders with Cycles' fair settings)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--spp", type=ranged(int, *LIMITS["spp"]), help="samples per pixel")
+    g.add_argument("--spp", type=ranged(int, *LIMITS["spp"]), help="samples per pixel (default: the scene's Samples)")
     g.add_argument("--time-limit", type=ranged(float, *LIMITS["time_limit"], "seconds", lo_open=True),
-                   help="render for this many seconds")
+                   help="render for this many seconds (default: the scene's Time Limit; 0 there: --spp)")
     p.add_argument("--sample-offset", type=ranged(int, *LIMITS["sample_offset"]), metavar="S0",
                    help="Nimbus renders samples [S0, S0 + spp) of every pixel: renders of one seed over "
                         "adjoining ranges merge into the render of their union (default 0)")
@@ -128,43 +130,55 @@ def build_parser():
                         "stops once converged, the render once all have; 0 turns it off (default: the scene's "
                         "setting)")
     p.add_argument("--adaptive-min-samples", type=ranged(int, *LIMITS["adaptive_min_samples"]), metavar="N",
-                   help="samples before adaptive sampling may stop a pixel (0: automatic, as Cycles)")
-    p.add_argument("--max-bounces", type=ranged(int, *LIMITS["max_bounces"]), help="volume bounces (Cycles' meaning)")
-    p.add_argument("--res", type=parse_res, help="resolution WxH")
+                   help="samples before adaptive sampling may stop a pixel (0: automatic, as Cycles; default: the "
+                        "scene's Min Samples)")
+    p.add_argument("--denoise", action=argparse.BooleanOptionalAction,
+                   help="denoise the final image with Open Image Denoise, guided by the denoising data (Nimbus; "
+                        "default: the scene's Denoise setting); --multilayer then also keeps the Noisy Image")
+    p.add_argument("--max-bounces", type=ranged(int, *LIMITS["max_bounces"]),
+                   help="volume bounces (Cycles' meaning; default: the scene's Max Bounces)")
+    p.add_argument("--res", type=parse_res, help="resolution WxH (default: the scene's, times its percentage)")
     p.add_argument("--seed", type=ranged(int, 0, MAX_SEED),
                    help="sampling seed of either engine (default: the scene's Nimbus seed; 0 for Cycles)")
-    p.add_argument("--threads", type=ranged(int, 0, MAX_THREADS), help="render threads (0 = all cores)")
+    p.add_argument("--threads", type=ranged(int, 0, MAX_THREADS),
+                   help="render threads (0 = all cores; default: the scene's Threads setting)")
     p.add_argument("--method", help="Nimbus free-path method (auto, delta, decomposition, spectral, "
-                   "spectral-decomposition, weighted-delta, ray-marching)")
-    p.add_argument("--spectral-scheme", choices=("max", "average", "history"))
-    p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio", "unbiased-ray-marching"))
+                   "spectral-decomposition, weighted-delta, ray-marching; default: the scene's, auto in new scenes)")
+    p.add_argument("--spectral-scheme", choices=("max", "average", "history"),
+                   help="spectral tracking's probabilities (default: the scene's, history in new scenes)")
+    p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio", "unbiased-ray-marching"),
+                   help="transmittance estimator of shadow rays (default: the scene's, auto in new scenes)")
     p.add_argument("--scatter", choices=("auto", "free-path", "reservoir"),
                    help="Nimbus' scatter vertices: where the free path collides, or one per segment from its "
-                        "ratio-tracked tentative collisions (reservoir); auto (default): the reservoir under "
-                        "--method auto where it pays")
+                        "ratio-tracked tentative collisions (reservoir); auto: the reservoir under --method auto "
+                        "where it pays (default: the scene's, auto in new scenes)")
     p.add_argument("--volume-sampling", choices=("distance", "multiple-importance"),
                    help="Nimbus' single scattering from point, spot and area lights: at the free path's "
                         "vertices only, or also at an equiangular point per segment, weighted against them "
-                        "(multiple-importance, the default)")
+                        "(default: the scene's, multiple-importance in new scenes)")
     p.add_argument("--sampler", choices=("random", "sobol"),
                    help="Nimbus' numbers for pixel, lens, light, phase, free-path distance and roulette: "
-                        "random, or each pixel's Owen-scrambled Sobol sequence")
-    p.add_argument("--octree-depth", type=int, choices=range(1, 17), metavar="1..16")
+                        "random, or each pixel's Owen-scrambled Sobol sequence (default: the scene's, random in "
+                        "new scenes)")
+    p.add_argument("--octree-depth", type=int, choices=range(1, 17), metavar="1..16",
+                   help="how fine majorant cells may get (default: the scene's, 12 in new scenes)")
     p.add_argument("--octree-visit-cost", type=ranged(float, *LIMITS["octree_visit_cost"], "lookups"),
-                   help="cost of a majorant cell step in lookups, for the choice of cell size (default 0.25; "
-                        "smaller: finer cells)")
+                   help="cost of a majorant cell step in lookups, for the choice of cell size (default: the "
+                        "scene's, 0.25 in new scenes; smaller: finer cells)")
     p.add_argument("--majorant-scale", type=ranged(float, *LIMITS["majorant_scale"]),
-                   help="multiply majorants (< 1: non-bounding)")
-    p.add_argument("--step", type=ranged(float, *LIMITS["step"], "voxels"), help="ray marching step in voxels")
+                   help="multiply majorants (< 1: non-bounding; default: the scene's, 1 in new scenes)")
+    p.add_argument("--step", type=ranged(float, *LIMITS["step"], "voxels"),
+                   help="ray marching step in voxels (default: the scene's, 1 in new scenes)")
     p.add_argument("--frames", type=parse_frames, metavar="A-B",
                    help="render frames A to B (or one frame N) of the animation, one image per frame "
                         "(default: the scene's current frame)")
-    p.add_argument("--out", help="output EXR (a PNG preview is written beside it); with --frames, '#'s in the "
-                   "file name are the frame number, or _0001 is added before the extension")
+    p.add_argument("--out", help="output EXR (a PNG preview is written beside it; default: "
+                   "out/<scene>_<engine>.exr); with --frames, '#'s in the file name are the frame number, or _0001 "
+                   "is added before the extension")
     p.add_argument("--multilayer", action="store_true",
                    help="write a multilayer EXR with every pass (Combined, the light passes, Lookups, Sample "
-                        "Count) instead of Combined alone")
-    p.add_argument("--stats", help="write render counters to this JSON file")
+                        "Count, the denoising data) instead of Combined alone (default: off)")
+    p.add_argument("--stats", help="write render counters to this JSON file (default: none)")
     return p
 
 
@@ -307,6 +321,10 @@ def render(args, after_open=None):
             _set(ns, "adaptive_threshold", args.adaptive_threshold, "--adaptive-threshold")
     if args.adaptive_min_samples is not None:
         _set(ns, "adaptive_min_samples", args.adaptive_min_samples, "--adaptive-min-samples")
+    if args.denoise is not None:
+        ns.use_denoising = args.denoise
+    if args.multilayer:
+        ns.denoising_store_passes = True  # every pass: the denoising data too
     for opt in ("spectral_scheme", "shadow", "sampler", "scatter", "volume_sampling", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
         if getattr(args, opt) is not None:
             _set(ns, opt, getattr(args, opt), "--" + opt.replace("_", "-"))

@@ -12,6 +12,13 @@ from .export import ExportError, export_scene, render_resolution
 
 # Light passes under Cycles' names (so compositor set-ups carry over), with the core's pass keys.
 LIGHT_PASSES = (("VolumeDir", "volume_direct"), ("VolumeInd", "volume_indirect"), ("Emit", "emission"))
+# Cycles' denoising data (Denoising Data on; the compositor's Denoise node reads them).
+DENOISING_PASSES = (("Denoising Albedo", "denoising_albedo"), ("Denoising Normal", "denoising_normal"))
+
+
+def wants_denoising_passes(s):
+    """The core keeps the denoising features: they are stored, or the denoiser reads them."""
+    return s.denoising_store_passes or (s.use_denoising and s.denoising_input_passes != "RGB")
 
 # Set by the command line's Ctrl-C (SIGINT) handler: the render in progress stops as if cancelled.
 INTERRUPT = threading.Event()
@@ -33,6 +40,7 @@ def render_settings(scene):
         "max_bounces": s.max_bounces,
         "seed": s.seed,
         "sample_offset": s.sample_offset,
+        "denoising_passes": wants_denoising_passes(s),
         "adaptive_threshold": s.adaptive_threshold if s.use_adaptive_sampling else 0.0,
         "adaptive_min_samples": s.adaptive_min_samples,
         "method": s.method,
@@ -85,7 +93,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             passes["Sample Count"].rect.foreach_set(np.ascontiguousarray(samples[::-1], dtype=np.float32).ravel())
         for name, px in (light or {}).items():
             if name in passes:
-                passes[name].rect.foreach_set(np.ascontiguousarray(px[::-1, :, :3], dtype=np.float32).ravel())
+                n = passes[name].channels
+                passes[name].rect.foreach_set(np.ascontiguousarray(px[::-1, :, :n], dtype=np.float32).ravel())
         self.end_result(result)
         self._wrote_result = True
 
@@ -108,9 +117,13 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
     def _write_session(self, session, width, height):
         """Everything the session rendered so far, every pass."""
         lookups, samples = session.lookups_image(), session.samples_image()
+        extra = DENOISING_PASSES if session.has_denoising_passes else ()
+        denoised = getattr(self, "_denoised", None)
         self._write_strips(width, height, lambda y, h: (
-            session.read(0, y, width, h), lookups[y:y + h],
-            {name: session.read(0, y, width, h, key) for name, key in LIGHT_PASSES}, samples[y:y + h]))
+            session.read(0, y, width, h) if denoised is None else denoised[y:y + h], lookups[y:y + h],
+            dict({name: session.read(0, y, width, h, key) for name, key in LIGHT_PASSES + extra},
+                 **({"Noisy Image": session.read(0, y, width, h)} if denoised is not None else {})),
+            samples[y:y + h]))
 
     def _report(self, severity, msg):
         """The one place messages reach the user: Blender's report (status bar,
@@ -221,6 +234,12 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         self.add_pass("Sample Count", 1, "X")
         for name, _ in LIGHT_PASSES:
             self.add_pass(name, 3, "RGB")
+        ns = scene.nimbus
+        if ns.denoising_store_passes:
+            self.add_pass("Denoising Albedo", 3, "RGB")
+            self.add_pass("Denoising Normal", 3, "XYZ")
+            if ns.use_denoising:
+                self.add_pass("Noisy Image", 4, "RGBA")
         try:
             session = core.load_scene(desc, self._show_loading, lambda: self._user_cancelled(),
                                       on_scene=FRAME_HOLD.hold)
@@ -270,8 +289,13 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         seconds = time.perf_counter() - t0
         # A progressive render may have refined tiles after they were streamed, and a cancelled
         # one must still hand Blender a result (Blender 5.0.1 crashes writing an EXR without one).
-        if scene.nimbus.time_limit > 0 or streamed == 0:
+        self._denoised = None
+        if scene.nimbus.use_denoising and not session.cancelled:
+            self._denoised = self._denoise(session, scene.nimbus)
+        if scene.nimbus.time_limit > 0 or streamed == 0 or self._denoised is not None or \
+                session.has_denoising_passes:
             self._write_session(session, width, height)
+        self._denoised = None
         self._wrote_full = True
         st = session.stats()
         st["render_seconds"] = seconds
@@ -284,10 +308,36 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
                          "the image holds what was rendered so far")
         self.session = None
 
+    def _denoise(self, session, ns):
+        """The denoised Combined (H x W x 4), or None after reporting why it could not be."""
+        from . import denoise
+        self.update_stats("Nimbus", "Denoising")
+        color = session.image()
+        albedo = normal = None
+        if ns.denoising_input_passes != "RGB" and session.has_denoising_passes:
+            albedo = session.image("denoising_albedo")
+            if ns.denoising_input_passes == "RGB_ALBEDO_NORMAL":
+                normal = session.image("denoising_normal")
+        try:
+            rgb = denoise.denoise(color, albedo, normal, prefilter=ns.denoising_prefilter == "ACCURATE")
+        except denoise.DenoiseError as e:
+            self._report("ERROR", f"denoising failed, the image is not denoised: {e}")
+            return None
+        out = np.array(color, np.float32)
+        out[..., :3] = rgb
+        LAST_RENDER["denoised"] = True
+        return out
+
     def update_render_passes(self, scene=None, renderlayer=None):
         self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
         self.register_pass(scene, renderlayer, "Lookups", 1, "X", "VALUE")
         self.register_pass(scene, renderlayer, "Sample Count", 1, "X", "VALUE")
+        ns = scene.nimbus
+        if ns.denoising_store_passes:  # Cycles' names and types: the compositor's Denoise node takes them
+            self.register_pass(scene, renderlayer, "Denoising Albedo", 3, "RGB", "COLOR")
+            self.register_pass(scene, renderlayer, "Denoising Normal", 3, "XYZ", "VECTOR")
+            if ns.use_denoising:
+                self.register_pass(scene, renderlayer, "Noisy Image", 4, "RGBA", "COLOR")
         for name, _ in LIGHT_PASSES:
             self.register_pass(scene, renderlayer, name, 3, "RGB", "COLOR")
 

@@ -69,6 +69,20 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                                       max=LIMITS["adaptive_min_samples"][1],
                                       description="Samples before a pixel may stop (0 = automatic, as Cycles: "
                                       "64 at threshold 0.01)")
+    use_denoising: BoolProperty(name="Denoise", default=False,
+                                description="Denoise the final render with Open Image Denoise (the one Blender "
+                                "ships), guided by the denoising data")
+    denoising_input_passes: EnumProperty(
+        name="Passes", default="RGB_ALBEDO_NORMAL", description="The passes the denoiser reads (as Cycles')",
+        items=[("RGB", "None", "The image alone"), ("RGB_ALBEDO", "Albedo", "The image and Denoising Albedo"),
+               ("RGB_ALBEDO_NORMAL", "Albedo and Normal", "The image, Denoising Albedo and Denoising Normal")])
+    denoising_prefilter: EnumProperty(
+        name="Prefilter", default="ACCURATE", description="How the noisy denoising data is treated (as Cycles')",
+        items=[("NONE", "None", "Use the data as it is"),
+               ("ACCURATE", "Accurate", "Denoise the albedo and normal first, then trust them")])
+    denoising_store_passes: BoolProperty(name="Denoising Data", default=False,
+                                         description="Write Denoising Albedo and Denoising Normal (Cycles' names, "
+                                         "for the compositor's Denoise node) and, when denoising, the Noisy Image")
     sample_offset: IntProperty(name="Sample Offset", description="Render samples from this index on (as "
                                "Cycles' Sample Offset): renders of one seed over adjoining ranges merge into "
                                "the render of their union, as the farm does", default=0,

@@ -32,6 +32,12 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
         col.prop(settings, "preview_samples")
         col.prop(settings, "time_limit")
         col.prop(settings, "max_bounces")
+        col.prop(settings, "use_denoising")
+        sub = col.column()
+        sub.active = settings.use_denoising
+        sub.prop(settings, "denoising_input_passes")
+        sub.prop(settings, "denoising_prefilter")
+        col.prop(settings, "denoising_store_passes")
         col.prop(settings, "seed")
         col.prop(settings, "sample_offset")
         col.prop(settings, "sampler")

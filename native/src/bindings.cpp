@@ -190,7 +190,10 @@ int pass_index(const std::string& name) {
     if (name == "volume_direct") return kVolumeDirect;
     if (name == "volume_indirect") return kVolumeIndirect;
     if (name == "emission") return kEmission;
-    fail("unknown pass '" + name + "' (combined, volume_direct, volume_indirect, emission)");
+    if (name == "denoising_albedo") return kDenoisingAlbedo;
+    if (name == "denoising_normal") return kDenoisingNormal;
+    fail("unknown pass '" + name +
+         "' (combined, volume_direct, volume_indirect, emission, denoising_albedo, denoising_normal)");
 }
 
 py::array_t<float> tile_array(const Session& s, const Tile& t, const std::string& pass = "combined") {
@@ -380,6 +383,8 @@ PYBIND11_MODULE(_nimbus_core, m) {
              },
              py::arg("pass_") = "combined")
         .def_property_readonly("emissive", [](const Session& s) { return s.scene().emissive; })
+        .def_property_readonly("has_denoising_passes",
+                               [](const Session& s) { return s.scene().settings.denoising_passes; })
         .def("lookups_image",
              [](const Session& s) {
                  auto v = s.lookups_per_pixel();

@@ -160,6 +160,18 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         }
         L[vertex == 1 ? kEmission : kVolumeIndirect] += emitted;
         L[kCombined] += emitted;
+        if (vertex == 1 && scatters && scene.settings.denoising_passes) {
+            // Cycles' features of a camera ray's volume segment: the view direction as the
+            // normal where it scatters, and as albedo the integral of T sigma_s along it, here
+            // estimated by sigma_s / sigma_t at the scatter vertex (drawn with density T sigma_t;
+            // the reservoir's vertex comes with its segment's chance (1 - T) of scattering).
+            medium_at(scene.volumes, ray.o + ray.d * t, at, stats);
+            RGB albedo(0.0f);
+            for (int k = 0; k < 3; ++k) albedo[k] = at.mu_t[k] > 0.0f ? at.mu_s[k] / at.mu_t[k] : 0.0f;
+            if (reservoir) albedo *= std::max(0.0f, 1.0f - through.max_abs() / std::max(1e-30f, w.max_abs()));
+            L[kDenoisingAlbedo] = albedo;
+            L[kDenoisingNormal] = RGB(0.0f, 0.0f, -1.0f);  // camera space, towards the viewer
+        }
         // Rays leaving a scattering vertex were already counted by NEE.
         if (vertex == 1 && !through.is_zero()) L[kCombined] += through * escaped_radiance(scene, ray.d);
         if (!scatters) break;

@@ -10,7 +10,10 @@ namespace nimbus {
 // light scattered once towards the camera (next-event estimation at the first
 // vertex), Volume Indirect everything scattered at later vertices (including
 // emission seen through them), Emission the volume emission seen directly.
-enum Pass { kCombined = 0, kVolumeDirect, kVolumeIndirect, kEmission, kPassCount };
+// The light passes, then the denoising features (settings.denoising_passes, Cycles' Denoising
+// Albedo and Denoising Normal: what its film writes for a camera ray's first volume segment).
+enum Pass { kCombined = 0, kVolumeDirect, kVolumeIndirect, kEmission, kDenoisingAlbedo, kDenoisingNormal, kPassCount };
+constexpr int kLightPassCount = kDenoisingAlbedo;
 struct PathSample {
     RGB L[kPassCount];
 };

@@ -45,6 +45,7 @@ struct Settings {
     double adaptive_threshold = 0.0;  // adaptive sampling's noise threshold (0: off; Cycles' test)
     int adaptive_min_samples = 0;     // samples before a pixel may stop (0: Cycles' automatic rule)
     bool light_passes = true; // keep the light passes (else Combined only)
+    bool denoising_passes = false;  // also Denoising Albedo and Normal (one lookup more per camera path that scatters)
     bool reuse_structures = false;  // take alive structures tuned otherwise (finalize_volume)
     int max_bounces = 8;      // Cycles' meaning: up to max_bounces + 1 scattering vertices
     uint64_t seed = 0;

@@ -40,6 +40,7 @@ Settings parse_settings(const Obj& d) {
     s.adaptive_threshold = d.number("adaptive_threshold");
     s.adaptive_min_samples = int(d.integer("adaptive_min_samples"));
     s.light_passes = d.flag("light_passes");
+    s.denoising_passes = d.flag("denoising_passes");
     s.reuse_structures = d.flag("reuse_structures");
     s.max_bounces = int(d.integer("max_bounces"));
     s.seed = uint64_t(d.integer("seed"));

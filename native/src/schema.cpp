@@ -98,6 +98,10 @@ std::vector<KindSpec> make_schema() {
         flag("light_passes", true,
              "keep the Volume Direct, Volume Indirect and Emission passes (off: Combined only, 36 bytes less "
              "per pixel; the viewport reads none)"),
+        flag("denoising_passes", false,
+             "also keep the Denoising Albedo and Denoising Normal passes (Cycles' features of a camera ray's "
+             "volume segment, for a denoiser; 24 bytes more per pixel, one lookup more per camera path that "
+             "scatters)"),
         flag("reuse_structures", false,
              "take a majorant structure alive in the process that was built for the same grid at another "
              "extinction or control (an edit then builds nothing; the image then depends on what was alive: the viewport's "

@@ -10,7 +10,7 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
     for (int y = 0; y < cam.height; y += ts)
         for (int x = 0; x < cam.width; x += ts)
             tiles_.push_back({x, y, std::min(ts, cam.width - x), std::min(ts, cam.height - y)});
-    passes_ = scene_->settings.light_passes ? kPassCount : 1;
+    passes_ = scene_->settings.denoising_passes ? kPassCount : scene_->settings.light_passes ? kLightPassCount : 1;
     accum_.assign(size_t(cam.width) * cam.height * 3 * passes_, 0.0f);
     lookups_.assign(size_t(cam.width) * cam.height, 0.0f);
     valid_.assign(size_t(cam.width) * cam.height, 0u);
@@ -222,7 +222,9 @@ std::vector<Tile> Session::poll(double timeout_s) {
 
 void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
     if (pass < 0 || pass >= passes_)
-        throw std::runtime_error("this session keeps no light passes (settings.light_passes is off)");
+        throw std::runtime_error(pass >= kLightPassCount
+                                     ? "this session keeps no denoising passes (settings.denoising_passes is off)"
+                                     : "this session keeps no light passes (settings.light_passes is off)");
     const int width = scene_->camera.width;
     const size_t offset = size_t(pass) * width * scene_->camera.height * 3;
     size_t idx = 0;
@@ -296,7 +298,9 @@ void Session::check_convergence(const Tile& t, int samples) {
                 diff += std::fabs(I - A);
                 intensity += I;
             }
-            if (diff / (1e-4f + std::sqrt(std::max(0.0f, intensity))) < threshold) {
+            // (Cycles: above a brightness of 1 the error is measured relative to it, not its root.)
+            const float norm = intensity < 1.0f ? std::sqrt(std::max(0.0f, intensity)) : intensity;
+            if (diff / (1e-4f + norm) < threshold) {
                 converged_[p].store(1, std::memory_order_relaxed);
                 --unconverged_;
             }

@@ -129,3 +129,12 @@ def test_a_volume_error_is_printed_once(tmp_path):
     text = proc.stdout + proc.stderr
     assert proc.returncode == 1, text
     assert text.count("truncated.vdb") == 1, text
+
+
+def test_every_render_flag_states_its_default():
+    """Issue 14, item 3: `build.py render --help` gives every flag's default."""
+    from nimbus import cli
+    p = cli.build_parser()
+    missing = [a.option_strings or a.dest for a in p._actions
+               if a.dest != "help" and "default" not in (a.help or "")]
+    assert not missing, missing

@@ -285,3 +285,22 @@ def test_render_on_farm_from_blender(cluster, tmp_path):
     frame = tmp_path / "farm" / "frame_0001.exr"
     assert r["image"] == str(frame)
     assert (layers.read_layers(frame)[0]["Sample Count"][0] == 8).all()
+
+
+def test_denoising_runs_after_the_merge(cluster, tmp_path):
+    """Ranges are merged undenoised (a denoised range does not merge); the driver denoises the
+    merged frame with the merged denoising data and keeps the merge as Noisy Image."""
+    blend = copy_scene("grey_small.blend", ["small_cloud.vdb"], tmp_path / "scene")
+    out = tmp_path / "out" / "grey.exr"
+    farm(blend, "--address", cluster["address"], "--spp", 16, "--chunks", 2, "--res", RES, "--denoise",
+         "--out", out, cache=cluster["cache"])
+    merged, _ = layers.read_layers(out)
+    ref = single(blend, tmp_path / "single.exr", "--spp", 16, "--res", RES, "--no-denoise")
+    for name in ref:  # every pass but Combined as merged; the merged Combined is kept as Noisy Image
+        if name != "Combined":
+            assert_same_render({name: merged[name], "Combined": merged["Noisy Image"]},
+                               {name: ref[name], "Combined": ref["Combined"]})
+    noisy, denoised = merged["Noisy Image"][0], merged["Combined"][0]
+    assert not np.array_equal(noisy, denoised)
+    # Denoising smooths: the image's pixel-to-pixel differences shrink.
+    assert np.abs(np.diff(denoised[..., :3], axis=1)).mean() < np.abs(np.diff(noisy[..., :3], axis=1)).mean()

@@ -140,7 +140,9 @@ def discover(blend, frames=None):
     ns = scene.nimbus
     return {"files": files, "missing": missing, "remap": remap, "problems": problems,
             "scene": {"frame_current": scene.frame_current, "samples": ns.samples, "time_limit": ns.time_limit,
-                      "adaptive_threshold": ns.adaptive_threshold if ns.use_adaptive_sampling else 0.0}}
+                      "adaptive_threshold": ns.adaptive_threshold if ns.use_adaptive_sampling else 0.0,
+                      "denoise": ns.use_denoising, "denoising_input_passes": ns.denoising_input_passes,
+                      "denoising_prefilter": ns.denoising_prefilter}}
 
 
 def remap(entries, job_dir):

@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .. import cli
 from . import layers
 from .tasks import SceneError, forget_running
@@ -141,6 +143,10 @@ class Farm:
             v = getattr(a, dest)
             if v is not None:
                 flags += [flag, str(v)]
+        # Denoising runs after the merge, on the merged image and denoising data: tasks never denoise.
+        self.denoise = a.denoise if a.denoise is not None else sc["denoise"]
+        self.denoise_with = (sc["denoising_input_passes"], sc["denoising_prefilter"] == "ACCURATE")
+        flags += ["--no-denoise"]
         self.flags = flags
         self.base = a.sample_offset or 0
         self.ranges = [(self.base + o, n) for o, n in split(self.spp, a.chunks)]
@@ -278,6 +284,8 @@ class Farm:
         t0 = time.perf_counter()
         parts = [layers.read_layers(self.part_path(*k)) for k in keys]
         merged = layers.merge_layers([p for p, _ in parts])
+        if self.denoise:
+            merged = denoise_merged(merged, *self.denoise_with)
         out.parent.mkdir(parents=True, exist_ok=True)
         layers.write_layers(out, merged, parts[0][1])
         png = out.with_suffix(".png")
@@ -307,6 +315,26 @@ class Farm:
             "shipped_bytes": sum(Path(p).stat().st_size for p in self.hashes) if not self.args.shared_fs else 0,
             "fetched_bytes_per_node": per_node, "merge_seconds": self.merge_seconds, "records": self.records},
             indent=2))
+
+
+def denoise_merged(merged, input_passes, prefilter):
+    """Combined denoised (nimbus.denoise, the OIDN of the bpy wheel beside the driver's Ray), the
+    merged image kept as Noisy Image, as a render with Denoise and Denoising Data writes them."""
+    from .. import denoise
+
+    color = merged["Combined"][0]
+    albedo = merged.get("Denoising Albedo", (None,))[0] if input_passes != "RGB" else None
+    normal = merged.get("Denoising Normal", (None,))[0] if input_passes == "RGB_ALBEDO_NORMAL" else None
+    try:
+        rgb = denoise.denoise(color, albedo, normal, prefilter=prefilter)
+    except denoise.DenoiseError as e:
+        raise FarmError(f"denoising the merged frame failed: {e}") from None
+    out = dict(merged)
+    out["Noisy Image"] = merged["Combined"]
+    den = np.array(color, np.float32)
+    den[..., :3] = rgb
+    out["Combined"] = (den, merged["Combined"][1])
+    return out
 
 
 def layers_digest(path):

@@ -15,6 +15,8 @@ MERGE_RULES = {
     "VolumeDir": "mean",
     "VolumeInd": "mean",
     "Emit": "mean",
+    "Denoising Albedo": "mean",
+    "Denoising Normal": "mean",
     "Lookups": "sum",       # density lookups per pixel: the range's total
     "Sample Count": "sum",  # finite samples per pixel
 }
@@ -42,13 +44,16 @@ def read_layers(path):
             header = header if header is not None else dict(part.header)
             # Blender names parts "<view layer>.<pass>"; channels "<part>.<X>" or grouped "RGB(A)".
             pass_name = name.split(".", 1)[1] if "." in name else name
-            if len(part.channels) != 1:
-                raise LayerError(f"{path}: part '{name}' has {len(part.channels)} channel groups")
-            (key, ch), = part.channels.items()
-            px = np.asarray(ch.pixels, np.float32)
-            if px.ndim == 2:
-                px = px[..., None]
-            passes[pass_name] = (px, key[len(name) + 1:] if key.startswith(name + ".") else key)
+            # One group (RGB, RGBA: OpenEXR's module joins those) or single channels (X, Y, Z...).
+            if len(part.channels) == 1:
+                (key, ch), = part.channels.items()
+                px = np.asarray(ch.pixels, np.float32)
+                passes[pass_name] = (px[..., None] if px.ndim == 2 else px,
+                                     key[len(name) + 1:] if key.startswith(name + ".") else key)
+            else:
+                keys = sorted(part.channels, key=lambda k: "XYZWUV".find(k[-1]) if k[-1] in "XYZWUV" else ord(k[-1]))
+                px = np.stack([np.asarray(part.channels[k].pixels, np.float32) for k in keys], axis=-1)
+                passes[pass_name] = (px, tuple(k[len(name) + 1:] if k.startswith(name + ".") else k for k in keys))
     if COUNT_PASS not in passes or "Combined" not in passes:
         raise LayerError(f"{path}: no {'Sample Count' if COUNT_PASS not in passes else 'Combined'} pass "
                          "(ranges must be rendered with --multilayer)")
@@ -96,10 +101,14 @@ def write_layers(path, passes, header=None, layer="ViewLayer"):
     parts = []
     for i, (name, (px, chans)) in enumerate(passes.items()):
         part = f"{layer}.{name}"
-        data = px[..., 0] if px.shape[-1] == 1 else px
-        key = f"{part}.{chans}" if px.shape[-1] == 1 else part
         head = dict(keep if i == 0 else {}, compression=OpenEXR.ZIP_COMPRESSION)
-        parts.append(OpenEXR.Part(head, {key: np.ascontiguousarray(data, np.float32)}, part))
+        if isinstance(chans, tuple):  # single channels, each of its own name
+            channels = {f"{part}.{c}": np.ascontiguousarray(px[..., k], np.float32) for k, c in enumerate(chans)}
+        elif px.shape[-1] == 1:
+            channels = {f"{part}.{chans}": np.ascontiguousarray(px[..., 0], np.float32)}
+        else:
+            channels = {part: np.ascontiguousarray(px, np.float32)}
+        parts.append(OpenEXR.Part(head, channels, part))
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
     with OpenEXR.File(parts) as f:
