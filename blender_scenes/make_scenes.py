@@ -26,7 +26,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "generated"
 sys.path.insert(0, str(HERE.parent / "addon"))
-VERSION = "13"  # bump when the scenes change
+VERSION = "14"  # bump when the scenes change
 
 
 # ---------------------------------------------------------------- procedural density
@@ -233,7 +233,7 @@ def build_plume_sequence(frames=4):
 
 # ---------------------------------------------------------------- .blend files
 
-def build_blend(path, vdb_name, material, camera, res, sun, world, samples, bounces, lights=()):
+def build_blend(path, vdb_name, material, camera, res, sun, world, samples, bounces, lights=(), denoise=False):
     import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
@@ -307,6 +307,7 @@ def build_blend(path, vdb_name, material, camera, res, sun, world, samples, boun
     scene.render.engine = "NIMBUS"
     scene.nimbus.samples = samples
     scene.nimbus.max_bounces = bounces
+    scene.nimbus.use_denoising = denoise
     bpy.ops.wm.save_as_mainfile(filepath=str(path), relative_remap=True, compress=True)
 
 
@@ -325,7 +326,7 @@ def build_all():
     build_blend(OUT / "cloud.blend", "cloud.vdb",
                 {"density": 18.0, "color": (0.98, 0.98, 0.98), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.5},
                 {"location": (0.0, -6.5, 0.6), "rotation": (np.radians(86), 0, 0), "data": {"lens": 50}},
-                (320, 180), SUN, SKY, samples=64, bounces=8)
+                (320, 180), SUN, SKY, samples=64, bounces=8, denoise=True)  # the first render a user sees
     build_blend(OUT / "grey_small.blend", "small_cloud.vdb",
                 {"density": 6.0, "color": (0.8, 0.8, 0.8), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.3},
                 {"location": (0.3, -4.0, 0.3), "rotation": (np.radians(88), 0, np.radians(3)),

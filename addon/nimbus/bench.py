@@ -68,10 +68,10 @@ PROFILES = {
 # What `--sections` selects (all by default): the per-scene convergence and equal-time
 # runs, the cloud's throughput and unit costs, the seed's depth table, lookups per
 # collision (cloud, fog_box), the production-size Scale section, the viewport, the farm
-# (two Ray workers against one), cancel latency, cancel while loading, consecutive renders
+# (two Ray workers against one), the first render a user makes, cancel latency, cancel while loading, consecutive renders
 # and the stress media.
-SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "viewport", "farm", "cancel", "load_cancel",
-            "renders", "stability"]
+SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "viewport", "farm", "first", "cancel",
+            "load_cancel", "renders", "stability"]
 LOOKUP_SCENES = ["cloud", "fog_box"]  # lookups per collision; decomposition against delta
 SCALE_SPP = 1
 # Acceptance of issue #10 (benchmark figures, not timed tests)
@@ -957,6 +957,9 @@ def targets(results):
     if results.get("farm"):
         from .farm.bench import farm_targets
         t += farm_targets(results["farm"])
+    if results.get("first"):
+        from .bench_first import first_render_targets
+        t += first_render_targets(results["first"])
     rr = results.get("renders")
     if rr:
         g = max(rr["core_growth_bytes"], rr["engine_growth_bytes"])
@@ -1203,6 +1206,9 @@ def report(out, results, figs, cmd):
     if results.get("farm"):
         from .farm.bench import farm_report
         L += farm_report(results["farm"], results.get("base_cmd", cmd))
+    if results.get("first"):
+        from .bench_first import first_render_report
+        L += first_render_report(results["first"], results.get("base_cmd", cmd))
     if results.get("cancel"):
         L += ["## Cancel latency", "", f"Command: `{cmd}`", "",
               f"Each scene renders at {CANCEL_SPP:,} spp; after some seconds of sampling, `cancel()`; the time is from "
@@ -1328,6 +1334,9 @@ def main(argv=None):
     if "farm" in sections:
         from .farm.bench import farm_section
         results["farm"] = farm_section(profile, log)
+    if "first" in sections:
+        from .bench_first import first_render_section
+        results["first"] = first_render_section(profile, rel_mse, log)
     if "cancel" in sections and descs:
         log("cancel latency")
         results["cancel"] = cancel_latency(b, descs)

@@ -427,7 +427,8 @@ def render_frame(args, scene, ns, out, frame=None):
     return {"frame": frame if frame is not None else scene.frame_current, "file": str(out), "seconds": seconds,
             "interrupted": interrupted, "spp": spp, "lookups": lookups, "method": method, "stats": info.get("stats", {}),
             "plan": info.get("plan", {}), "warnings": info.get("warnings", []), "errors": errors,
-            "grid_loads": core.native.grid_cache()["loads"] - loads}  # grids read from files for this frame
+            "grid_loads": core.native.grid_cache()["loads"] - loads,  # grids read from files for this frame
+            "denoised": bool(info.get("denoised"))}
 
 
 def _sum_stats(all_stats):
@@ -456,7 +457,7 @@ def report(records, args, blend):
              "stats": _sum_stats(r["stats"] for r in records) if animation else records[0]["stats"],
              "plan": records[-1]["plan"],
              "warnings": [prefix(r) + w for r in records for w in r["warnings"]],
-             "errors": errors}
+             "errors": errors, "denoised": all(r["denoised"] for r in records)}
         if animation:
             d["frames"] = records
         try:

@@ -19,7 +19,7 @@ def render(tmp_path, name, *flags):
 
 
 def test_denoising_lowers_the_error_at_16_spp(tmp_path):
-    ref = render(tmp_path, "ref", "--spp", 512, "--seed", 11)["Combined"][0]
+    ref = render(tmp_path, "ref", "--spp", 512, "--seed", 11, "--no-denoise")["Combined"][0]
     p = render(tmp_path, "den", "--spp", 16, "--denoise")
     noisy, denoised = p["Noisy Image"][0], p["Combined"][0]
     assert rel_mse(denoised, ref) < 0.5 * rel_mse(noisy, ref), (rel_mse(denoised, ref), rel_mse(noisy, ref))
@@ -39,6 +39,7 @@ def test_the_compositor_denoise_node_works_on_a_nimbus_render(tmp_path):
         scene.render.engine = "NIMBUS"
         scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 96, 54, 100
         scene.nimbus.denoising_store_passes = True
+        scene.nimbus.use_denoising = False  # (the shipped cloud denoises by default: here the compositor does)
         im = scene.render.image_settings
         im.file_format, im.color_depth = "OPEN_EXR", "32"
         scene.render.use_file_extension = False
@@ -66,3 +67,13 @@ def test_the_compositor_denoise_node_works_on_a_nimbus_render(tmp_path):
     r = run_bpy_json(code, timeout=600)
     assert {"Denoising Albedo", "Denoising Normal"} <= set(r["outputs"])
     assert not r["same"] and r["comp"] < 0.5 * r["raw"], r
+
+
+def test_the_shipped_default_scene_denoises(tmp_path):
+    """The first render a user makes (`build.py render`: the shipped cloud) is denoised; the
+    benchmark's First render section times it against its 12 s target."""
+    import json
+    render_cli("cloud", "--res", "64x36", "--spp", 4, "--out", tmp_path / "a.exr", "--stats", tmp_path / "a.json")
+    assert json.loads((tmp_path / "a.json").read_text())["denoised"] is True
+    render_cli("grey_small", "--spp", 4, "--out", tmp_path / "b.exr", "--stats", tmp_path / "b.json")
+    assert json.loads((tmp_path / "b.json").read_text())["denoised"] is False  # the test scenes are not

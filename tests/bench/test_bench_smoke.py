@@ -67,6 +67,9 @@ def test_quick_benchmark(tmp_path):
     f = fm["frames_job"]
     assert f["tasks"] == f["frames"] and list(f["fetched_bytes_per_node"].values()) == [f["files_bytes"]]
     assert "## Farm" in report and "Farm: throughput with 2 workers over 1" in report
+    first = results["first"]  # the First render section (issue 14): the shipped command, denoised
+    assert 0 < first["rel_mse"] < first["raw_rel_mse"] and first["wall_seconds"] > 0
+    assert "## First render" in report and "First render: `python3 build.py render`" in report
     for text in ("Production cloud: Nimbus peak RSS <= Cycles'", "Production cloud: set-up (load + build)",
                  "Production cloud: native volume memory", "Delta, production cloud: lookups per shadow ray",
                  "a lookup inside a render (at a tracker's tentative collisions along its rays) <= 40 ns"):
