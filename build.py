@@ -21,6 +21,7 @@
 
 Runs with any Python 3; the work happens in .venv (Python 3.11, as bpy needs).
 """
+import base64
 import hashlib
 import os
 import re
@@ -50,6 +51,14 @@ PACKAGE_PLATFORM = "linux-x64"
 
 # Debian packages whose headers OpenVDB's C++ headers include.
 APT_PACKAGES = ["g++", "libopenvdb-dev", "libnanovdb-dev", "libboost-dev", "libtbb-dev", "libblosc-dev", "libimath-dev"]
+# Only `package` needs this (auditwheel rewrites run paths with it); installed on demand.
+PACKAGE_APT_PACKAGES = ["patchelf"]
+# The native module and its reader ship in the extension as this wheel (Blender installs
+# the wheels a manifest lists), repaired by auditwheel: every library outside the
+# manylinux allow-list is bundled, so the extension loads on any Linux x64 Blender 5.0
+# whose glibc is at least the build machine's.
+WHEEL_PACKAGE = "nimbus_core"
+WHEEL_DIR = ROOT / "dist" / "wheels"
 # Only `fuzz` (clang's libFuzzer and ASan runtimes) needs these; installed on demand.
 FUZZ_APT_PACKAGES = ["clang", "libclang-rt-14-dev"]
 PY_REQUIREMENTS = [
@@ -61,6 +70,7 @@ PY_REQUIREMENTS = [
     "matplotlib==3.11.2",
     "hypothesis==6.173.2",
     "ray==2.61.0",  # the farm (build.py farm): tasks, retries and the object store
+    "auditwheel==6.6.0",  # build.py package: the native wheel with its libraries bundled (6.7+ needs a newer patchelf than Debian 12 has)
 ]
 CXXFLAGS = ["-std=c++17", "-O3", "-fPIC", "-Wall", "-Wno-deprecated-declarations",
             "-fno-math-errno", "-DNDEBUG", "-pthread"]
@@ -466,14 +476,80 @@ def manifest_value(key):
     return m.group(1)
 
 
-def package_files():
-    """(source path, name in the zip) of everything the installed extension needs: the
-    manifest at the root, the package's Python files and data, and the native module
-    built for this Python; no caches, dot-files or repository tools."""
+def _wheel_record(files):
+    rows = []
+    for name, data in files:
+        digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
+        rows.append(f"{name},sha256={digest},{len(data)}")
+    return rows
+
+
+def build_wheel():
+    """dist/wheels/nimbus_core-<version>-cp311-cp311-manylinux_*.whl: the native module and
+    its reader (nimbus_core/), repaired by auditwheel (libraries bundled in nimbus_core.libs/
+    with $ORIGIN run paths). Built again only when the native build is newer. Its path."""
     native = native_module_path()
-    if not native.is_file():
-        sys.exit(f"[build] {native.relative_to(ROOT)} is missing; run `python3 build.py setup`")
-    files = []
+    reader = PACKAGE / "nimbus_vdb_reader"
+    for f in (native, reader):
+        if not f.is_file():
+            sys.exit(f"[build] {f.relative_to(ROOT)} is missing; run `python3 build.py setup`")
+    version = manifest_value("version")
+    py = "cp311"  # (bpy 5.0 is built for Python 3.11, and so is the module)
+    existing = sorted(WHEEL_DIR.glob(f"{WHEEL_PACKAGE}-{version}-{py}-{py}-manylinux*.whl"))
+    newest = max(native.stat().st_mtime, reader.stat().st_mtime, Path(__file__).stat().st_mtime)
+    if len(existing) == 1 and existing[0].stat().st_mtime >= newest:
+        return existing[0]
+    ensure_apt(PACKAGE_APT_PACKAGES)
+    ensure_venv()
+    raw_dir = ROOT / "dist" / "wheel-raw"
+    shutil.rmtree(raw_dir, ignore_errors=True)
+    raw_dir.mkdir(parents=True)
+    dist_info = f"{WHEEL_PACKAGE}-{version}.dist-info"
+    files = [(f"{WHEEL_PACKAGE}/__init__.py", b'"""Nimbus\' native core (the _nimbus_core module) and its VDB reader."""\n'),
+             (f"{WHEEL_PACKAGE}/{native.name}", native.read_bytes()),
+             (f"{WHEEL_PACKAGE}/{reader.name}", reader.read_bytes()),
+             (f"{dist_info}/METADATA", f"Metadata-Version: 2.1\nName: {WHEEL_PACKAGE}\nVersion: {version}\n"
+              "Summary: Nimbus' native volume tracker core for its Blender extension\n".encode()),
+             (f"{dist_info}/WHEEL", f"Wheel-Version: 1.0\nGenerator: nimbus-build\nRoot-Is-Purelib: false\n"
+              f"Tag: {py}-{py}-linux_x86_64\n".encode())]
+    record = _wheel_record(files) + [f"{dist_info}/RECORD,,"]
+    files.append((f"{dist_info}/RECORD", ("\n".join(record) + "\n").encode()))
+    raw = raw_dir / f"{WHEEL_PACKAGE}-{version}-{py}-{py}-linux_x86_64.whl"
+    with zipfile.ZipFile(raw, "w") as zf:
+        for name, data in files:
+            info = zipfile.ZipInfo(name, date_time=(2025, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            mode = 0o755 if name.endswith(("nimbus_vdb_reader", ".so")) else 0o644
+            info.external_attr = (mode | 0o100000) << 16
+            zf.writestr(info, data)
+    for old in existing:
+        old.unlink()
+    WHEEL_DIR.mkdir(parents=True, exist_ok=True)
+    log("repairing the native wheel with auditwheel (bundling its libraries)")
+    env = dict(os.environ, SOURCE_DATE_EPOCH="1735689600")  # (reproducible zip times)
+    run([VENV_PY, "-m", "auditwheel", "repair", "--strip", "-w", WHEEL_DIR, raw], env=env, stdout=subprocess.DEVNULL)
+    found = sorted(WHEEL_DIR.glob(f"{WHEEL_PACKAGE}-{version}-{py}-{py}-manylinux*.whl"))
+    if len(found) != 1:
+        sys.exit(f"[build] auditwheel left {len(found)} wheels in {WHEEL_DIR}")
+    return found[0]
+
+
+def package_manifest(wheel):
+    """The manifest with the wheel listed (`wheels`, a top-level key: before the first table)."""
+    text = MANIFEST.read_text()
+    line = f'wheels = ["./wheels/{wheel.name}"]\n'
+    at = text.find("\n[")
+    return text[:at + 1] + line + text[at + 1:] if at >= 0 else text + line
+
+
+def package_files():
+    """(source path or bytes, name in the zip) of everything the installed extension needs:
+    the manifest at the root (listing the native wheel), the package's Python files and data,
+    and the native wheel under wheels/; no caches, dot-files, repository tools or the
+    module as built here (it links this machine's libraries)."""
+    wheel = build_wheel()
+    native = native_module_path()
+    files = [(package_manifest(wheel).encode(), "blender_manifest.toml"), (wheel, f"wheels/{wheel.name}")]
     for path in sorted(PACKAGE.rglob("*")):
         rel = path.relative_to(PACKAGE)
         if not path.is_file() or path.is_symlink():
@@ -482,10 +558,10 @@ def package_files():
             continue
         if path.suffix in (".pyc", ".pyo", ".o", ".zip") or rel.parts[0] in PACKAGE_DEV_ONLY:
             continue
-        if path.suffix == ".so" and path != native:  # native modules built for other Pythons
+        if path.suffix == ".so" or path.name == "nimbus_vdb_reader" or path == MANIFEST:  # (in the wheel)
             continue
         files.append((path, rel.as_posix()))
-    return files
+    return sorted(files, key=lambda f: f[1])
 
 
 def blender_ext_cli():
@@ -508,8 +584,10 @@ def write_package(out=None):
         for src, name in package_files():
             info = zipfile.ZipInfo(name, date_time=(2025, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = ((0o755 if os.access(src, os.X_OK) else 0o644) | 0o100000) << 16
-            zf.writestr(info, src.read_bytes(), compresslevel=9)
+            data = src if isinstance(src, bytes) else src.read_bytes()
+            executable = not isinstance(src, bytes) and os.access(src, os.X_OK) and src.suffix != ".whl"
+            info.external_attr = ((0o755 if executable else 0o644) | 0o100000) << 16
+            zf.writestr(info, data, compresslevel=9)
     cli = blender_ext_cli()
     if cli is None:
         tmp.unlink()

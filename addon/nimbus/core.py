@@ -1,10 +1,13 @@
 """Loads the compiled tracker core with a message that says how to build it."""
 try:
-    from . import _nimbus_core as native
-except ImportError as e:  # pragma: no cover - only when the build is missing
-    raise ImportError(
-        "Nimbus' native core is not built for this Python "
-        f"({e}); run `python3 build.py setup` in the Nimbus repository") from e
+    from . import _nimbus_core as native  # beside the package: a repository checkout
+except ImportError as here:
+    try:  # an installed extension: the native wheel its manifest lists (build.py package)
+        from nimbus_core import _nimbus_core as native
+    except ImportError as e:  # pragma: no cover - only when the build is missing
+        raise ImportError(
+            "Nimbus' native core is not built for this Python "
+            f"({here}; {e}); run `python3 build.py setup` in the Nimbus repository") from e
 
 Session = native.Session
 METHODS = tuple(native.methods)

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 import zipfile
+from pathlib import Path
 
 import numpy as np
 from conftest import ADDON, ROOT, SCENES, read_exr
@@ -23,14 +24,18 @@ def test_package_contents(tmp_path):
         names = zf.namelist()
         manifest = zf.read("blender_manifest.toml").decode()
     assert names == sorted(names) and len(set(names)) == len(names)
-    native = build.native_module_path().name
+    wheel = build.build_wheel()
     for want in ("blender_manifest.toml", "__init__.py", "engine.py", "core.py", "properties.py", "ui.py",
-                 "export/__init__.py", "export/volumes.py", native):
+                 "export/__init__.py", "export/volumes.py", f"wheels/{wheel.name}"):
         assert want in names, want
     assert not [n for n in names if "__pycache__" in n or n.endswith((".pyc", ".o"))]
-    assert not [n for n in names if n.endswith(".so") and n != native]
-    assert "cli.py" not in names and "bench.py" not in names  # repository tools
-    assert manifest == (ROOT / "addon" / "nimbus" / "blender_manifest.toml").read_text()
+    # The native code ships only inside the wheel (with its libraries), never built for this machine's.
+    assert not [n for n in names if n.endswith(".so") or n.endswith("nimbus_vdb_reader")]
+    assert "cli.py" not in names and "bench.py" not in names and not [n for n in names if n.startswith("farm/")]
+    source = (ROOT / "addon" / "nimbus" / "blender_manifest.toml").read_text()
+    assert f'wheels = ["./wheels/{wheel.name}"]' in manifest
+    assert manifest.replace(f'wheels = ["./wheels/{wheel.name}"]\n', "") == source
+    assert "manylinux" in wheel.name  # auditwheel found a manylinux tag: only allow-listed libraries outside it
     # Deterministic: the same files give the same bytes.
     again = build.write_package(tmp_path / "b.zip")
     assert again.read_bytes() == path.read_bytes()
@@ -64,7 +69,7 @@ INSTALL_AND_RENDER = textwrap.dedent("""
     r["install"] = sorted(status)
     module = "bl_ext.user_default.nimbus"
     pkg = sys.modules.get(module)
-    native = sys.modules.get(module + "._nimbus_core")
+    native = sys.modules.get("nimbus_core._nimbus_core")  # from the wheel the manifest lists
     r.update(enabled=module in prefs.addons,
              module_file=getattr(pkg, "__file__", None),
              native_file=getattr(native, "__file__", None),
@@ -96,6 +101,14 @@ INSTALL_AND_RENDER = textwrap.dedent("""
 """)
 
 
+# PEP 600's libraries a manylinux wheel may take from the system.
+MANYLINUX_ALLOWED = {"libgcc_s.so.1", "libstdc++.so.6", "libm.so.6", "libdl.so.2", "librt.so.1", "libc.so.6",
+                     "libnsl.so.1", "libutil.so.1", "libpthread.so.0", "libresolv.so.2", "libX11.so.6",
+                     "libXext.so.6", "libXrender.so.1", "libICE.so.6", "libSM.so.6", "libGL.so.1",
+                     "libgobject-2.0.so.0", "libgthread-2.0.so.0", "libglib-2.0.so.0", "libz.so.1", "libexpat.so.1",
+                     "ld-linux-x86-64.so.2"}
+
+
 def test_install_from_disk_into_empty_user_folder_and_render(tmp_path):
     zip_path = build.write_package(tmp_path / "nimbus.zip")
     user = tmp_path / "blender_user"
@@ -110,6 +123,7 @@ def test_install_from_disk_into_empty_user_folder_and_render(tmp_path):
         p for p in env.get("PYTHONPATH", "").split(os.pathsep)
         if p and os.path.realpath(p) != os.path.realpath(ADDON))
     env["BLENDER_USER_RESOURCES"] = str(user)
+    env.pop("LD_LIBRARY_PATH", None)  # the extension must find its libraries by itself
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180,
                           cwd=tmp_path, env=env)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -128,8 +142,22 @@ def test_install_from_disk_into_empty_user_folder_and_render(tmp_path):
     installed = user / "extensions" / "user_default" / "nimbus"
     assert (installed / "blender_manifest.toml").is_file()
     assert r["module_file"] == str(installed / "__init__.py")
-    assert r["native_file"] == str(installed / build.native_module_path().name)
+    native = Path(r["native_file"])
+    assert native.name == build.native_module_path().name and native.parent.name == "nimbus_core"
+    assert os.path.realpath(native).startswith(os.path.realpath(user) + os.sep)  # in the user folder
     assert r["source_loaded"] == []
+    # Every library the module and its reader load is the extension's own or on the manylinux
+    # allow-list, found with LD_LIBRARY_PATH empty (as the render below ran).
+    for elf in (native, native.with_name("nimbus_vdb_reader")):
+        ldd = subprocess.run(["ldd", str(elf)], capture_output=True, text=True, env={"PATH": os.environ["PATH"]})
+        assert ldd.returncode == 0 and "not found" not in ldd.stdout, ldd.stdout
+        for line in ldd.stdout.splitlines():
+            name, _, where = line.strip().partition(" => ")
+            path = where.split(" (")[0]
+            if not path or name.startswith(("linux-vdso", "/lib64/ld-linux")):
+                continue
+            inside = os.path.realpath(path).startswith(os.path.realpath(user) + os.sep)
+            assert inside or name in MANYLINUX_ALLOWED, (elf.name, line)
     assert "NIMBUS" in r["engines_installed"] and "NIMBUS" in r["engines_after_open"]
     # It renders.
     assert r["raised"] is None, r["raised"]
