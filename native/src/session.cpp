@@ -307,33 +307,24 @@ void Session::check_convergence(const Tile& t, int samples) {
         }
 }
 
-std::vector<uint32_t> Session::samples_per_pixel() const {
-    std::vector<uint32_t> out(valid_.size());
+template <class T>
+std::vector<T> Session::per_pixel(const std::vector<T>& values) const {
+    std::vector<T> out(values.size());
     for (size_t i = 0; i < tiles_.size(); ++i) {
-        std::lock_guard<std::mutex> tile_lock(tile_locks_[i]);
+        std::lock_guard<std::mutex> tile_lock(tile_locks_[i]);  // (a tile being committed is read whole)
         const Tile& t = tiles_[i];
         for (int y = t.y; y < t.y + t.h; ++y)
             for (int x = t.x; x < t.x + t.w; ++x) {
                 size_t p = size_t(y) * scene_->camera.width + x;
-                out[p] = valid_[p];
+                out[p] = values[p];
             }
     }
     return out;
 }
 
-std::vector<float> Session::lookups_per_pixel() const {
-    std::vector<float> out(lookups_.size());
-    for (size_t i = 0; i < tiles_.size(); ++i) {
-        std::lock_guard<std::mutex> tile_lock(tile_locks_[i]);
-        const Tile& t = tiles_[i];
-        for (int y = t.y; y < t.y + t.h; ++y)
-            for (int x = t.x; x < t.x + t.w; ++x) {
-                size_t p = size_t(y) * scene_->camera.width + x;
-                out[p] = lookups_[p];
-            }
-    }
-    return out;
-}
+std::vector<uint32_t> Session::samples_per_pixel() const { return per_pixel(valid_); }
+
+std::vector<float> Session::lookups_per_pixel() const { return per_pixel(lookups_); }
 
 int Session::samples_done() const {
     std::lock_guard<std::mutex> lock(mutex_);

@@ -62,6 +62,8 @@ private:
     void worker(int id);
     void render_tile(int tile, int s0, int s1, Stats& stats);
     void check_convergence(const Tile& t, int samples);
+    template <class T>
+    std::vector<T> per_pixel(const std::vector<T>& values) const;  // a copy, tile by tile under its lock
 
     std::shared_ptr<const Scene> scene_;
     std::vector<Tile> tiles_;
