@@ -413,6 +413,7 @@ PYBIND11_MODULE(_nimbus_core, m) {
         .def_property_readonly("progress", [](const Session& s) {
             const Settings& st = s.scene().settings;
             if (st.time_limit > 0) return std::min(1.0, s.render_seconds() / st.time_limit);
+            if (st.adaptive_threshold > 0) return std::min(1.0, double(s.samples_done()) / st.spp);  // (in passes)
             return double(s.tiles_finished()) / std::max<size_t>(1, s.tiles().size());
         })
         .def_property_readonly("method", [](const Session& s) { return method_name(s.scene().plan.method); })

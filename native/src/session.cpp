@@ -21,6 +21,7 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
         const size_t n = size_t(cam.width) * cam.height;
         odd_.assign(n * 3, 0.0f);
         odd_valid_.assign(n, 0u);
+        passed_.assign(n, 0);
         converged_.reset(new std::atomic<uint8_t>[n]);
         for (size_t i = 0; i < n; ++i) converged_[i].store(0, std::memory_order_relaxed);
         unconverged_ = int64_t(n);
@@ -300,7 +301,11 @@ void Session::check_convergence(const Tile& t, int samples) {
             }
             // (Cycles: above a brightness of 1 the error is measured relative to it, not its root.)
             const float norm = intensity < 1.0f ? std::sqrt(std::max(0.0f, intensity)) : intensity;
-            if (diff / (1e-4f + norm) < threshold) {
+            // Stopped only after passing two checks in a row: one pass can come from a chance
+            // agreement of the two halves (Cycles' neighbour filter guards against it there).
+            uint8_t& passed = passed_[p];
+            passed = diff / (1e-4f + norm) < threshold ? uint8_t(passed + 1) : uint8_t(0);
+            if (passed >= 2) {
                 converged_[p].store(1, std::memory_order_relaxed);
                 --unconverged_;
             }

@@ -80,6 +80,7 @@ private:
     // Combined sums and counts (the half buffer of the error estimate), and which pixels stopped.
     std::vector<float> odd_;
     std::vector<uint32_t> odd_valid_;
+    std::vector<uint8_t> passed_;  // checks passed in a row (under the tile's lock)
     std::unique_ptr<std::atomic<uint8_t>[]> converged_;
     std::atomic<int64_t> unconverged_{0};
     int min_samples_ = 0;
