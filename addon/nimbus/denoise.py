@@ -129,3 +129,10 @@ def denoise(color, albedo=None, normal=None, prefilter=True):
         return _run(lib, device, images, hdr=True, clean_aux=prefilter and albedo is not None)
     finally:
         lib.oidnReleaseDevice(device)
+
+
+def denoise_image(image, albedo=None, normal=None, prefilter=True):
+    """A copy of H x W x 3/4 `image` (float32) with its RGB denoised and anything else kept."""
+    out = np.array(image, np.float32)
+    out[..., :3] = denoise(image, albedo, normal, prefilter)
+    return out

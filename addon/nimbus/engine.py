@@ -114,16 +114,24 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         zeros = np.zeros((rows, width, 4), np.float32)
         self._write_strips(width, height, lambda y, h: (zeros[:h], None, None, None))
 
-    def _write_session(self, session, width, height):
-        """Everything the session rendered so far, every pass."""
-        lookups, samples = session.lookups_image(), session.samples_image()
+    @staticmethod
+    def _passes(session, x, y, w, h):
+        """{Blender pass name: pixels} of the light passes and the denoising data the session keeps."""
         extra = DENOISING_PASSES if session.has_denoising_passes else ()
-        denoised = getattr(self, "_denoised", None)
-        self._write_strips(width, height, lambda y, h: (
-            session.read(0, y, width, h) if denoised is None else denoised[y:y + h], lookups[y:y + h],
-            dict({name: session.read(0, y, width, h, key) for name, key in LIGHT_PASSES + extra},
-                 **({"Noisy Image": session.read(0, y, width, h)} if denoised is not None else {})),
-            samples[y:y + h]))
+        return {name: session.read(x, y, w, h, key) for name, key in LIGHT_PASSES + extra}
+
+    def _write_session(self, session, width, height, denoised=None):
+        """Everything the session rendered so far, every pass; with `denoised` (H x W x 4) that is
+        Combined and the session's own Combined the Noisy Image."""
+        lookups, samples = session.lookups_image(), session.samples_image()
+
+        def strip(y, h):
+            combined = session.read(0, y, width, h)
+            passes = self._passes(session, 0, y, width, h)
+            if denoised is not None:
+                passes["Noisy Image"], combined = combined, denoised[y:y + h]
+            return combined, lookups[y:y + h], passes, samples[y:y + h]
+        self._write_strips(width, height, strip)
 
     def _report(self, severity, msg):
         """The one place messages reach the user: Blender's report (status bar,
@@ -272,8 +280,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
                 lookups, samples = session.lookups_image(), session.samples_image()
             for (x, y, w, h) in tiles:
                 self._write_rect(x, y, session.read(x, y, w, h), height, lookups[y:y + h, x:x + w],
-                                 {name: session.read(x, y, w, h, key) for name, key in LIGHT_PASSES},
-                                 samples[y:y + h, x:x + w])
+                                 self._passes(session, x, y, w, h), samples[y:y + h, x:x + w])
                 streamed += 1
             if tiles or done:
                 st = session.stats()
@@ -289,13 +296,10 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         seconds = time.perf_counter() - t0
         # A progressive render may have refined tiles after they were streamed, and a cancelled
         # one must still hand Blender a result (Blender 5.0.1 crashes writing an EXR without one).
-        self._denoised = None
-        if scene.nimbus.use_denoising and not session.cancelled:
-            self._denoised = self._denoise(session, scene.nimbus)
-        if scene.nimbus.time_limit > 0 or streamed == 0 or self._denoised is not None or \
-                session.has_denoising_passes:
-            self._write_session(session, width, height)
-        self._denoised = None
+        denoised = self._denoise(session, scene.nimbus) if scene.nimbus.use_denoising and not session.cancelled \
+            else None
+        if scene.nimbus.time_limit > 0 or streamed == 0 or denoised is not None:
+            self._write_session(session, width, height, denoised)
         self._wrote_full = True
         st = session.stats()
         st["render_seconds"] = seconds
@@ -319,12 +323,10 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             if ns.denoising_input_passes == "RGB_ALBEDO_NORMAL":
                 normal = session.image("denoising_normal")
         try:
-            rgb = denoise.denoise(color, albedo, normal, prefilter=ns.denoising_prefilter == "ACCURATE")
+            out = denoise.denoise_image(color, albedo, normal, prefilter=ns.denoising_prefilter == "ACCURATE")
         except denoise.DenoiseError as e:
             self._report("ERROR", f"denoising failed, the image is not denoised: {e}")
             return None
-        out = np.array(color, np.float32)
-        out[..., :3] = rgb
         LAST_RENDER["denoised"] = True
         return out
 

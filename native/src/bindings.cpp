@@ -196,6 +196,14 @@ int pass_index(const std::string& name) {
          "' (combined, volume_direct, volume_indirect, emission, denoising_albedo, denoising_normal)");
 }
 
+// One value per pixel as an H x W array, rows top-down.
+template <class T>
+py::array_t<T> pixel_image(const Session& s, const std::vector<T>& v) {
+    py::array_t<T> out({s.scene().camera.height, s.scene().camera.width});
+    std::copy(v.begin(), v.end(), out.mutable_data());
+    return out;
+}
+
 py::array_t<float> tile_array(const Session& s, const Tile& t, const std::string& pass = "combined") {
     const int p = pass_index(pass);
     py::array_t<float> out({t.h, t.w, 4});
@@ -385,20 +393,8 @@ PYBIND11_MODULE(_nimbus_core, m) {
         .def_property_readonly("emissive", [](const Session& s) { return s.scene().emissive; })
         .def_property_readonly("has_denoising_passes",
                                [](const Session& s) { return s.scene().settings.denoising_passes; })
-        .def("lookups_image",
-             [](const Session& s) {
-                 auto v = s.lookups_per_pixel();
-                 py::array_t<float> out({s.scene().camera.height, s.scene().camera.width});
-                 std::copy(v.begin(), v.end(), out.mutable_data());
-                 return out;
-             })
-        .def("samples_image",
-             [](const Session& s) {
-                 auto v = s.samples_per_pixel();
-                 py::array_t<uint32_t> out({s.scene().camera.height, s.scene().camera.width});
-                 std::copy(v.begin(), v.end(), out.mutable_data());
-                 return out;
-             })
+        .def("lookups_image", [](const Session& s) { return pixel_image(s, s.lookups_per_pixel()); })
+        .def("samples_image", [](const Session& s) { return pixel_image(s, s.samples_per_pixel()); })
         .def("stats", [](const Session& s) { return stats_dict(s.stats()); })
         .def_property_readonly("done", &Session::done)
         .def_property_readonly("cancelled", &Session::cancelled)

@@ -17,6 +17,7 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
     tile_samples_.assign(tiles_.size(), 0);
     tile_locks_.reset(new std::mutex[tiles_.size()]);
     const Settings& st = scene_->settings;
+    cap_ = st.time_limit > 0.0 ? st.sample_cap : st.spp;
     if (st.adaptive_threshold > 0.0) {
         const size_t n = size_t(cam.width) * cam.height;
         odd_.assign(n * 3, 0.0f);
@@ -145,7 +146,6 @@ void Session::worker(int) {
     const bool adaptive = converged_ != nullptr;
     // Adaptive renders go in passes too: a pixel's convergence is checked between them.
     const int step = progressive ? pass_spp_ : kAdaptiveStep;
-    const int cap = progressive ? st.sample_cap : st.spp;
     Stats stats;
     for (;;) {
         if (cancelled_ || out_of_time_) break;
@@ -171,9 +171,9 @@ void Session::worker(int) {
             s1 = s0 + step;
             // At the cap the render ends: every pixel has exactly that many samples, the same
             // image whatever the timing (a viewport stops at its target without wasted passes).
-            if (cap > 0) {
-                if (s0 >= cap) break;
-                s1 = std::min(s1, cap);
+            if (cap_ > 0) {
+                if (s0 >= cap_) break;
+                s1 = std::min(s1, cap_);
             }
         } else {
             if (item >= ntiles) break;
@@ -281,8 +281,7 @@ void Session::check_convergence(const Tile& t, int samples) {
     // kAdaptiveStep samples from the minimum on: with I the pixel's mean and A the mean of its
     // odd samples, error = sum_c |I_c - A_c| / (1e-4 + sqrt(sum_c I_c)) < threshold.
     const Settings& st = scene_->settings;
-    const int cap = st.time_limit > 0.0 ? st.sample_cap : st.spp;
-    if (samples < min_samples_ || (samples % kAdaptiveStep != 0 && samples != cap)) return;
+    if (samples < min_samples_ || (samples % kAdaptiveStep != 0 && samples != cap_)) return;
     const int width = scene_->camera.width;
     const float threshold = float(st.adaptive_threshold);
     // Each pixel by its own samples alone (Cycles also keeps a pixel sampling while a neighbour

@@ -76,6 +76,7 @@ private:
     int passes_ = kPassCount;  // passes kept in accum_ (Combined only without light passes)
     int nthreads_ = 1;
     int pass_spp_ = 1;  // samples per tile per work item in progressive mode
+    int cap_ = 0;       // passes end at this many samples (sample_cap when progressive, else spp; 0: none)
     // Adaptive sampling (settings.adaptive_threshold > 0; empty otherwise): the odd samples'
     // Combined sums and counts (the half buffer of the error estimate), and which pixels stopped.
     std::vector<float> odd_;

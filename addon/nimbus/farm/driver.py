@@ -20,10 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from .. import cli
-from . import layers
+from . import assets, layers
 from .tasks import SceneError, forget_running
 
 # Render flags a task passes on unchanged (argparse dest, flag).
@@ -102,6 +100,9 @@ class Farm:
         self.records = []
         self.tasks_run = 0
         self.merge_seconds = {}  # frame -> seconds to read, merge and write its ranges
+        self.merged = set()  # frames written
+        self.done = {}  # (frame, offset, n) -> record of each finished range
+        self.seconds = 0.0
 
     @classmethod
     def from_argv(cls, argv):
@@ -150,7 +151,7 @@ class Farm:
         self.flags = flags
         self.base = a.sample_offset or 0
         self.ranges = [(self.base + o, n) for o, n in split(self.spp, a.chunks)]
-        self.hashes = {p: layers_digest(p) for p in [str(self.blend)] + found["files"]}
+        self.hashes = {p: assets.file_digest(p) for p in [str(self.blend)] + found["files"]}
         key = json.dumps({"blend": self.hashes[str(self.blend)], "files": sorted(self.hashes.values()),
                           "flags": flags}, sort_keys=True)
         self.job = hashlib.sha256(key.encode()).hexdigest()[:16]
@@ -169,12 +170,12 @@ class Farm:
             for o, n in self.ranges:
                 exr = self.part_path(f, o, n)
                 rec = exr.with_suffix(".json")
+                # The EXR is moved into place whole, then its record written: a record marks a range done.
                 if exr.is_file() and rec.is_file():
                     try:
                         done[(f, o, n)] = json.loads(rec.read_text())
-                        layers.read_layers(exr)
-                    except (ValueError, layers.LayerError):
-                        done.pop((f, o, n), None)  # a torn write: render it again
+                    except ValueError:
+                        pass  # a record cut short: render the range again
         return done
 
     # ---------------------------------------------------------------- cluster
@@ -220,7 +221,7 @@ class Farm:
 
         ray = self.ray
         t0 = time.perf_counter()
-        done = self.done_ranges()
+        done = self.done = self.done_ranges()
         total = len(self.frames) * len(self.ranges)
         if done:
             print(f"farm: resuming job {self.job}: {len(done)} of {total} ranges already rendered", flush=True)
@@ -271,7 +272,6 @@ class Farm:
             progress.close()
             forget_running(self.job)
         self.seconds = time.perf_counter() - t0
-        self.done = done
         return self
 
     def _merge_if_complete(self, frame, done):
@@ -279,7 +279,7 @@ class Farm:
         if not all(k in done for k in keys):
             return
         out = frame_file(self.out, frame, self.animation)
-        if getattr(self, "_merged", set()) and frame in self._merged:
+        if frame in self.merged:
             return
         t0 = time.perf_counter()
         parts = [layers.read_layers(self.part_path(*k)) for k in keys]
@@ -290,7 +290,7 @@ class Farm:
         layers.write_layers(out, merged, parts[0][1])
         png = out.with_suffix(".png")
         cli.write_png_preview(out, png)
-        self._merged = getattr(self, "_merged", set()) | {frame}
+        self.merged.add(frame)
         self.merge_seconds[frame] = time.perf_counter() - t0
         seconds = sum(done[k].get("render_seconds", 0) for k in keys)
         print(f"frame {frame}: wrote {out} ({len(keys)} ranges, spp={self.spp}, render seconds={seconds:.3f})",
@@ -298,11 +298,11 @@ class Farm:
 
     # ---------------------------------------------------------------- report
     def summary(self):
-        recs = list(getattr(self, "done", {}).values())
+        recs = list(self.done.values())
         lookups = sum(r.get("lookups", 0) for r in recs)
         method = ",".join(dict.fromkeys(r.get("method", "") for r in recs)) or "none"
         tail = f" frames={self.frames[0]}-{self.frames[-1]}" if self.animation else ""
-        return (f"nimbus: engine=nimbus seconds={getattr(self, 'seconds', 0.0):.3f} spp={self.spp} "
+        return (f"nimbus: engine=nimbus seconds={self.seconds:.3f} spp={self.spp} "
                 f"lookups={lookups} method={method}{tail} farm={self.tasks_run}")
 
     def write_stats(self, path):
@@ -310,8 +310,8 @@ class Farm:
         for r in self.records:
             per_node[r["node"]] = per_node.get(r["node"], 0) + r["fetched_bytes"]
         Path(path).write_text(json.dumps({
-            "job": self.job, "tasks": self.tasks_run, "resumed": len(getattr(self, "done", {})) - self.tasks_run,
-            "frames": self.frames, "ranges": self.ranges, "spp": self.spp, "seconds": getattr(self, "seconds", 0.0),
+            "job": self.job, "tasks": self.tasks_run, "resumed": len(self.done) - self.tasks_run,
+            "frames": self.frames, "ranges": self.ranges, "spp": self.spp, "seconds": self.seconds,
             "shipped_bytes": sum(Path(p).stat().st_size for p in self.hashes) if not self.args.shared_fs else 0,
             "fetched_bytes_per_node": per_node, "merge_seconds": self.merge_seconds, "records": self.records},
             indent=2))
@@ -326,20 +326,10 @@ def denoise_merged(merged, input_passes, prefilter):
     albedo = merged.get("Denoising Albedo", (None,))[0] if input_passes != "RGB" else None
     normal = merged.get("Denoising Normal", (None,))[0] if input_passes == "RGB_ALBEDO_NORMAL" else None
     try:
-        rgb = denoise.denoise(color, albedo, normal, prefilter=prefilter)
+        den = denoise.denoise_image(color, albedo, normal, prefilter=prefilter)
     except denoise.DenoiseError as e:
         raise FarmError(f"denoising the merged frame failed: {e}") from None
-    out = dict(merged)
-    out["Noisy Image"] = merged["Combined"]
-    den = np.array(color, np.float32)
-    den[..., :3] = rgb
-    out["Combined"] = (den, merged["Combined"][1])
-    return out
-
-
-def layers_digest(path):
-    from .assets import file_digest
-    return file_digest(path)
+    return dict(merged, **{"Noisy Image": merged["Combined"], "Combined": (den, merged["Combined"][1])})
 
 
 class Progress:
