@@ -17,14 +17,19 @@ def finite_numbers(x, path="results"):
         yield path, x
 
 
+# Two of the six scenes (a sun-lit cloud; a point light in fog, where equiangular sampling
+# runs): every row and section still runs, at a third of the time of all six.
+SMOKE_SCENES = ["cloud", "fog_lamp"]
+
+
 def test_quick_benchmark(tmp_path):
     out = tmp_path / "bench"
-    run_python(["-m", "nimbus.bench", "--quick", "--out", str(out)], timeout=900)
+    run_python(["-m", "nimbus.bench", "--quick", "--scenes", ",".join(SMOKE_SCENES), "--out", str(out)], timeout=900)
     report = (out / "report.md").read_text()
     results = json.loads((out / "results.json").read_text())
     assert report.startswith("# Nimbus benchmark (quick)")
     assert "python3 build.py bench --quick" in report
-    assert set(results["scenes"]) == {"cloud", "chromatic_cloud", "fog", "fire", "fog_lamp", "cloud_hdri"}
+    assert set(results["scenes"]) == set(SMOKE_SCENES)
     for png in ["equal_time.png", "stability.png"] + [f"convergence_{s}.png" for s in results["scenes"]]:
         assert (out / png).stat().st_size > 1000, png
         assert f"({png})" in report

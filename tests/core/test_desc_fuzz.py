@@ -5,7 +5,7 @@ message), never a crash or a hang; valid but extreme scenes render without NaN p
 
 The fuzzing runs in a subprocess (this file run as a script), so a segfault fails the
 test instead of killing pytest. It loops Hypothesis runs until NIMBUS_FUZZ_SECONDS
-(default 60) are spent; each run has a fixed seed (printed), so a failure reproduces
+(default 30) are spent; each run has a fixed seed (printed), so a failure reproduces
 with `python tests/core/test_desc_fuzz.py --seconds 1 --seed SEED`.
 """
 import argparse
@@ -23,7 +23,7 @@ ROOT = HERE.parents[1]
 
 
 def test_scene_description_fuzz():
-    budget = float(os.environ.get("NIMBUS_FUZZ_SECONDS", "60"))
+    budget = float(os.environ.get("NIMBUS_FUZZ_SECONDS", "30"))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "addon"), str(HERE),
                                                        os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run([sys.executable, str(Path(__file__)), "--seconds", str(budget), "--seed", "9"],

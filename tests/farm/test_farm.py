@@ -7,7 +7,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,9 +16,8 @@ import numpy as np
 import pytest
 from conftest import ADDON, ROOT, SCENES, render_cli
 
-from nimbus.farm import layers
+from nimbus.farm import bench as farm_bench, layers
 
-RAY = Path(sys.executable).with_name("ray")
 RES = "40x30"
 
 
@@ -31,16 +29,8 @@ def env(cache):
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     cache = tmp_path_factory.mktemp("node-cache")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    subprocess.run([RAY, "start", "--head", f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
-                    "--node-ip-address=127.0.0.1", "--disable-usage-stats"], check=True, env=env(cache),
-                   capture_output=True, timeout=120)
-    try:
-        yield {"address": f"127.0.0.1:{port}", "cache": cache}
-    finally:
-        subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
+    with farm_bench.cluster(2, cache) as address:
+        yield {"address": address, "cache": cache}
 
 
 def farm(*args, cache, check=True, timeout=600):

@@ -33,12 +33,22 @@ def _env(cache):
 
 @contextlib.contextmanager
 def cluster(cpus, cache):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    subprocess.run([RAY, "start", "--head", f"--port={port}", f"--num-cpus={cpus}", "--include-dashboard=false",
-                    "--node-ip-address=127.0.0.1", "--disable-usage-stats"], check=True, capture_output=True,
-                   env=_env(cache), timeout=300)
+    """A local Ray head of `cpus` CPUs on 127.0.0.1 (its address), stopped on exit. The port is
+    a free one picked by binding it, which another process can take before Ray does: a start
+    that fails is tried again on a fresh port, and the last failure's output is raised."""
+    for attempt in range(3):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        proc = subprocess.run([RAY, "start", "--head", f"--port={port}", f"--num-cpus={cpus}",
+                               "--include-dashboard=false", "--node-ip-address=127.0.0.1", "--disable-usage-stats"],
+                              capture_output=True, text=True, env=_env(cache), timeout=300)
+        if proc.returncode == 0:
+            break
+        subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=300)
+    else:
+        raise RuntimeError(f"`ray start --head` failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n"
+                           f"{proc.stderr[-3000:]}")
     try:
         time.sleep(1.0)  # (let the raylet settle before the clock starts)
         yield f"127.0.0.1:{port}"
