@@ -165,6 +165,9 @@ def build_parser():
     p.add_argument("--octree-visit-cost", type=ranged(float, *LIMITS["octree_visit_cost"], "lookups"),
                    help="cost of a majorant cell step in lookups, for the choice of cell size (default: the "
                         "scene's, 0.25 in new scenes; smaller: finer cells)")
+    p.add_argument("--majorant-thinning", action=argparse.BooleanOptionalAction,
+                   help="also keep finer majorant cells where they pay, thinning the walked cells' tentative "
+                        "collisions by their bounds (default: the scene's, on in new scenes)")
     p.add_argument("--majorant-scale", type=ranged(float, *LIMITS["majorant_scale"]),
                    help="multiply majorants (< 1: non-bounding; default: the scene's, 1 in new scenes)")
     p.add_argument("--step", type=ranged(float, *LIMITS["step"], "voxels"),
@@ -325,7 +328,7 @@ def render(args, after_open=None):
         ns.use_denoising = args.denoise
     if args.multilayer:
         ns.denoising_store_passes = True  # every pass: the denoising data too
-    for opt in ("spectral_scheme", "shadow", "sampler", "scatter", "volume_sampling", "octree_depth", "octree_visit_cost", "majorant_scale", "step"):
+    for opt in ("spectral_scheme", "shadow", "sampler", "scatter", "volume_sampling", "octree_depth", "octree_visit_cost", "majorant_thinning", "majorant_scale", "step"):
         if getattr(args, opt) is not None:
             _set(ns, opt, getattr(args, opt), "--" + opt.replace("_", "-"))
 

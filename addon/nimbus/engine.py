@@ -51,6 +51,7 @@ def render_settings(scene):
         "shadow": s.shadow,
         "octree_depth": s.octree_depth,
         "octree_visit_cost": s.octree_visit_cost,
+        "majorant_thinning": s.majorant_thinning,
         "majorant_scale": s.majorant_scale,
         "step": s.step,
         "threads": threads,

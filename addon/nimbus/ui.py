@@ -51,6 +51,7 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
         col.prop(settings, "shadow")
         col.prop(settings, "octree_depth")
         col.prop(settings, "octree_visit_cost")
+        col.prop(settings, "majorant_thinning")
         col.prop(settings, "majorant_scale")
         col.prop(settings, "tile_size")
 

@@ -262,6 +262,7 @@ py::dict plan_dict(const Scene& s) {
     d["majorant_scale"] = s.settings.majorant_scale;
     d["octree_depth"] = s.settings.octree_depth;
     d["octree_visit_cost"] = s.settings.octree_visit_cost;
+    d["majorant_thinning"] = s.settings.majorant_thinning;
     d["volumes"] = s.plan.volume_models;
     d["build_seconds"] = s.build_seconds;
     d["load_seconds"] = s.load_seconds;

@@ -178,7 +178,13 @@ struct Candidate {
     double stored_blocks = 0, stored_supers = 0, supers = 0, volume = 0;
     double v_blocks = 0, v_supers = 0;  // volume of the stored blocks / supers inside the data box
     double cost_max = 0, cost_ctl = 0, bytes = 0;  // modelled cost without and with a control
+    double steps = 0;  // cell steps per voxel length of ray (see evaluate)
 };
+
+// A finer structure for thinning (Majorants::fine) is read once per tentative collision of
+// the coarser one, priced as a cell step: it is kept only if it stays this small, so that
+// its codes stay in cache (a lookup into a grid beyond the caches costs far more).
+constexpr double kFineBytes = 4.0 * (1 << 20);
 
 // A quiet cell with a control costs this many plain cell steps: the tracker also carries
 // the control's optical depth (and a shadow ray its closed form) across it. Measured in
@@ -672,6 +678,7 @@ void evaluate(Candidate& c, const MajorantParams& p, double v0) {
     const double v_sup = std::min(std::max(v_stored, c.v_supers), v0);
     const double steps = 1.5 * (v_stored / C + (v_sup - v_stored) / (8 * C) + std::max(0.0, v0 - v_sup) / (64 * C));
     const double per_lookup = p.lookup_cost * double(p.sigma_max) * p.world_scale;
+    c.steps = steps;
     c.cost_max = double(p.visit_cost) * steps + per_lookup * c.s_max;
     c.cost_ctl = double(p.visit_cost) * kControlVisit * steps + per_lookup * c.s_ctl;
     c.bytes = double(sizeof(Majorants::Block)) * (c.supers + 512 * c.stored_supers) +
@@ -872,7 +879,7 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
     const int root = pow2_at_least(ext);
     const int depth = std::min(std::max(p.max_depth, 1), kMaxDepth);
     const int finest = std::max(1, root >> (depth - 1));
-    int C;
+    int C, fine_cell = 0;
     std::vector<Candidate> cands;
     const double budget = std::max<double>(kMinBudget, double(p.memory_fraction) * double(grid.gridSize()));
     if (p.cell_size > 0) {
@@ -898,18 +905,41 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
         cands.erase(std::remove_if(cands.begin(), cands.end(), [&](const Candidate& k) { return k.C < g; }), cands.end());
         src.analyze(g, cands, p.progress);
         src.analyze_coarse(cands);
-        const Candidate *best_max = nullptr, *best_ctl = nullptr;
         double v0 = 1;  // the data box's volume
         for (int a = 0; a < 3; ++a) v0 *= double(src.box_hi[a] - src.box_lo[a]);
-        for (auto& k : cands) {
-            evaluate(k, q, v0);
+        for (auto& k : cands) evaluate(k, q, v0);
+        // Each size alone, or stepped with a finer one for thinning: then tentative collisions
+        // come at the coarser rate (each reads the finer codes, priced as a step) and lookups
+        // at the finer one's. With a control, free paths (decomposition) take the finer
+        // control's collisions without lookups, but shadow rays (residual ratio tracking: the
+        // control in closed form per walked cell) only thin by the finer maximum above the
+        // coarser control: lookups are priced as the mean of the two.
+        struct Choice {
+            double cost = 0;
+            const Candidate *cell = nullptr, *fine = nullptr;
+        } best_max, best_ctl;
+        const double per_lookup = q.lookup_cost * double(q.sigma_max) * q.world_scale;
+        const double per_query = double(q.visit_cost) * double(q.sigma_max) * q.world_scale;
+        auto offer = [](Choice& b, double cost, const Candidate* k, const Candidate* f) {
+            if (!b.cell || cost < b.cost) b = Choice{cost, k, f};
+        };
+        for (const auto& k : cands) {
             if (k.bytes > budget) continue;
-            if (!best_max || k.cost_max < best_max->cost_max) best_max = &k;
-            if (!best_ctl || k.cost_ctl < best_ctl->cost_ctl) best_ctl = &k;
+            offer(best_max, k.cost_max, &k, nullptr);
+            offer(best_ctl, k.cost_ctl, &k, nullptr);
+            if (!p.fine) continue;
+            for (const auto& f : cands) {
+                if (f.C >= k.C || f.bytes > kFineBytes || k.bytes + f.bytes > budget) continue;
+                const double steps = double(q.visit_cost) * k.steps;
+                offer(best_max, steps + per_query * k.s_max + per_lookup * f.s_max, &k, &f);
+                const double shadow = std::max(f.s_ctl, f.s_max - (k.s_max - k.s_ctl));
+                offer(best_ctl, steps * kControlVisit + per_query * k.s_ctl + per_lookup * 0.5 * (f.s_ctl + shadow), &k, &f);
+            }
         }
-        control_ = p.choose ? best_ctl && best_max && best_ctl->cost_ctl < best_max->cost_max : p.control;
-        const Candidate* best = control_ ? best_ctl : best_max;
-        C = best ? best->C : cands.back().C;
+        control_ = p.choose ? best_ctl.cell && best_max.cell && best_ctl.cost < best_max.cost : p.control;
+        const Choice& best = control_ ? best_ctl : best_max;
+        C = best.cell ? best.cell->C : cands.back().C;
+        fine_cell = best.fine ? best.fine->C : 0;
     }
     for (;;) {
         build(src, C, p.progress);
@@ -919,6 +949,13 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
         C *= 2;
     }
     depth_ = std::max(1, ilog2(std::max(1, root / C)) + 1);
+    if (fine_cell > 0 && fine_cell < C) {
+        auto f = std::make_unique<Majorants>();
+        f->build(src, fine_cell, p.progress);
+        f->depth_ = std::max(1, ilog2(std::max(1, root / fine_cell)) + 1);
+        // (The estimate may fall short, as above: then no finer structure.)
+        if (double(f->bytes()) <= kFineBytes && double(bytes() + f->bytes()) <= budget) fine_ = std::move(f);
+    }
 }
 
 Majorants::Majorants(const IndexBox& box, float value, const MajorantParams& p) {
@@ -968,7 +1005,7 @@ Majorants::Majorants(const IndexBox& box, float value, const MajorantParams& p) 
 
 size_t Majorants::bytes() const {
     return sizeof(*this) + supers_.capacity() * sizeof(Block) + blocks_.capacity() * sizeof(Block) +
-           codes_.capacity() * sizeof(Code) + exact_.capacity() * sizeof(float);
+           codes_.capacity() * sizeof(Code) + exact_.capacity() * sizeof(float) + (fine_ ? fine_->bytes() : 0);
 }
 
 size_t Majorants::blocks() const { return stored_blocks_; }

@@ -20,6 +20,7 @@
 #pragma once
 #include <algorithm>
 #include <cstdint>
+#include <memory>
 #include <vector>
 #include "grid.h"
 #include "progress.h"
@@ -46,6 +47,9 @@ struct MajorantParams {
     bool choose = false;
     int cell_size = 0;         // > 0: force this cell size in voxels (a power of two), for tests and the bench
     float memory_fraction = 0.25f;  // the cells may take at most this fraction of the grid's bytes
+    // Under the cost model (cell_size == 0): also keep a finer structure for thinning
+    // (Majorants::fine) where it pays.
+    bool fine = true;
     const BuildProgress* progress = nullptr;  // checked for cancel while building
 };
 
@@ -60,6 +64,14 @@ public:
     Majorants(const IndexBox& box, float value, const MajorantParams& p);
 
     DensityBounds global() const { return global_; }
+    // A finer structure over the same grid, or null. Walkers step this one's cells; a tracker
+    // thins each tentative collision drawn with a cell's bounds by the finer bounds at its
+    // point (bounds_at), so that it looks up the grid at the finer majorant's rate and, with a
+    // control, takes the finer control's collisions without a lookup, while stepping the
+    // coarser cells. Chosen with the cell size by the cost model (see majorant.cpp).
+    const Majorants* fine() const { return fine_.get(); }
+    // The bounds of the cell holding index-space point p ({0, 0} outside the structure).
+    DensityBounds bounds_at(Vec3 p) const;
     // The cell size was chosen for a control (MajorantParams::control, or choose's pick).
     bool tuned_for_control() const { return control_; }
     int cell_size() const { return cell_; }
@@ -158,7 +170,23 @@ private:
     std::vector<Code> codes_;    // 512 per stored block, cell (x, y, z) at cell_index(x, y, z)
     std::vector<float> exact_;   // per stored block: the value kExact stands for
     double sum_min_ = 0, sum_max_ = 0;
+    std::unique_ptr<Majorants> fine_;
 };
+
+inline DensityBounds Majorants::bounds_at(Vec3 p) const {
+    int c[3];
+    for (int a = 0; a < 3; ++a) {
+        const float q = (p[a] - origin_f_[a]) * inv_cell_;
+        if (!(q >= 0.0f && q < float(ncell_[a]))) return DensityBounds{};
+        c[a] = int(q);
+    }
+    const Block& s = supers_[(size_t(c[0] >> 6) * size_t(nsupers_[1]) + size_t(c[1] >> 6)) * size_t(nsupers_[2]) +
+                             size_t(c[2] >> 6)];
+    if (s.cells < 0) return s.b;
+    const Block& bl = blocks_[size_t(s.cells) + (((c[0] >> 3) & 7) << 6) + (((c[1] >> 3) & 7) << 3) + ((c[2] >> 3) & 7)];
+    if (bl.cells < 0) return bl.b;
+    return cell_bounds(bl, cell_index(c[0] & 7, c[1] & 7, c[2] & 7));
+}
 
 // Walks the cells a ray crosses, front to back; cells with equal bounds in a row are
 // merged into one segment, uniform blocks are stepped whole. Resumable, so several

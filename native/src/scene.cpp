@@ -190,7 +190,11 @@ void plan_scene(Scene& scene) {
         std::string model = v.name + ": " + (homogeneous ? "homogeneous" : (v.coeff.grey() ? "grey" : "chromatic")) +
                             " -> " + method_name(m) + " (control " + percent(vmax > 0 ? vmin / vmax : 0) +
                             " of majorant, " + std::to_string(v.maj().cells()) + " cells of " +
-                            std::to_string(v.maj().cell_size()) + "^3 voxels)";
+                            std::to_string(v.maj().cell_size()) + "^3 voxels" +
+                            (v.maj().fine() ? ", thinned by " + std::to_string(v.maj().fine()->cells()) + " of " +
+                                                  std::to_string(v.maj().fine()->cell_size()) + "^3"
+                                            : std::string()) +
+                            ")";
         plan.volume_models.push_back(model);
     }
 

@@ -48,6 +48,7 @@ Settings parse_settings(const Obj& d) {
     s.tile_size = int(d.integer("tile_size"));
     s.octree_depth = int(d.integer("octree_depth"));
     s.octree_visit_cost = float(d.number("octree_visit_cost"));
+    s.majorant_thinning = d.flag("majorant_thinning");
     s.method = parse_method(d.str("method"));
     s.scheme = parse_scheme(d.str("spectral_scheme"));
     s.sobol = d.str("sampler") == "sobol";
@@ -396,7 +397,7 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
         if (vol.emits() && !(vol.emitter.radiance.max() < 1e30f && finite(vol.emitter.radiance)))
             fail("its emission overflows");
         finalize_volume(vol, index_to_world, st.octree_depth, st.octree_visit_cost, tuning, majorants, &progress,
-                        st.reuse_structures);
+                        st.reuse_structures, st.majorant_thinning);
         // Extinction beyond float range (sigma x density over ~1e34 per unit length) would
         // overflow inside the tracker, where clamping mu_t and mu_s apart loses the albedo.
         // Scaling both down keeps the albedo, and the medium stays as opaque: its free paths
@@ -673,6 +674,8 @@ std::shared_ptr<Scene> view_scene(const Scene& base, const Value& view) {
               std::to_string(st.octree_depth));
         fixed("octree_visit_cost", st.octree_visit_cost == b.octree_visit_cost, std::to_string(b.octree_visit_cost),
               std::to_string(st.octree_visit_cost));
+        fixed("majorant_thinning", st.majorant_thinning == b.majorant_thinning,
+              b.majorant_thinning ? "thinning" : "no thinning", st.majorant_thinning ? "thinning" : "no thinning");
         settings = st;
     }
     auto scene = finish_view(base.built ? base.built : std::make_shared<const Scene>(base), camera, settings);

@@ -299,8 +299,8 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
            bool emitters = false, float chord_floor = 0.0f) {
     SegmentStream stream(vols, ray, tmin, tmax, emitters);
     Segment seg;
-    Mix control, residual;
-    control.control = true;
+    Mix control, residual, fine_ctl;
+    control.control = fine_ctl.control = true;
     const bool use_control = cm != ControlMode::None;
     // Optical depth to the next residual and control event (exponential draws).
     double depth_r = -std::log(1.0 - double(rng.uniform()));
@@ -416,6 +416,22 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         }
         float mu_c = 0.0f;
         if (cm == ControlMode::Tracked) mu_c = reduce_max(ctl, c);
+        // Thinning by the volume's finer structure (Majorants::fine), for one grid that is no
+        // emitter, with bounds that neither overflow nor are scaled and no chord floor: a
+        // residual tentative collision drawn at mu_r is kept with the finer bounds' share of
+        // the cell's, and one that falls under the finer control is a control collision
+        // without a lookup (decomposition). The events are those of tracking with the finer
+        // bounds: the same estimator, with the finer structure's lookups.
+        const Majorants* fine = nullptr;
+        if (n == 1 && !residual.clamp && majorant_scale == 1.0f && chord_floor == 0.0f && mu_r > 0.0f &&
+            !seg.part[0].vol->emits() && !seg.part[0].vol->nearest()) {
+            fine = seg.part[0].vol->maj().fine();
+            if (fine && cm == ControlMode::Tracked) {
+                fine_ctl.e.resize(1);
+                fine_ctl.e[0] = control.e[0];
+                fine_ctl.clamp = false;
+            }
+        }
         double piece = seg.t0;  // (pieces) where the control's next piece starts
         if constexpr (!kPieces)
             if (cm == ControlMode::ClosedForm && !on_segment(ctl * (seg.t1 - seg.t0))) return false;
@@ -505,7 +521,30 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                 continue;
             }
             last_s = s;
-            if (is_residual) {
+            if (is_residual && fine) {
+                const Segment::Part& p = seg.part[0];
+                const float base = use_control && !p.vol->colored() ? p.b.dmin : 0.0f;
+                const float width = p.b.dmax - base;
+                const DensityBounds fb = fine->bounds_at(p.ray->at(t));
+                const float hi = std::min(fb.dmax, p.b.dmax) - base;
+                const float lo = cm == ControlMode::Tracked && !p.vol->colored() ? std::min(std::max(fb.dmin - base, 0.0f), hi)
+                                                                                 : 0.0f;
+                const float u = rng.uniform() * width;
+                if (!(u < hi)) {  // above the finer majorant: no event
+                    ++stats.null_collisions;
+                } else if (u < lo) {  // under the finer control: a control collision
+                    fine_ctl.e[0].x = lo;
+                    if (!to_piece(s)) return false;
+                    if (!collide(t, fine_ctl, mu_r * (lo / width))) return false;
+                } else {  // a tentative collision of the finer residual
+                    eval_residual(t);
+                    residual.e[0].x -= lo;
+                    mix_t = NAN;  // (residual holds the finer residual, not the cell's)
+                    if (!to_piece(s)) return false;
+                    if (!collide(t, residual, mu_r * ((hi - lo) / width))) return false;
+                }
+                sr += double(sample_exp(rng, mu_r));
+            } else if (is_residual) {
                 eval_residual(t);
                 mix_t = t;
                 if (!to_piece(s)) return false;

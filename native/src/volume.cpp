@@ -111,9 +111,10 @@ RGB VolumeReader::emission(Vec3 p) const {
 
 bool MajorantCache::Key::operator<(const Key& o) const {
     return std::tie(source, box[0], box[1], box[2], box[3], box[4], box[5], sigma_max, world_scale, visit_cost,
-                    max_depth, control, choose) < std::tie(o.source, o.box[0], o.box[1], o.box[2], o.box[3],
-                                                           o.box[4], o.box[5], o.sigma_max, o.world_scale,
-                                                           o.visit_cost, o.max_depth, o.control, o.choose);
+                    max_depth, control, choose, fine) < std::tie(o.source, o.box[0], o.box[1], o.box[2], o.box[3],
+                                                                 o.box[4], o.box[5], o.sigma_max, o.world_scale,
+                                                                 o.visit_cost, o.max_depth, o.control, o.choose,
+                                                                 o.fine);
 }
 
 namespace {
@@ -143,7 +144,7 @@ double rate_bucket(double rate) {
 uint64_t majorant_builds() { return g_structure_builds.load(std::memory_order_relaxed); }
 
 void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, float visit_cost, Tuning tuning,
-                     MajorantCache& cache, const BuildProgress* progress, bool any_tuning) {
+                     MajorantCache& cache, const BuildProgress* progress, bool any_tuning, bool thinning) {
     v.index_to_world = index_to_world;
     double det = v.index_to_world.det3();
     if (!(std::abs(det) > 1e-30) || !std::isfinite(det))
@@ -165,8 +166,9 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
     p.control = can && (tuning == Tuning::Control || (tuning == Tuning::Choose && !v.coeff.grey()));
     p.choose = can && tuning == Tuning::Choose && v.coeff.grey();
     p.progress = progress;  // the build checks for cancel as it goes
+    p.fine = thinning;
     MajorantCache::Key key{v.grid.get(), {v.box.lo[0], v.box.lo[1], v.box.lo[2], v.box.hi[0], v.box.hi[1], v.box.hi[2]},
-                           p.sigma_max, p.world_scale, p.visit_cost, p.max_depth, p.control, p.choose};
+                           p.sigma_max, p.world_scale, p.visit_cost, p.max_depth, p.control, p.choose, p.fine};
     auto t0 = std::chrono::steady_clock::now();
     auto it = cache.built.find(key);
     if (it != cache.built.end()) {

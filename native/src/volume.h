@@ -140,7 +140,7 @@ struct MajorantCache {
         int box[6];
         float sigma_max, world_scale, visit_cost;
         int max_depth;
-        bool control, choose;
+        bool control, choose, fine;
         bool operator<(const Key& o) const;
     };
     std::map<Key, std::shared_ptr<const Majorants>> built;
@@ -161,6 +161,7 @@ uint64_t majorant_builds();
 // units; only its cell size was chosen for those). An edit in the viewport then builds
 // nothing, but the structure depends on what was alive: final renders leave it off.
 void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, float visit_cost, Tuning tuning,
-                     MajorantCache& cache, const BuildProgress* progress = nullptr, bool any_tuning = false);
+                     MajorantCache& cache, const BuildProgress* progress = nullptr, bool any_tuning = false,
+                     bool thinning = true);
 
 }  // namespace nimbus
