@@ -167,7 +167,7 @@ def build_parser():
                         "scene's, 0.25 in new scenes; smaller: finer cells)")
     p.add_argument("--majorant-thinning", action=argparse.BooleanOptionalAction,
                    help="also keep finer majorant cells where they pay, thinning the walked cells' tentative "
-                        "collisions by their bounds (default: the scene's, on in new scenes)")
+                        "collisions by their bounds (default: the scene's, off in new scenes)")
     p.add_argument("--majorant-scale", type=ranged(float, *LIMITS["majorant_scale"]),
                    help="multiply majorants (< 1: non-bounding; default: the scene's, 1 in new scenes)")
     p.add_argument("--step", type=ranged(float, *LIMITS["step"], "voxels"),

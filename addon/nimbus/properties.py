@@ -112,7 +112,7 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                                      "grid lookups, for the choice of cell size (smaller: finer cells)",
                                      default=0.25, min=LIMITS["octree_visit_cost"][0],
                                      max=LIMITS["octree_visit_cost"][1])
-    majorant_thinning: BoolProperty(name="Majorant Thinning", default=True,
+    majorant_thinning: BoolProperty(name="Majorant Thinning", default=False,
                                     description="Also keep finer majorant cells where they pay: tentative collisions "
                                     "of the walked cells are thinned by the finer bounds at their points (fewer grid "
                                     "lookups, the same estimators)")

@@ -49,7 +49,7 @@ struct MajorantParams {
     float memory_fraction = 0.25f;  // the cells may take at most this fraction of the grid's bytes
     // Under the cost model (cell_size == 0): also keep a finer structure for thinning
     // (Majorants::fine) where it pays.
-    bool fine = true;
+    bool fine = false;
     const BuildProgress* progress = nullptr;  // checked for cancel while building
 };
 

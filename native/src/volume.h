@@ -162,6 +162,6 @@ uint64_t majorant_builds();
 // nothing, but the structure depends on what was alive: final renders leave it off.
 void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, float visit_cost, Tuning tuning,
                      MajorantCache& cache, const BuildProgress* progress = nullptr, bool any_tuning = false,
-                     bool thinning = true);
+                     bool thinning = false);
 
 }  // namespace nimbus

@@ -23,18 +23,22 @@ def volumes(core, med, **settings):
     return core.Session(scene([med.volume], **settings)).plan["volumes"]
 
 
+ON = {"majorant_thinning": True}  # (off by default: see README, "Majorants and controls")
+
+
 @pytest.mark.parametrize("method", ["delta", "decomposition", "auto"])
-def test_the_cost_model_thins_the_cloud_and_the_switch_turns_it_off(core, method):
+def test_the_switch_thins_the_cloud_and_is_off_by_default(core, method):
     med = cloud(GREY)
-    assert all("thinned by" in v for v in volumes(core, med, method=method)), volumes(core, med, method=method)
-    off = volumes(core, med, method=method, majorant_thinning=False)
-    assert not any("thinned by" in v for v in off), off
+    on = volumes(core, med, method=method, **ON)
+    assert all("thinned by" in v for v in on), on
+    for off in (volumes(core, med, method=method, majorant_thinning=False), volumes(core, med, method=method)):
+        assert not any("thinned by" in v for v in off), off
 
 
 @pytest.mark.parametrize("method, extra", METHODS, ids=[m + "".join(f"-{v}" for v in e.values()) for m, e in METHODS])
 def test_free_paths_stay_exact(core, method, extra):
     for k, material in enumerate([CHROMATIC, GREY]):
-        check_medium(core, cloud(material), material, method, extra, seed=300 + k)
+        check_medium(core, cloud(material), material, method, dict(extra, **ON), seed=300 + k)
 
 
 @pytest.mark.parametrize("method", ["delta", "decomposition"])
