@@ -672,12 +672,15 @@ double lookup_cost_factor(double bytes) {
     return std::exp(std::log(top) * std::log(bytes / lo) / std::log(hi / lo));
 }
 
+// A lookup's price in the cost model, per voxel length of ray and unit of density.
+double lookup_price(const MajorantParams& p) { return p.lookup_cost * double(p.sigma_max) * p.world_scale; }
+
 void evaluate(Candidate& c, const MajorantParams& p, double v0) {
     const double C = c.C;
     const double v_stored = std::min(c.v_blocks, v0);
     const double v_sup = std::min(std::max(v_stored, c.v_supers), v0);
     const double steps = 1.5 * (v_stored / C + (v_sup - v_stored) / (8 * C) + std::max(0.0, v0 - v_sup) / (64 * C));
-    const double per_lookup = p.lookup_cost * double(p.sigma_max) * p.world_scale;
+    const double per_lookup = lookup_price(p);
     c.steps = steps;
     c.cost_max = double(p.visit_cost) * steps + per_lookup * c.s_max;
     c.cost_ctl = double(p.visit_cost) * kControlVisit * steps + per_lookup * c.s_ctl;
@@ -918,7 +921,7 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
             double cost = 0;
             const Candidate *cell = nullptr, *fine = nullptr;
         } best_max, best_ctl;
-        const double per_lookup = q.lookup_cost * double(q.sigma_max) * q.world_scale;
+        const double per_lookup = lookup_price(q);
         const double per_query = double(q.visit_cost) * double(q.sigma_max) * q.world_scale;
         auto offer = [](Choice& b, double cost, const Candidate* k, const Candidate* f) {
             if (!b.cell || cost < b.cost) b = Choice{cost, k, f};

@@ -64,11 +64,11 @@ public:
     Majorants(const IndexBox& box, float value, const MajorantParams& p);
 
     DensityBounds global() const { return global_; }
-    // A finer structure over the same grid, or null. Walkers step this one's cells; a tracker
-    // thins each tentative collision drawn with a cell's bounds by the finer bounds at its
-    // point (bounds_at), so that it looks up the grid at the finer majorant's rate and, with a
-    // control, takes the finer control's collisions without a lookup, while stepping the
-    // coarser cells. Chosen with the cell size by the cost model (see majorant.cpp).
+    // A finer structure over the same grid, or null. Walkers step this structure's cells; a
+    // tracker thins each tentative collision drawn with a cell's bounds by the finer bounds at
+    // its point (bounds_at), so that it looks up the grid at the finer majorant's rate and,
+    // with a control, takes the finer control's collisions without a lookup. Chosen with the
+    // cell size by the cost model (see majorant.cpp).
     const Majorants* fine() const { return fine_.get(); }
     // The bounds of the cell holding index-space point p ({0, 0} outside the structure).
     DensityBounds bounds_at(Vec3 p) const;
@@ -180,12 +180,8 @@ inline DensityBounds Majorants::bounds_at(Vec3 p) const {
         if (!(q >= 0.0f && q < float(ncell_[a]))) return DensityBounds{};
         c[a] = int(q);
     }
-    const Block& s = supers_[(size_t(c[0] >> 6) * size_t(nsupers_[1]) + size_t(c[1] >> 6)) * size_t(nsupers_[2]) +
-                             size_t(c[2] >> 6)];
-    if (s.cells < 0) return s.b;
-    const Block& bl = blocks_[size_t(s.cells) + (((c[0] >> 3) & 7) << 6) + (((c[1] >> 3) & 7) << 3) + ((c[2] >> 3) & 7)];
-    if (bl.cells < 0) return bl.b;
-    return cell_bounds(bl, cell_index(c[0] & 7, c[1] & 7, c[2] & 7));
+    const Block& bl = *block(c[0] >> 3, c[1] >> 3, c[2] >> 3);
+    return bl.cells < 0 ? bl.b : cell_bounds(bl, cell_index(c[0] & 7, c[1] & 7, c[2] & 7));
 }
 
 // Walks the cells a ray crosses, front to back; cells with equal bounds in a row are

@@ -423,10 +423,16 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         // without a lookup (decomposition). The events are those of tracking with the finer
         // bounds: the same estimator, with the finer structure's lookups.
         const Majorants* fine = nullptr;
+        float fine_base = 0.0f, fine_width = 0.0f;  // the cell's control and residual bound
+        bool fine_control = false;                  // collisions under the finer control: no lookup
         if (n == 1 && !residual.clamp && majorant_scale == 1.0f && chord_floor == 0.0f && mu_r > 0.0f &&
             !seg.part[0].vol->emits() && !seg.part[0].vol->nearest()) {
-            fine = seg.part[0].vol->maj().fine();
-            if (fine && cm == ControlMode::Tracked) {
+            const Segment::Part& p = seg.part[0];
+            fine = p.vol->maj().fine();
+            fine_base = use_control && !p.vol->colored() ? p.b.dmin : 0.0f;
+            fine_width = p.b.dmax - fine_base;
+            fine_control = fine && cm == ControlMode::Tracked && !p.vol->colored();
+            if (fine_control) {
                 fine_ctl.e.resize(1);
                 fine_ctl.e[0] = control.e[0];
                 fine_ctl.clamp = false;
@@ -523,12 +529,10 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             last_s = s;
             if (is_residual && fine) {
                 const Segment::Part& p = seg.part[0];
-                const float base = use_control && !p.vol->colored() ? p.b.dmin : 0.0f;
-                const float width = p.b.dmax - base;
+                const float base = fine_base, width = fine_width;
                 const DensityBounds fb = fine->bounds_at(p.ray->at(t));
                 const float hi = std::min(fb.dmax, p.b.dmax) - base;
-                const float lo = cm == ControlMode::Tracked && !p.vol->colored() ? std::min(std::max(fb.dmin - base, 0.0f), hi)
-                                                                                 : 0.0f;
+                const float lo = fine_control ? std::min(std::max(fb.dmin - base, 0.0f), hi) : 0.0f;
                 const float u = rng.uniform() * width;
                 if (!(u < hi)) {  // above the finer majorant: no event
                     ++stats.null_collisions;

@@ -36,7 +36,7 @@ def cluster(cpus, cache):
     """A local Ray head of `cpus` CPUs on 127.0.0.1 (its address), stopped on exit. The port is
     a free one picked by binding it, which another process can take before Ray does: a start
     that fails is tried again on a fresh port, and the last failure's output is raised."""
-    for attempt in range(3):
+    for _ in range(3):
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
