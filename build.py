@@ -49,8 +49,9 @@ MANIFEST = PACKAGE / "blender_manifest.toml"
 PACKAGE_DEV_ONLY = ("cli.py", "bench.py", "bench_first.py", "farm")
 PACKAGE_PLATFORM = "linux-x64"
 
-# Debian packages whose headers OpenVDB's C++ headers include.
-APT_PACKAGES = ["g++", "libopenvdb-dev", "libnanovdb-dev", "libboost-dev", "libtbb-dev", "libblosc-dev", "libimath-dev"]
+# Debian packages whose headers OpenVDB's C++ headers include, and Embree (mesh domains).
+APT_PACKAGES = ["g++", "libopenvdb-dev", "libnanovdb-dev", "libboost-dev", "libtbb-dev", "libblosc-dev", "libimath-dev",
+                "libembree-dev"]
 # Only `package` needs this (auditwheel rewrites run paths with it); installed on demand.
 PACKAGE_APT_PACKAGES = ["patchelf"]
 # The native module and its reader ship in the extension as this wheel (Blender installs
@@ -78,7 +79,7 @@ CXXFLAGS = ["-std=c++17", "-O3", "-fPIC", "-Wall", "-Wno-deprecated-declarations
 # and inline (no PLT hop per lookup). Sources that use OpenVDB keep default visibility:
 # OpenVDB compares type info across its library boundary.
 LOCAL_FLAGS = ["-fvisibility=hidden", "-fno-semantic-interposition"]
-LIBS = ["-lopenvdb", "-ltbb", "-pthread"]
+LIBS = ["-lopenvdb", "-lembree3", "-ltbb", "-pthread"]
 
 
 def log(msg):

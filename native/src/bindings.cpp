@@ -174,6 +174,7 @@ py::dict stats_dict(const Stats& s) {
     d["free_path_lookups"] = s.lookups - s.shadow_lookups;
     d["shadow_lookups"] = s.shadow_lookups;
     d["node_visits"] = s.node_visits;
+    d["mesh_casts"] = s.mesh_casts;
     d["real_collisions"] = s.real_collisions;
     d["null_collisions"] = s.null_collisions;
     d["paths"] = s.paths;

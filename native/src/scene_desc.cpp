@@ -175,6 +175,8 @@ struct VolumeDesc {
     std::vector<std::string> domain_only;   // grids that only make the domain (loaded only if it is needed)
     std::vector<std::string> colour_grids;  // colour (vector) grids, read per component
     std::vector<GridEntry> arrays;  // for array volumes
+    bool from_mesh = false;         // a mesh domain: `vertices` and `triangles`, no grids
+    ArrayView vertices, triangles;
     int index_min[3] = {0, 0, 0};
     Affine object_to_world, index_to_world;
     bool from_file = false;
@@ -196,7 +198,10 @@ void push_unique(std::vector<std::string>& v, const std::string& s) {
 VolumeDesc parse_volume(const Obj& d, size_t i) {
     VolumeDesc v;
     v.name = d.has("name") ? d.str("name") : "volume " + std::to_string(i);
-    const std::string density_grid = d.str("grid");
+    // A mesh domain reads no grid: its default material fills the mesh (as in Cycles, where
+    // the missing density attribute reads as 1).
+    v.from_mesh = d.has("mesh");
+    const std::string density_grid = v.from_mesh ? std::string() : d.str("grid");
     v.shader = parse_shader(d, density_grid, float(d.number("density_scale")));
     v.clipping = float(d.number("clipping"));
     v.padding = int(d.integer("padding"));
@@ -215,6 +220,30 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
         if (std::find(v.grid_names.begin(), v.grid_names.end(), g) == v.grid_names.end() &&
             std::find(v.colour_grids.begin(), v.colour_grids.end(), g) == v.colour_grids.end())
             push_unique(v.domain_only, g);
+    if (v.from_mesh) {
+        for (const char* k : {"filepath", "density_array", "grids", "grid", "domain_grids"})
+            if (d.has(k))
+                throw SchemaError(d.at(k) + ": volume '" + v.name + "' is a mesh domain, which reads no grids (drop '" +
+                                  k + "' or 'mesh')");
+        std::vector<std::string> named = v.grid_names;
+        for (const std::string& g : v.colour_grids) push_unique(named, g);
+        if (!named.empty())
+            throw SchemaError(d.at("shader") + ": volume '" + v.name + "' is a mesh domain, but its closures read grid(s) " +
+                              "'" + named[0] + "'" + (named.size() > 1 ? " and more" : "") +
+                              "; a mesh domain has no grids (name none: '' fills the mesh)");
+        const Obj m = d.child("mesh");
+        v.vertices = m.array("vertices");
+        v.triangles = m.array("triangles");
+        for (size_t i = 0; i < v.triangles.size(); ++i) {
+            const float x = v.triangles.data[i];
+            if (!(x >= 0.0f) || x != std::floor(x) || x >= float(v.vertices.shape[0]))
+                throw SchemaError(m.at("triangles") + ": row " + std::to_string(i / 3) + " holds " + std::to_string(x) +
+                                  ", not a vertex index (0 .. " + std::to_string(v.vertices.shape[0] - 1) + ")");
+        }
+        if (v.vertices.shape[0] > (int64_t(1) << 24))
+            throw SchemaError(m.at("vertices") + ": more than 2^24 vertices (indices travel as float32)");
+        return v;
+    }
     // With no grid read, the domain still comes from the volume's grid.
     if (v.grid_names.empty() && v.colour_grids.empty() && v.domain_only.empty()) v.domain_only.push_back(density_grid);
     if (d.has("filepath")) {
@@ -239,7 +268,7 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
             if (!e.own_min) std::copy(v.index_min, v.index_min + 3, e.index_min);
         }
     } else {
-        throw SchemaError(d.path() + ": volume '" + v.name + "' needs a 'filepath' or a 'density_array'");
+        throw SchemaError(d.path() + ": volume '" + v.name + "' needs a 'filepath', a 'density_array' or a 'mesh'");
     }
     return v;
 }
@@ -328,7 +357,23 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
         warnings.push_back(what + ": Variable precision (variable-bit quantisation) is not supported; its grids "
                            "are held at Half precision (16 bits per voxel), so they take more memory than Cycles' "
                            "and may differ from its image within the quantisation");
-    if (v.from_file) {
+    std::shared_ptr<const MeshBoundary> mesh;
+    if (v.from_mesh) {
+        stage("building the mesh of '" + v.name + "'");
+        std::vector<float> verts(v.vertices.data, v.vertices.data + v.vertices.size());
+        std::vector<uint32_t> tris(v.triangles.size());
+        for (size_t i = 0; i < tris.size(); ++i) tris[i] = uint32_t(v.triangles.data[i]);
+        try {
+            mesh = std::make_shared<const MeshBoundary>(std::move(verts), std::move(tris));
+        } catch (const std::runtime_error& e) {
+            fail(e.what());
+        }
+        if (mesh->open_edges() > 0)
+            warnings.push_back(what + ": its mesh is not closed or not consistently oriented (" +
+                               std::to_string(mesh->open_edges()) +
+                               " edges are not shared by exactly two faces facing the same way); Nimbus fills "
+                               "where its faces wind around a point, which may differ from Cycles");
+    } else if (v.from_file) {
         if (!finite(v.object_to_world)) fail("its object matrix is not finite");
         auto load = [&](const std::string& g, const std::string& role) {
             stage("loading '" + v.name + "' (" + role + "'" + g + "')");
@@ -396,6 +441,7 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
             fail("its extinction overflows (density x density scale is too large)");
         if (vol.emits() && !(vol.emitter.radiance.max() < 1e30f && finite(vol.emitter.radiance)))
             fail("its emission overflows");
+        vol.boundary = mesh;
         finalize_volume(vol, index_to_world, st.octree_depth, st.octree_visit_cost, tuning, majorants, &progress,
                         st.reuse_structures, st.majorant_thinning);
         // Extinction beyond float range (sigma x density over ~1e34 per unit length) would
@@ -419,7 +465,22 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
     const ShaderSpec& sh = v.shader;
     IndexBox domain;
     Affine domain_to_world;
-    if (need_domain) {
+    if (mesh) {
+        // The mesh's box as 64^3 cells (the voxel length that emission rates and ray-marching
+        // steps count in), padded so that rounding at the faces cuts nothing off.
+        constexpr int kCells = 64;
+        Affine m;
+        for (int a = 0; a < 3; ++a) {
+            const float lo = mesh->lo()[a], hi = mesh->hi()[a];
+            const float pad = 1e-4f * std::max(hi - lo, 1e-6f * std::max(std::abs(lo), std::abs(hi)));
+            if (!(hi - lo > 0.0f))
+                fail(std::string("its mesh is flat along ") + "xyz"[a] + " (no inside to fill)");
+            m.m[a][a] = (hi - lo + 2 * pad) / kCells;
+            m.m[a][3] = lo - pad;
+        }
+        domain_to_world = m;
+        for (int a = 0; a < 3; ++a) domain.lo[a] = 0, domain.hi[a] = kCells - 1;
+    } else if (need_domain) {
         std::vector<PlacedGrid> all;
         for (auto& [name, g] : grids) all.push_back({g.grid.get(), g.index_to_world});
         for (auto& [name, g] : colours) all.push_back({g.grid.get(), g.index_to_world});

@@ -207,7 +207,10 @@ std::vector<KindSpec> make_schema() {
     }});
     s.push_back({"volume", "A volume object: a VDB file (filepath) or arrays (density_array), with a shader.", {
         in_words(text("name", "", "for messages"), "'volume N'"),
-        text("filepath", "", "VDB file (one of filepath and density_array is required)"),
+        text("filepath", "", "VDB file (one of filepath, density_array and mesh is required)"),
+        object("mesh", KeyType::Object, "mesh",
+               "a mesh domain: the medium fills the inside of this closed mesh (a mesh object with a volume "
+               "material); its closures name no grid"),
         text("grid", "density", "the density grid of 'material' and the domain's grid when none is named"),
         key("domain_grids", KeyType::StringList, "grids the shader requests: Cycles shades the box of every one "
             "(loaded only where a closure fills the domain)"),
@@ -232,6 +235,12 @@ std::vector<KindSpec> make_schema() {
         key("grids", KeyType::ArrayMap, "arrays: more named grids: an array (placed as density_array) or a "
             "'grid' object with its own placement"),
         in_words(key("index_to_world", KeyType::Matrix, "arrays: index to world, 4 rows of 4"), "identity"),
+    }});
+    s.push_back({"mesh", "A mesh domain: triangles in world space, the medium inside them (where the faces wind "
+                 "around a point, as Cycles' volume stack sees a closed mesh).", {
+        required(key("vertices", KeyType::Triples, "n x 3 vertex positions, world space")),
+        required(key("triangles", KeyType::Triples,
+                     "m x 3 vertex indices per triangle, counter-clockwise seen from outside (Blender's order)")),
     }});
     s.push_back({"grid", "arrays: one named grid with its own placement (grids of a VDB each have their own "
                  "transform too).", {
@@ -514,6 +523,18 @@ void validate_value(const Value& v, const KeySpec& k, const std::string& path) {
                 if (!small_numbers(v.list[i], 3, nums, true, why))
                     fail(path + "[" + std::to_string(i) + "]", "a corner must be 3 finite numbers; it " + why);
             return;
+        case KeyType::Triples: {
+            ArrayView a;
+            if (!flatten(v, a, why)) fail(path, "must be an n x 3 array; " + why);
+            if (a.shape.size() != 2 || a.shape[1] != 3 || a.shape[0] < 1) {
+                std::string shape;
+                for (int64_t n : a.shape) shape += (shape.empty() ? "" : " x ") + std::to_string(n);
+                fail(path, "must be an n x 3 array (n >= 1), got shape " + (shape.empty() ? "()" : shape));
+            }
+            for (size_t i = 0; i < a.size(); ++i)
+                if (!std::isfinite(a.data[i])) fail(path, "row " + std::to_string(i / 3) + " is not finite");
+            return;
+        }
         case KeyType::Array3D:
         case KeyType::Image: {
             ArrayView a;
@@ -627,6 +648,7 @@ const char* key_type_name(KeyType t) {
         case KeyType::Frame: return "4 x vec3";
         case KeyType::Array3D: return "3D array";
         case KeyType::Image: return "image array";
+        case KeyType::Triples: return "n x 3 array";
         case KeyType::Object: return "object";
         case KeyType::ObjectList: return "list of objects";
         case KeyType::ClosureList: return "list of closures";

@@ -33,6 +33,7 @@ enum class KeyType {
     Frame,        // 4 points (Camera.view_frame)
     Array3D,      // a 3D array of numbers [x][y][z]
     Image,        // height x width x channels (>= 3) numbers
+    Triples,      // n x 3 numbers, n >= 1 (a mesh's vertices or triangles)
     Object,       // a dict of kind `kind`
     ObjectList,   // a list of dicts of kind `kind`
     ClosureList,  // a list of closures; each one's "type" picks its kind

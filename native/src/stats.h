@@ -11,6 +11,7 @@ struct Stats {
     uint64_t lookups = 0;          // grid evaluations: one grid at one point (a vector read counts once)
     uint64_t shadow_lookups = 0;   // the part of `lookups` made by transmittance estimates
     uint64_t node_visits = 0;      // majorant cells entered by the traversal
+    uint64_t mesh_casts = 0;       // Embree ray casts against mesh domains (two at most per ray and mesh)
     uint64_t real_collisions = 0;  // tentative collisions accepted as real
     uint64_t null_collisions = 0;  // tentative collisions rejected (fictitious)
     uint64_t paths = 0;            // camera samples traced
@@ -25,6 +26,7 @@ struct Stats {
         lookups += o.lookups;
         shadow_lookups += o.shadow_lookups;
         node_visits += o.node_visits;
+        mesh_casts += o.mesh_casts;
         real_collisions += o.real_collisions;
         null_collisions += o.null_collisions;
         paths += o.paths;

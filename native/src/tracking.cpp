@@ -20,8 +20,37 @@ SegmentStream::SegmentStream(const std::vector<Volume>& vols, const Ray& ray, fl
         const VolumeRay r(v, ray);
         Track* tr = new (&tracks_[n_]) Track{&v, int(i), r, VolumeReader(v), MajorantWalker(v.maj(), r.o, r.d, tmin, tmax),
                                              0, 0, {}, true};
-        if (tr->walker.done()) tr->~Track();  // the ray misses its data: no track
+        if (!tr->walker.done() && v.boundary) {
+            casts_ += v.boundary->inside(ray.o, ray.d, tmin, tmax, tr->inside);
+        }
+        if (tr->walker.done() || (v.boundary && tr->inside.size() == 0)) tr->~Track();  // the ray misses it: no track
         else ++n_;
+    }
+}
+
+// The next piece of the track: the walker's next cell, or for a mesh domain the next
+// overlap of its cells with the stretches inside the mesh.
+bool SegmentStream::Track::next(Stats& stats) {
+    if (!vol->boundary) return walker.next(s0, s1, b, stats);
+    for (;;) {
+        if (stretch >= inside.size()) return false;
+        if (cell_used) {
+            if (!walker.next(c0, c1, cb, stats)) return false;
+            cell_used = false;
+        }
+        const Stretch& st = inside[stretch];
+        if (c1 <= st.t0) {  // the cell ends before the stretch
+            cell_used = true;
+            continue;
+        }
+        if (c0 >= st.t1) {  // the stretch ends before the cell
+            ++stretch;
+            continue;
+        }
+        s0 = std::max(c0, st.t0), s1 = std::min(c1, st.t1), b = cb;
+        if (c1 <= st.t1) cell_used = true;
+        else ++stretch;
+        return true;
     }
 }
 
@@ -30,11 +59,13 @@ SegmentStream::~SegmentStream() {
 }
 
 bool SegmentStream::next(Segment& seg, Stats& stats) {
+    stats.mesh_casts += uint64_t(casts_);
+    casts_ = 0;
     for (;;) {
         // Fetch a current segment for every track that needs one.
         float start = kInf;
         for (Track& tr : tracks()) {
-            while (tr.alive && tr.s1 <= t_) tr.alive = tr.walker.next(tr.s0, tr.s1, tr.b, stats);
+            while (tr.alive && tr.s1 <= t_) tr.alive = tr.next(stats);
             if (tr.alive) start = std::min(start, std::max(tr.s0, t_));
         }
         if (start == kInf) return false;

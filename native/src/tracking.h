@@ -114,8 +114,9 @@ public:
     SegmentStream(const SegmentStream&) = delete;
     SegmentStream& operator=(const SegmentStream&) = delete;
     bool next(Segment& seg, Stats& stats);
-    // One track that is not an emitter: its segments can be consumed without a Segment.
-    bool single() const { return n_ == 1 && !tracks_[0].vol->emits(); }
+    // One track that is not an emitter (nor cut by a mesh): its segments can be consumed
+    // without a Segment.
+    bool single() const { return n_ == 1 && !tracks_[0].vol->emits() && !tracks_[0].vol->boundary; }
     const Volume& single_volume() const { return *tracks_[0].vol; }
     int single_index() const { return tracks_[0].index; }
     // (single() only.) The next segment that quiet(t0, t1, bounds) does not consume: a
@@ -151,6 +152,17 @@ private:
         float s0, s1;
         DensityBounds b;
         bool alive;
+        // A mesh domain's stretches inside the mesh (the walker's cells are cut to them):
+        // the current stretch, and the walker's current cell and whether it is used up.
+        struct Stretch {
+            float t0, t1;
+        };
+        SmallVec<Stretch, 4> inside;
+        int stretch = 0;
+        float c0 = 0, c1 = 0;
+        DensityBounds cb;
+        bool cell_used = true;
+        bool next(Stats& stats);
     };
     // The tracks live in place (segments point into them): inline for a few volumes,
     // so that a ray costs no heap allocation, else in a heap block sized once.
@@ -166,6 +178,7 @@ private:
     };
     Range tracks() { return {tracks_, tracks_ + n_}; }
     float t_;
+    int casts_ = 0;  // mesh casts made by the constructor, counted at the first next()
 };
 
 // Per-channel reduction of a scalar quantity: one channel c, or the max (c < 0).

@@ -8,6 +8,7 @@
 #include <string>
 #include "grid.h"
 #include "majorant.h"
+#include "mesh_boundary.h"
 #include "progress.h"
 #include "vecmath.h"
 
@@ -76,6 +77,9 @@ struct Volume {
     std::string name;
     GridPtr grid;    // density (or an emitter's temperatures); null for a domain (`box`)
     IndexBox box;    // a domain's cells in its index space (nearest reads: 1 inside, 0 outside)
+    // A mesh domain: the medium is `box` (the mesh's bounding box) cut to the mesh's inside,
+    // which the segment stream finds along each ray. Null for grids and box domains.
+    std::shared_ptr<const MeshBoundary> boundary;
     std::shared_ptr<const Majorants> majorants;  // majorant / control structure (shared by equal volumes)
     Affine world_to_index, index_to_world;
     Coefficients coeff;

@@ -353,3 +353,39 @@ def test_viewport_loads_in_the_background_and_cancels_a_superseded_load():
     third = Loader.made[-1]
     ps.stop()
     assert third.cancelled and not ps.running
+
+
+def test_mesh_domains_in_the_engine(tmp_path):
+    """A cube with a volume material renders (and says that its surface shader is not rendered);
+    a plain surface mesh is not a volume; an empty mesh with a volume material says so."""
+    r = run_bpy_json(script(tmp_path, """
+        for ob in list(bpy.data.objects):
+            if ob.type == "VOLUME":
+                bpy.data.objects.remove(ob)
+        bpy.ops.mesh.primitive_cube_add(size=1.0)
+        fog = bpy.context.object
+        fog.name = "Fog"
+        mat = bpy.data.materials.new("FogMat")
+        tree = mat.node_tree
+        out = next(n for n in tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+        pv.inputs["Density"].default_value = 2.0
+        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])  # the surface (Principled BSDF) stays
+        fog.data.materials.append(mat)
+        bpy.ops.mesh.primitive_plane_add(size=4.0, location=(0, 0, -1))  # a surface mesh only
+        empty = bpy.data.objects.new("Hollow", bpy.data.meshes.new("Hollow"))
+        bpy.context.scene.collection.objects.link(empty)
+        empty.data.materials.append(mat)
+        raised = render()
+        result(raised=raised, reports=reports)
+    """))
+    msgs = [m for _, m in r["reports"]]
+    assert not r["raised"] and not errors_of(r), r
+    assert any("'FogMat'" in m and "'Fog'" in m and "surface shader" in m for m in msgs), msgs
+    assert any("'Hollow'" in m and "no faces" in m for m in msgs), msgs
+    assert not any("no visible volume" in m or "'Plane'" in m for m in msgs), msgs
+    img = read_exr(tmp_path / "f.exr")
+    assert np.isfinite(img).all()
+    # The fog cube stands out against the world (the centre differs from the corner).
+    h, w = img.shape[:2]
+    assert np.abs(img[h // 2, w // 2, :3] - img[0, 0, :3]).max() > 0.02, (img[h // 2, w // 2], img[0, 0])

@@ -6,6 +6,7 @@ conventions), so the core receives dicts, lists and file paths only.
 from .camera import export_camera, render_resolution
 from .common import ExportError, Warnings
 from .lights import export_lights
+from .meshes import MESH_TYPES, export_mesh_volume
 from .volumes import export_volumes
 from .world import export_world
 
@@ -33,6 +34,12 @@ def export_scene(depsgraph, settings, camera=True):
         if ob.type == "VOLUME":
             volume_objects += 1
             desc["volumes"].extend(export_volumes(inst, depsgraph, warnings))
+        elif ob.type in MESH_TYPES:
+            mesh_volume = export_mesh_volume(inst, warnings)
+            if mesh_volume is not False:
+                volume_objects += 1
+                if mesh_volume:
+                    desc["volumes"].append(mesh_volume)
         elif ob.type == "LIGHT":
             for kind, light in export_lights(inst, warnings):
                 desc[kind].append(light)

@@ -172,9 +172,18 @@ class _Graph:
                 "temperature": temperature, "temperature_grid": t_attr or "", "color_grid": color_attr or ""}
 
 
-def volume_shader(ob, warnings):
-    """(closures, requested grid names) for a volume object, or None when it renders nothing."""
-    mat = _material(ob)
+def material_has_volume(mat):
+    """Whether the material's output has a volume shader linked (what makes a mesh a volume in Cycles)."""
+    if mat.node_tree is None:
+        return False
+    out = _output_node(mat.node_tree, "ShaderNodeOutputMaterial")
+    return out is not None and out.inputs["Volume"].is_linked
+
+
+def volume_shader(ob, warnings, mat=None):
+    """(closures, requested grid names) for a volume object (or `mat` of a mesh domain), or None
+    when it renders nothing."""
+    mat = mat or _material(ob)
     if mat is None:
         return [dict(DEFAULT_PRINCIPLED)], ["density", "temperature"]
     tree = mat.node_tree
