@@ -49,6 +49,7 @@ void medium_at(const std::vector<Volume>& vols, Vec3 x, PointMedium& m, Stats& s
         if (v.emits()) continue;
         const Vec3 p = v.world_to_index.point(x);
         if (!v.maj().in_data(p)) continue;
+        if (v.boundary && !v.boundary->contains(x, stats.mesh_casts)) continue;  // in the mesh's box, not in it
         RGB mt, ms;
         read_coefficients(v, VolumeReader(v), p, mt, ms, stats);
         m.mu_t = clamp_rate(m.mu_t + mt);

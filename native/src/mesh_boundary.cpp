@@ -117,6 +117,20 @@ size_t MeshBoundary::bytes() const {
            tris_.size() / 3 * 64;
 }
 
+bool MeshBoundary::contains(Vec3 p, uint64_t& casts) const {
+    for (int a = 0; a < 3; ++a)
+        if (!(p[a] >= lo_[a] && p[a] <= hi_[a])) return false;
+    thread_local std::vector<Hit> hits;
+    hits.clear();
+    // Any direction: an irrational-looking one keeps it off the edges of axis-aligned meshes.
+    const Vec3 d = normalize(Vec3{0.5773f, 0.5776f, 0.5771f});
+    crossings(p, d, kInf, hits);
+    ++casts;
+    int winding = 0;
+    for (const Hit& h : hits) winding -= h.sign;
+    return winding != 0;
+}
+
 void MeshBoundary::crossings(Vec3 o, Vec3 d, float tfar, std::vector<Hit>& hits) const {
     CastContext c;
     rtcInitIntersectContext(&c.ctx);

@@ -29,6 +29,10 @@ public:
     template <class Out>
     int inside(Vec3 o, Vec3 d, float tmin, float tmax, Out& out) const;
 
+    // Whether p lies inside (one cast; false outside the mesh's box without one). `casts`
+    // counts the casts made.
+    bool contains(Vec3 p, uint64_t& casts) const;
+
     Vec3 lo() const { return lo_; }
     Vec3 hi() const { return hi_; }
     size_t triangles() const { return normals_.size(); }

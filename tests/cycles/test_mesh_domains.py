@@ -35,3 +35,23 @@ def test_torus_fog_matches_cycles(tmp_path):
     cycles = render_pair(blend, "cycles", tmp_path)[None]
     nimbus = render_pair(blend, "nimbus", tmp_path)[None]
     assert_agree(nimbus, cycles, "torus in haze")
+
+
+def test_point_light_in_a_fog_sphere_matches_cycles(tmp_path):
+    # Equiangular sampling (a local light) picks points along the ray's stretch through the
+    # mesh's box: those in the box's corners lie outside the sphere and must not scatter. The
+    # light sits in such a corner, outside the sphere, where equiangular points crowd.
+    blend = make_blend(tmp_path, """
+        bpy.ops.mesh.primitive_ico_sphere_add(radius=1.0, subdivisions=3)
+        bpy.context.object.data.materials.append(principled("Glow", 0.6, color=(0.9, 0.9, 0.9), anisotropy=0.2))
+        camera_sun_sky(scene)
+        scene.collection.objects.unlink(bpy.data.objects["Sun"])
+        lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+        lamp.data.energy = 30.0
+        lamp.data.shadow_soft_size = 0.25
+        lamp.location = (0.8, -0.6, 0.7)
+        scene.collection.objects.link(lamp)
+    """)
+    cycles = render_pair(blend, "cycles", tmp_path)[None]
+    nimbus = render_pair(blend, "nimbus", tmp_path)[None]
+    assert_agree(nimbus, cycles, "point light in a fog sphere")
