@@ -10,7 +10,8 @@ Equiangular::Equiangular(const Ray& ray, Vec3 c, float a, float b) : a_(a), b_(b
     const Vec3 foot = oc - ray.d * float(delta_);
     // A light on the ray's line: keep the density finite (the integrand is too, for a light of
     // any size; a true point on the line is an infinitely bright spot either way).
-    dist_ = std::max(double(length(foot)), 1e-6 * std::max(double(b) - double(a), 1e-3));
+    const double span = std::isfinite(b) ? double(b) - double(a) : std::abs(delta_ - double(a)) + 1.0;
+    dist_ = std::max(double(length(foot)), 1e-6 * std::max(span, 1e-3));
     th_a_ = std::atan((double(a) - delta_) / dist_);
     th_b_ = std::atan((double(b) - delta_) / dist_);
     valid_ = b > a && std::isfinite(th_a_) && std::isfinite(th_b_) && th_b_ > th_a_ && std::isfinite(dist_);
@@ -31,13 +32,17 @@ bool scattering_range(const std::vector<Volume>& vols, const Ray& ray, float tmi
     float lo = kInf, hi = -kInf;
     for (const Volume& v : vols) {
         if (v.emits() || !(v.maj().global().dmax > 0.0f)) continue;
+        if (v.everywhere) {  // the world volume: the whole ray (to infinity, for an equiangular point)
+            lo = std::min(lo, tmin), hi = std::max(hi, tmax);
+            continue;
+        }
         const VolumeRay r(v, ray);
-        float tn = tmin, tf = tmax;
+        float tn = tmin, tf = std::min(tmax, ray.clip);
         if (!v.maj().clip_to_data(r.o, r.d, tn, tf)) continue;
         lo = std::min(lo, tn);
         hi = std::max(hi, tf);
     }
-    if (!(lo < hi) || !std::isfinite(hi)) return false;
+    if (!(lo < hi)) return false;
     a = lo, b = hi;
     return true;
 }
@@ -48,7 +53,7 @@ void medium_at(const std::vector<Volume>& vols, Vec3 x, PointMedium& m, Stats& s
     for (const Volume& v : vols) {
         if (v.emits()) continue;
         const Vec3 p = v.world_to_index.point(x);
-        if (!v.maj().in_data(p)) continue;
+        if (!v.everywhere && !v.maj().in_data(p)) continue;
         if (v.boundary && !v.boundary->contains(x, stats.mesh_casts)) continue;  // in the mesh's box, not in it
         RGB mt, ms;
         read_coefficients(v, VolumeReader(v), p, mt, ms, stats);

@@ -106,6 +106,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
     ++stats.paths;
     float tmin, tmax;
     Ray ray = scene.camera.generate(u, v, tmin, tmax, &rng);
+    ray.clip = tmax;  // volume objects end at the clip end
 
     RGB w;
     const int c = path_channel(scene, rng, w);
@@ -125,6 +126,9 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         L[kEmission] += seen;
         L[kCombined] += seen;
     }
+    // The world volume runs on to the background (as in Cycles, where a ray that meets
+    // nothing is tracked through it to infinity).
+    if (scene.world_volume) tmax = kInf;
     const bool reservoir = scene.plan.reservoir;
     const bool equiangular = scene.plan.equiangular;
     PointMedium at;

@@ -43,9 +43,14 @@ struct LocalLight {
         }
     }
 
-    float spot_attenuation(Vec3 x) const {
+    // The spot's cone at x, seen from the light's centre.
+    float spot_attenuation(Vec3 x) const { return spot_attenuation_along(x - pos); }
+    // The cone along a ray leaving the light in direction `out` (any length): Cycles weighs
+    // each light sample by the direction of its own ray, from the point sampled on the disk
+    // or sphere, not from the centre (it differs near the cone's edge, by about (r / d)^2).
+    float spot_attenuation_along(Vec3 out) const {
         if (type != Spot) return 1.0f;
-        const Vec3 w = normalize(world_to_light.vector(x - pos));
+        const Vec3 w = normalize(world_to_light.vector(out));
         const float c = -w.z;
         if (!std::isfinite(spot_smooth)) return c > cos_half ? 1.0f : 0.0f;  // blend 0: a hard edge
         const float f = std::min(std::max((c - cos_half) * spot_smooth, 0.0f), 1.0f);
@@ -91,9 +96,9 @@ struct LocalLight {
         const float cdist = std::sqrt(c2);
         if (!(cdist > 0.0f)) return false;
         const Vec3 axis = d0 * (1.0f / cdist);
-        const float att = spot_attenuation(x);
-        if (!(att > 0.0f)) return false;
         if (!(radius > 0.0f)) {  // a point: intensity / d^2
+            const float att = spot_attenuation(x);
+            if (!(att > 0.0f)) return false;
             wl = axis;
             dist = cdist;
             weight = radiance * (att / c2);
@@ -106,6 +111,8 @@ struct LocalLight {
             // Distance to the sphere along wl (nearest intersection).
             const float b = dot(wl, d0), disc = b * b - (c2 - radius * radius);
             dist = b - std::sqrt(std::max(disc, 0.0f));
+            const float att = spot_attenuation_along(wl * -1.0f);
+            if (!(att > 0.0f)) return false;
             weight = radiance * (att * 2.0f * kPi * (1.0f - cos_max));
             return true;
         }
@@ -120,6 +127,8 @@ struct LocalLight {
         dist = std::sqrt(d2);
         if (!(dist > 0.0f)) return false;
         wl = d * (1.0f / dist);
+        const float att = spot_attenuation_along(wl * -1.0f);
+        if (!(att > 0.0f)) return false;
         const float cos_l = dot(axis, wl);
         weight = radiance * (att * cos_l * kPi * radius * radius / d2);
         return true;
@@ -157,7 +166,7 @@ struct LocalLight {
             if (dot(q, q) > radius * radius) return false;
         }
         if (!(t > 0.0f && t < tmax)) return false;
-        const float att = spot_attenuation(o);
+        const float att = spot_attenuation_along(d * -1.0f);  // (the camera ray's own direction, as Cycles)
         if (!(att > 0.0f)) return false;
         Le = radiance * att;
         return true;

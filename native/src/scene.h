@@ -90,6 +90,7 @@ struct Scene {
     std::vector<std::string> errors;  // one per volume left out (it could not be built), naming it and why
     bool chromatic = false;  // any volume with channel-dependent coefficients
     bool emissive = false;   // any emitter
+    bool world_volume = false;  // a medium fills all space: camera rays are tracked past the clip end
     double build_seconds = 0.0;  // majorant structures
     double load_seconds = 0.0;   // reading grids (files or arrays)
     // The scene as built, before its view (camera, settings) was applied: what

@@ -108,18 +108,17 @@ RGB clamp0(const RGB& c) { return RGB(std::max(c[0], 0.0f), std::max(c[1], 0.0f)
 
 bool finite(const RGB& c) { return std::isfinite(c[0]) && std::isfinite(c[1]) && std::isfinite(c[2]); }
 
-ShaderSpec parse_shader(const Obj& d, const std::string& density_grid, float k) {
+// `material`: the closures are one Principled Volume given as 'material' (its grid
+// defaults to density_grid); k: the object density factor.
+ShaderSpec parse_closures(const std::vector<Obj>& closures, bool material, const std::string& density_grid, float k) {
     ShaderSpec sh;
-    std::vector<Obj> closures;
-    if (d.has("shader")) closures = d.children("shader");
-    else closures.push_back(d.child("material"));
-    const bool material = !d.has("shader");
     for (const Obj& c : closures) {
         const std::string type = c.kind().name;
         const float w = float(c.number("weight")) * k;  // mix weight x object density factor
         if (!(w > 0.0f)) continue;
         if (type == "principled") {
-            const std::string grid = material && !c.has("grid") ? density_grid : c.str("grid");
+            // (The schema's default for 'grid' is in words: '' in a shader list.)
+            const std::string grid = c.has("grid") ? c.str("grid") : material ? density_grid : std::string();
             PrincipledVolume p;
             p.density = float(c.number("density")) * w;
             p.color = c.rgb("color");
@@ -165,6 +164,11 @@ ShaderSpec parse_shader(const Obj& d, const std::string& density_grid, float k) 
         }
     }
     return sh;
+}
+
+ShaderSpec parse_shader(const Obj& d, const std::string& density_grid, float k) {
+    if (d.has("shader")) return parse_closures(d.children("shader"), false, density_grid, k);
+    return parse_closures({d.child("material")}, true, density_grid, k);
 }
 
 // One volume object as described, before anything is loaded.
@@ -616,6 +620,26 @@ void parse_world(const Obj& w, Scene& scene) {
     if (!px.empty()) scene.environment = std::make_shared<const EnvironmentMap>(wd, h, std::move(px));
 }
 
+// The world's Volume output: closures without grids (Cycles supports no volume attributes in
+// the world), a homogeneous medium filling all space.
+ShaderSpec parse_world_volume(const Obj& w, Scene& scene) {
+    if (!w.has("volume")) return {};
+    ShaderSpec sh = parse_closures(w.children("volume"), false, "", 1.0f);
+    for (const MediumSpec& m : sh.media)
+        if (!m.grid.empty() || !m.colour_grid.empty())
+            throw SchemaError(w.at("volume") + ": the world volume reads grid '" +
+                              (m.grid.empty() ? m.colour_grid : m.grid) +
+                              "'; a world volume has no grids (Cycles supports no volume attributes in the world)");
+    if (!sh.blackbody.empty())
+        throw SchemaError(w.at("volume") + ": the world volume reads a temperature grid; a world volume has no grids");
+    if (!sh.domain_emission.is_zero()) {
+        scene.warnings.push_back("the world volume's emission is not rendered: Nimbus does not model an emitting "
+                                 "medium that fills all space (its scattering and absorption are rendered)");
+        sh.domain_emission = RGB(0.0f);
+    }
+    return sh;
+}
+
 }  // namespace
 
 void set_resolution(const Obj& d, Camera& cam) {
@@ -671,6 +695,7 @@ std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress_in
         scene->suns.push_back(sun);
     }
     for (const Obj& l : d.children("lights")) scene->lights.push_back(parse_light(l));
+    const ShaderSpec world_volume = parse_world_volume(d.child("world"), *scene);
 
     std::vector<VolumeDesc> descs;
     {
@@ -699,6 +724,19 @@ std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress_in
             scene->errors.push_back(msg.compare(0, prefix.size(), prefix) == 0 ? msg : prefix + ": " + msg);
         }
         for (std::string& w : warnings) scene->warnings.push_back(std::move(w));
+    }
+    for (size_t i = 0; i < world_volume.media.size(); ++i) {
+        const MediumSpec& m = world_volume.media[i];
+        Volume vol;
+        vol.name = world_volume.media.size() > 1 ? "world volume [" + std::to_string(i + 1) + "]" : "world volume";
+        vol.everywhere = true;
+        for (int a = 0; a < 3; ++a) vol.box.lo[a] = vol.box.hi[a] = 0;
+        vol.coeff = m.coeff;
+        if (!finite(vol.coeff.sigma_t) || !finite(vol.coeff.sigma_s) || vol.coeff.sigma_t.max() > float(kMaxExtinction))
+            throw SchemaError("world.volume: its extinction overflows (density too large)");
+        finalize_volume(vol, Affine(), st.octree_depth, st.octree_visit_cost, tuning_of(st.method), majorants, &progress);
+        scene->volumes.push_back(std::move(vol));
+        scene->world_volume = true;
     }
     progress.set(1.0, "planning");
     for (const Volume& v : scene->volumes) {

@@ -174,6 +174,8 @@ std::vector<KindSpec> make_schema() {
         colour("color", 0, 0, 0, "constant background radiance"),
         key("environment", KeyType::Image, "height x width x 3 (or 4) radiance, bottom row first; replaces color"),
         num("strength", 1, -big, big, "multiplies the environment map"),
+        object("volume", KeyType::ClosureList, "",
+               "the world's Volume output: closures without grids, a homogeneous medium filling all space"),
     }});
     s.push_back({"sun", "A distant light (Cycles' sun).", {
         text("name", "", "for messages"),

@@ -18,12 +18,20 @@ SegmentStream::SegmentStream(const std::vector<Volume>& vols, const Ray& ray, fl
         const Volume& v = vols[i];
         if (v.emits() && !emitters) continue;
         const VolumeRay r(v, ray);
-        Track* tr = new (&tracks_[n_]) Track{&v, int(i), r, VolumeReader(v), MajorantWalker(v.maj(), r.o, r.d, tmin, tmax),
+        // Volume objects end at the ray's clip; the world volume goes on (to kWorldEnd).
+        const float end = v.everywhere ? std::min(tmax, kWorldEnd) : std::min(tmax, ray.clip);
+        if (!(end > tmin)) continue;
+        Track* tr = new (&tracks_[n_]) Track{&v, int(i), r, VolumeReader(v), MajorantWalker(v.maj(), r.o, r.d, tmin, end),
                                              0, 0, {}, true};
-        if (!tr->walker.done() && v.boundary) {
-            casts_ += v.boundary->inside(ray.o, ray.d, tmin, tmax, tr->inside);
+        bool keep;
+        if (v.everywhere) {  // one piece, the whole ray
+            tr->c0 = tmin, tr->c1 = end, tr->cb = DensityBounds{1.0f, 1.0f}, tr->cell_used = false;  // density 1
+            keep = true;
+        } else {
+            if (!tr->walker.done() && v.boundary) casts_ += v.boundary->inside(ray.o, ray.d, tmin, end, tr->inside);
+            keep = !tr->walker.done() && (!v.boundary || tr->inside.size() > 0);
         }
-        if (tr->walker.done() || (v.boundary && tr->inside.size() == 0)) tr->~Track();  // the ray misses it: no track
+        if (!keep) tr->~Track();  // the ray misses it: no track
         else ++n_;
     }
 }
@@ -31,6 +39,11 @@ SegmentStream::SegmentStream(const std::vector<Volume>& vols, const Ray& ray, fl
 // The next piece of the track: the walker's next cell, or for a mesh domain the next
 // overlap of its cells with the stretches inside the mesh.
 bool SegmentStream::Track::next(Stats& stats) {
+    if (vol->everywhere) {
+        if (cell_used) return false;
+        s0 = c0, s1 = c1, b = cb, cell_used = true;
+        return true;
+    }
     if (!vol->boundary) return walker.next(s0, s1, b, stats);
     for (;;) {
         if (stretch >= inside.size()) return false;

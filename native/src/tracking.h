@@ -19,7 +19,11 @@ namespace nimbus {
 
 struct Ray {
     Vec3 o, d;  // d is unit length in world space; t is world distance
+    // Volume objects are seen up to here (a camera ray's clip end); the world volume beyond,
+    // as Cycles tracks it to the background.
+    float clip = kInf;
 };
+
 
 // A ray expressed in one volume's index coordinates (t is still world distance).
 struct VolumeRay {
@@ -116,7 +120,9 @@ public:
     bool next(Segment& seg, Stats& stats);
     // One track that is not an emitter (nor cut by a mesh): its segments can be consumed
     // without a Segment.
-    bool single() const { return n_ == 1 && !tracks_[0].vol->emits() && !tracks_[0].vol->boundary; }
+    bool single() const {
+        return n_ == 1 && !tracks_[0].vol->emits() && !tracks_[0].vol->boundary && !tracks_[0].vol->everywhere;
+    }
     const Volume& single_volume() const { return *tracks_[0].vol; }
     int single_index() const { return tracks_[0].index; }
     // (single() only.) The next segment that quiet(t0, t1, bounds) does not consume: a
@@ -247,7 +253,7 @@ inline void read_coefficients(const Volume& v, const VolumeReader& rd, Vec3 p, R
         ++stats.lookups;
     }
     const float d = rd.density(p);
-    ++stats.lookups;
+    if (!v.homogeneous()) ++stats.lookups;  // (a mesh domain's or the world's value is known: no grid read)
     mu_t = clamp_rate(st * d), mu_s = clamp_rate(ss * d);
 }
 

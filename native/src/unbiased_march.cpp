@@ -15,7 +15,8 @@ namespace {
 
 struct Piece {
     double t0, t1;
-    RGB ctl;  // the control's extinction along the piece
+    RGB ctl;    // the control's extinction along the piece
+    RGB exact;  // the part of it from homogeneous volumes (mesh domains, the world), left out of the comb's reads
     float r;  // the residual majorant (tracked channel, or the largest): the comb's density
 };
 
@@ -40,13 +41,14 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
         SegmentStream stream(vols, ray, tmin, tmax);
         Segment seg;
         while (stream.next(seg, stats)) {
-            RGB ctl(0.0f), bound(0.0f);
+            RGB ctl(0.0f), bound(0.0f), exact(0.0f);
             for (int i = 0; i < seg.size(); ++i) {
                 const Segment::Part& p = seg.part[i];
                 if (p.vol->emits()) continue;
                 // A colour grid varies the coefficients: no control there (coeff bounds them).
                 const float base = p.vol->colored() ? 0.0f : p.b.dmin;
                 ctl += p.vol->coeff.sigma_t * base;
+                if (p.vol->homogeneous()) exact += p.vol->coeff.sigma_t * base;
                 bound += p.vol->coeff.sigma_t * (p.b.dmax - base);
             }
             ctl = clamp_rate(ctl);
@@ -54,7 +56,7 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
             tau_c += ctl * float(len);
             const float r = std::min(reduce_max(clamp_rate(bound), c), kMaxRate);
             if (r > 0.0f && len > 0.0) {
-                pieces.push_back({double(seg.t0), double(seg.t1), ctl, r});
+                pieces.push_back({double(seg.t0), double(seg.t1), ctl, clamp_rate(exact), r});
                 R += double(r) * len;
             }
         }
@@ -76,7 +78,9 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
     std::vector<PointReader> readers;
     readers.reserve(vols.size());
     for (const Volume& v : vols)
-        if (!v.emits()) readers.push_back({&v, VolumeRay(v, ray), VolumeReader(v)});
+        // (Homogeneous volumes are all control, known per piece: a read at a point of their box
+        // outside their mesh would count them where they are not.)
+        if (!v.emits() && !v.homogeneous()) readers.push_back({&v, VolumeRay(v, ray), VolumeReader(v)});
     auto mu_t_at = [&](double t) {
         RGB mu(0.0f);
         for (const PointReader& pr : readers) {
@@ -106,7 +110,7 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
             }
             const Piece& pc = pieces[i];
             const double t = std::min(pc.t0 + (s - cum) / double(pc.r), pc.t1);
-            const RGB x = (mu_t_at(t) - pc.ctl) * float(1.0 / double(pc.r));
+            const RGB x = (mu_t_at(t) + pc.exact - pc.ctl) * float(1.0 / double(pc.r));
             sum += x;
             const double v = double(reduce_max(x, c));
             s1 += v, s2 += v * v;

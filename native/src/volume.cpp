@@ -215,6 +215,10 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
         v.mean_chord = half_surface > 0.0 && vol > 0.0 ? float(2.0 * vol / half_surface) : v.voxel_length;
         const double mean_max = box > 0.0 ? v.majorants->sum_max_volume() / box : 0.0;
         v.depth_across = double(v.coeff.sigma_t.max()) * mean_max * double(v.mean_chord);
+        if (v.everywhere) {  // no chord: rays run through it to infinity
+            v.mean_chord = kWorldEnd;
+            v.depth_across = v.coeff.sigma_t.max() > 0.0f ? double(kInf) : 0.0;
+        }
     }
     // The emission at the grid's largest value (a domain's 1), for rate_at.
     if (v.emits()) v.emitter.peak = v.emitter.at(v.majorants->global().dmax).max_abs();

@@ -73,6 +73,11 @@ struct Emitter {
     static constexpr float kMinShare = 1.0f / 1024.0f;
 };
 
+// Where the world volume's stretch of a ray to infinity ends: far enough that nothing passes
+// (any extinction > 1e-28 per unit is opaque over it), finite so that a channel without
+// extinction gives 0 x length = 0. Also the world volume's mean chord.
+constexpr float kWorldEnd = 1e30f;
+
 struct Volume {
     std::string name;
     GridPtr grid;    // density (or an emitter's temperatures); null for a domain (`box`)
@@ -80,6 +85,9 @@ struct Volume {
     // A mesh domain: the medium is `box` (the mesh's bounding box) cut to the mesh's inside,
     // which the segment stream finds along each ray. Null for grids and box domains.
     std::shared_ptr<const MeshBoundary> boundary;
+    // The world volume (the world's Volume output): fills all space; its box (one voxel of one
+    // world unit) and majorants are placeholders with its value.
+    bool everywhere = false;
     std::shared_ptr<const Majorants> majorants;  // majorant / control structure (shared by equal volumes)
     Affine world_to_index, index_to_world;
     Coefficients coeff;
@@ -94,6 +102,9 @@ struct Volume {
     double build_seconds = 0.0;
 
     bool nearest() const { return !grid; }
+    // One value wherever the medium is, with exact bounds (all control): a mesh domain or the
+    // world volume. Reads at arbitrary points must test the mesh (or need none).
+    bool homogeneous() const { return boundary || everywhere; }
     bool emits() const { return emitter.kind != Emitter::None; }
     const Majorants& maj() const { return *majorants; }
     // Principled Volume's Color Attribute: scattering and absorption per unit density
@@ -109,7 +120,7 @@ struct Volume {
     float colour_scale = 1.0f;  // d
     bool colored() const { return colour != nullptr; }
     bool in_box(Vec3 p) const {
-        return p.x >= float(box.lo[0]) && p.x < float(box.hi[0] + 1) && p.y >= float(box.lo[1]) &&
+        return everywhere || p.x >= float(box.lo[0]) && p.x < float(box.hi[0] + 1) && p.y >= float(box.lo[1]) &&
                p.y < float(box.hi[1] + 1) && p.z >= float(box.lo[2]) && p.z < float(box.hi[2] + 1);
     }
 };

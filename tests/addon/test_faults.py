@@ -389,3 +389,29 @@ def test_mesh_domains_in_the_engine(tmp_path):
     # The fog cube stands out against the world (the centre differs from the corner).
     h, w = img.shape[:2]
     assert np.abs(img[h // 2, w // 2, :3] - img[0, 0, :3]).max() > 0.02, (img[h // 2, w // 2], img[0, 0])
+
+
+def test_world_volume_in_the_engine(tmp_path):
+    """A World Volume alone is a volume (no 'no visible volume' message), and a point light in
+    it renders."""
+    r = run_bpy_json(script(tmp_path, """
+        for ob in list(bpy.data.objects):
+            if ob.type == "VOLUME":
+                bpy.data.objects.remove(ob)
+        world = bpy.context.scene.world
+        tree = world.node_tree
+        out = next(n for n in tree.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+        pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+        pv.inputs["Density"].default_value = 0.2
+        tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+        lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+        lamp.data.energy = 200.0
+        bpy.context.scene.collection.objects.link(lamp)
+        raised = render()
+        result(raised=raised, reports=reports)
+    """))
+    msgs = [m for _, m in r["reports"]]
+    assert not r["raised"] and not errors_of(r), r
+    assert not any("no visible volume" in m for m in msgs), msgs
+    img = read_exr(tmp_path / "f.exr")
+    assert np.isfinite(img).all() and img[..., :3].max() > 0.01

@@ -65,17 +65,17 @@ def make_blend(tmp_path, body):
     return blend
 
 
-def render_pair(blend, engine, tmp_path, frames=None):
+def render_pair(blend, engine, tmp_path, frames=None, spp=SPP):
     """Two renders with independent seeds: {frame: (mean image, per-pixel variance of the mean)}."""
     imgs = {}
     for seed in SEEDS:
         out = tmp_path / f"{engine}_{seed}.exr"
-        args = [blend, "--engine", engine, "--spp", SPP, "--max-bounces", BOUNCES, "--seed", seed,
+        args = [blend, "--engine", engine, "--spp", spp, "--max-bounces", BOUNCES, "--seed", seed,
                 "--threads", 2, "--out", out]
         if frames:
             args += ["--frames", frames]
         s = summary(render_cli(*args))
-        assert int(s["spp"]) == SPP
+        assert int(s["spp"]) == spp
         if frames:
             first, _, last = frames.partition("-")
             for f in range(int(first), int(last or first) + 1):

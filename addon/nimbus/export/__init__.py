@@ -43,6 +43,6 @@ def export_scene(depsgraph, settings, camera=True):
         elif ob.type == "LIGHT":
             for kind, light in export_lights(inst, warnings):
                 desc[kind].append(light)
-    if not volume_objects:  # (volumes that render nothing have said why)
+    if not volume_objects and "volume" not in desc["world"]:  # (volumes that render nothing have said why)
         warnings.add("the scene has no visible volume objects; Nimbus renders volumes only")
     return desc, list(warnings)  # [(severity, message)]

@@ -33,12 +33,12 @@ def _source(link):
 
 
 class _Graph:
-    def __init__(self, mat, ob, warnings):
-        self.mat, self.ob, self.warnings = mat, ob, warnings
+    def __init__(self, mat, ob, warnings, label="material"):
+        self.mat, self.ob, self.warnings, self.label = mat, ob, warnings, label
         self.requested = []  # grid names the shader requests (Cycles loads those, they make the domain)
 
     def warn(self, msg):
-        self.warnings.add(f"material '{self.mat.name}': {msg}")
+        self.warnings.add(f"{self.label} '{self.mat.name}': {msg}")
 
     def request(self, name):
         if name and name not in self.requested:

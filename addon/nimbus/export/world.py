@@ -1,5 +1,6 @@
 """World: a constant background (Background node colour x strength), or an
-equirectangular Environment Texture feeding the Background colour."""
+equirectangular Environment Texture feeding the Background colour; and the World's
+Volume output, a homogeneous medium filling all space."""
 import numpy as np
 
 from .common import rgb
@@ -14,6 +15,32 @@ def _output_node(tree, kind):
 
 
 def export_world(scene, warnings):
+    out = _background(scene, warnings)
+    volume = _world_volume(scene.world, warnings)
+    if volume:
+        out["volume"] = volume
+    return out
+
+
+def _world_volume(world, warnings):
+    """The closures of the World Output's Volume input, without grids (Cycles reads no volume
+    attributes in the world), or None."""
+    if world is None or world.node_tree is None:
+        return None
+    out = _output_node(world.node_tree, "ShaderNodeOutputWorld")
+    if out is None or "Volume" not in out.inputs or not out.inputs["Volume"].is_linked:
+        return None
+    from .materials import _Graph, _source  # (materials imports this module)
+    graph = _Graph(world, None, warnings, label="world")
+    closures = graph.closures(_source(out.inputs["Volume"].links[0])[0], 1.0)
+    for c in closures:
+        for key in ("grid", "temperature_grid", "color_grid"):
+            if key in c:
+                c[key] = ""
+    return closures or None
+
+
+def _background(scene, warnings):
     world = scene.world
     if world is None:
         return {"color": (0.0, 0.0, 0.0)}
