@@ -65,12 +65,13 @@ def summary(proc):
     return dict(kv.split("=", 1) for kv in last[len("nimbus: "):].split())
 
 
-def read_exr(path):
+def read_exr(path, alpha=False):
+    """RGB (or with alpha=True RGBA) as float64, rows top-down."""
     import OpenEXR
     with OpenEXR.File(str(path)) as f:
         ch = f.parts[0].channels
         px = ch["RGBA"].pixels if "RGBA" in ch else ch["RGB"].pixels
-        return np.array(px[..., :3], dtype=np.float64)
+        return np.array(px[..., :4] if alpha else px[..., :3], dtype=np.float64)
 
 
 @pytest.fixture(scope="session")

@@ -41,6 +41,7 @@ def render_settings(scene):
         "seed": s.seed,
         "sample_offset": s.sample_offset,
         "denoising_passes": wants_denoising_passes(s),
+        "film_transparent": bool(r.film_transparent),
         "adaptive_threshold": s.adaptive_threshold if s.use_adaptive_sampling else 0.0,
         "adaptive_min_samples": s.adaptive_min_samples,
         "method": s.method,

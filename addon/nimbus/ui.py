@@ -96,9 +96,30 @@ def _compatible_panels():
 _added = []
 
 
+class NIMBUS_PT_film(bpy.types.Panel):
+    """Blender's Film > Transparent (Cycles' panel is not shown for Nimbus): the background seen
+    straight through the volumes becomes alpha 0, as surfaces without a volume material always are."""
+    bl_label = "Film"
+    bl_parent_id = "NIMBUS_PT_sampling"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "render"
+    bl_options = {"DEFAULT_CLOSED"}
+    COMPAT_ENGINES = {ENGINE}
+
+    @classmethod
+    def poll(cls, context):
+        return context.engine in cls.COMPAT_ENGINES
+
+    def draw(self, context):
+        self.layout.use_property_split = True
+        self.layout.prop(context.scene.render, "film_transparent", text="Transparent")
+
+
 def register():
     bpy.utils.register_class(NIMBUS_PT_sampling)
     bpy.utils.register_class(NIMBUS_PT_farm)
+    bpy.utils.register_class(NIMBUS_PT_film)
     for panel in _compatible_panels():
         panel.COMPAT_ENGINES.add(ENGINE)
         _added.append(panel)
@@ -108,5 +129,6 @@ def unregister():
     for panel in _added:
         panel.COMPAT_ENGINES.discard(ENGINE)
     _added.clear()
+    bpy.utils.unregister_class(NIMBUS_PT_film)
     bpy.utils.unregister_class(NIMBUS_PT_farm)
     bpy.utils.unregister_class(NIMBUS_PT_sampling)

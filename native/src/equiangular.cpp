@@ -1,4 +1,5 @@
 #include "equiangular.h"
+#include "integrator.h"
 #include <cmath>
 #include "phase.h"
 
@@ -97,8 +98,7 @@ RGB equiangular_direct(const Scene& scene, const Ray& ray, float tmin, float a, 
     const RGB T_seg =
         transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, tmin, t, c, rng, stats);
     if (T_seg.is_zero()) return RGB(0.0f);
-    const RGB T_light = transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, Ray{x, wl}, 0.0f,
-                                      dist, c, rng, stats);
+    const RGB T_light = visibility(scene, Ray{x, wl}, 0.0f, dist, c, rng, stats);
     return f * T_seg * T_light;
 }
 

@@ -5,9 +5,23 @@
 namespace nimbus {
 namespace {
 
-RGB shadow(const Scene& scene, const Ray& ray, int c, Rng& rng, Stats& stats) {
+// The nearest holdout surface along the ray in [tmin, tmax], or kInf.
+float surface_hit(const Scene& scene, const Ray& ray, float tmin, float tmax, Stats& stats) {
+    return scene.occluders ? scene.occluders->first_hit(ray.o, ray.d, tmin, tmax, stats.mesh_casts) : kInf;
+}
+
+}  // namespace
+
+RGB visibility(const Scene& scene, const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats) {
+    if (surface_hit(scene, ray, tmin, tmax, stats) < kInf) return RGB(0.0f);  // surfaces block light
     const Settings& st = scene.settings;
-    return transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, 0.0f, kInf, c, rng, stats);
+    return transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, tmin, tmax, c, rng, stats);
+}
+
+namespace {
+
+RGB shadow(const Scene& scene, const Ray& ray, int c, Rng& rng, Stats& stats) {
+    return visibility(scene, ray, 0.0f, kInf, c, rng, stats);
 }
 
 // Light arriving at x from the suns, the local lights and the world, seen through the medium,
@@ -53,8 +67,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
                                                mis->t, mis->q)
                             : 1.0f;
         if (!(f > 0.0f)) continue;
-        L += weight * transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, Ray{x, wl}, 0.0f,
-                                    dist, c, rng, stats) *
+        L += weight * visibility(scene, Ray{x, wl}, 0.0f, dist, c, rng, stats) *
              (hg_eval(dot(wi, wl), g) * light.volume_factor * f);
     }
     if (const EnvironmentMap* env = scene.environment.get()) {
@@ -106,7 +119,12 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
     ++stats.paths;
     float tmin, tmax;
     Ray ray = scene.camera.generate(u, v, tmin, tmax, &rng);
-    ray.clip = tmax;  // volume objects end at the clip end
+    // A holdout surface between the clipping planes ends the ray; volume objects end at the
+    // clip end (or the surface), the world volume at the surface.
+    const float hit = surface_hit(scene, ray, tmin, tmax, stats);
+    const bool holdout = hit < kInf;
+    if (holdout) tmax = hit;
+    ray.clip = tmax;
 
     RGB w;
     const int c = path_channel(scene, rng, w);
@@ -128,7 +146,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
     }
     // The world volume runs on to the background (as in Cycles, where a ray that meets
     // nothing is tracked through it to infinity).
-    if (scene.world_volume) tmax = kInf;
+    if (scene.world_volume && !holdout) tmax = kInf;
     const bool reservoir = scene.plan.reservoir;
     const bool equiangular = scene.plan.equiangular;
     PointMedium at;
@@ -177,7 +195,11 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
             L[kDenoisingNormal] = RGB(0.0f, 0.0f, -1.0f);  // camera space, towards the viewer
         }
         // Rays leaving a scattering vertex were already counted by NEE.
-        if (vertex == 1 && !through.is_zero()) L[kCombined] += through * escaped_radiance(scene, ray.d);
+        if (vertex == 1 && !through.is_zero()) {
+            // A holdout surface, or with Film Transparent the background: transparency, no colour.
+            if (holdout || scene.settings.film_transparent) out.transparent += (through[0] + through[1] + through[2]) / 3.0f;
+            else L[kCombined] += through * escaped_radiance(scene, ray.d);
+        }
         if (!scatters) break;
         ++stats.scatter_events;
         const Volume& vol = scene.volumes[volume];
@@ -203,7 +225,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         rng.dims2(u1, u2);
         ray = Ray{x, hg_sample(ray.d, vol.coeff.g, u1, u2)};
         tmin = 0.0f;
-        tmax = kInf;
+        tmax = surface_hit(scene, ray, 0.0f, kInf, stats);  // a surface ends the path (black: it does not shade)
     }
     return out;
 }

@@ -16,6 +16,10 @@ enum Pass { kCombined = 0, kVolumeDirect, kVolumeIndirect, kEmission, kDenoising
 constexpr int kLightPassCount = kDenoisingAlbedo;
 struct PathSample {
     RGB L[kPassCount];
+    // What the camera ray sees straight through the media of a holdout surface or, with Film
+    // Transparent, of the background: the average of its weight there (Cycles' "transparent");
+    // the pixel's alpha is 1 - its mean.
+    float transparent = 0.0f;
 };
 
 // The channel a camera path tracks and its starting weight. Model no more than the
@@ -24,6 +28,10 @@ struct PathSample {
 // 3: delta tracking's baseline) or all three at once with per-channel weights
 // (spectral tracking, -1).
 int path_channel(const Scene& scene, Rng& rng, RGB& w);
+
+// Transmittance over [tmin, tmax] of the ray (the plan's shadow estimator), 0 where a
+// holdout surface lies in between: surfaces block light.
+RGB visibility(const Scene& scene, const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats);
 
 // Radiance estimate of one camera sample through (u, v) on the image plane.
 // If `cancel` is given and becomes true, the path stops at its next vertex (the

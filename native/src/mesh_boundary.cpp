@@ -53,7 +53,7 @@ struct MeshBoundary::Embree {
     }
 };
 
-MeshBoundary::MeshBoundary(std::vector<float> vertices, std::vector<uint32_t> triangles)
+MeshBoundary::MeshBoundary(std::vector<float> vertices, std::vector<uint32_t> triangles, Role role)
     : verts_(std::move(vertices)), tris_(std::move(triangles)) {
     const size_t nv = verts_.size() / 3, nt = tris_.size() / 3;
     if (verts_.size() % 3 || tris_.size() % 3) throw std::runtime_error("mesh arrays must hold triples");
@@ -78,7 +78,7 @@ MeshBoundary::MeshBoundary(std::vector<float> vertices, std::vector<uint32_t> tr
         normals_[f] = cross(b - a, c - a);
         for (const Vec3& p : {a, b, c})
             for (int k = 0; k < 3; ++k) lo_[k] = std::min(lo_[k], p[k]), hi_[k] = std::max(hi_[k], p[k]);
-        if (t[0] == t[1] || t[1] == t[2] || t[0] == t[2]) continue;
+        if (role == Role::Occluders || t[0] == t[1] || t[1] == t[2] || t[0] == t[2]) continue;
         for (int e = 0; e < 3; ++e) ++directed[uint64_t(t[e]) << 32 | t[(e + 1) % 3]];
     }
     for (const auto& [key, n] : directed) {
@@ -101,7 +101,7 @@ MeshBoundary::MeshBoundary(std::vector<float> vertices, std::vector<uint32_t> tr
                                3 * sizeof(float), nv);
     rtcSetSharedGeometryBuffer(geom, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, tris_.data(), 0,
                                3 * sizeof(uint32_t), nt);
-    rtcSetGeometryIntersectFilterFunction(geom, record);
+    if (role == Role::Domain) rtcSetGeometryIntersectFilterFunction(geom, record);  // every crossing
     rtcCommitGeometry(geom);
     rtcAttachGeometry(rtc_->scene, geom);
     rtcReleaseGeometry(geom);
@@ -115,6 +115,26 @@ size_t MeshBoundary::bytes() const {
     // Embree's BVH is not counted by Embree itself; about 1.5x the triangles' own bytes.
     return verts_.size() * sizeof(float) + tris_.size() * sizeof(uint32_t) + normals_.size() * sizeof(Vec3) +
            tris_.size() / 3 * 64;
+}
+
+float MeshBoundary::first_hit(Vec3 o, Vec3 d, float tmin, float tmax, uint64_t& casts) const {
+    if (!(tmax > tmin)) return kInf;
+    RTCIntersectContext ctx;
+    rtcInitIntersectContext(&ctx);
+    RTCRayHit rh;
+    rh.ray.org_x = o.x, rh.ray.org_y = o.y, rh.ray.org_z = o.z;
+    rh.ray.dir_x = d.x, rh.ray.dir_y = d.y, rh.ray.dir_z = d.z;
+    rh.ray.tnear = std::max(tmin, 0.0f);
+    rh.ray.tfar = tmax;
+    rh.ray.time = 0.0f;
+    rh.ray.mask = ~0u;
+    rh.ray.id = 0;
+    rh.ray.flags = 0;
+    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    rtcIntersect1(rtc_->scene, &ctx, &rh);
+    ++casts;
+    return rh.hit.geomID == RTC_INVALID_GEOMETRY_ID ? kInf : rh.ray.tfar;
 }
 
 bool MeshBoundary::contains(Vec3 p, uint64_t& casts) const {

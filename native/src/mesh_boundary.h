@@ -1,7 +1,9 @@
-// A mesh domain: the closed triangle mesh that bounds a medium, as Cycles bounds the
-// volume of a mesh object with a volume material. Rays find their stretches inside it
-// with Embree (every crossing of the ray, by an intersection filter), and the
-// segment stream clips the medium's cells to those stretches (tracking.cpp).
+// Triangle meshes through Embree, in two roles. A mesh domain: the closed mesh that bounds
+// a medium, as Cycles bounds the volume of a mesh object with a volume material; rays find
+// their stretches inside it (every crossing of the ray, by an intersection filter), and
+// the segment stream clips the medium's cells to those stretches (tracking.cpp). Occluders:
+// the scene's surfaces without a volume material, which Nimbus does not shade: they end
+// rays and block light (black holdouts, integrator.cpp).
 #pragma once
 #include <algorithm>
 #include <cstdint>
@@ -18,7 +20,8 @@ public:
     // Vertices (x, y, z per vertex, world space) and triangles (three vertex indices each,
     // counter-clockwise seen from outside, as Blender orders its faces). Throws with a
     // message for indices out of range, non-finite vertices or no triangles.
-    MeshBoundary(std::vector<float> vertices, std::vector<uint32_t> triangles);
+    enum class Role { Domain, Occluders };
+    MeshBoundary(std::vector<float> vertices, std::vector<uint32_t> triangles, Role role = Role::Domain);
     ~MeshBoundary();
     MeshBoundary(const MeshBoundary&) = delete;
     MeshBoundary& operator=(const MeshBoundary&) = delete;
@@ -28,6 +31,10 @@ public:
     // Appends (t0, t1) pairs to `out`; returns the number of Embree ray casts it made.
     template <class Out>
     int inside(Vec3 o, Vec3 d, float tmin, float tmax, Out& out) const;
+
+    // (Occluders.) The nearest face the ray o + t d meets with t in [tmin, tmax], or kInf;
+    // one cast, counted in `casts`.
+    float first_hit(Vec3 o, Vec3 d, float tmin, float tmax, uint64_t& casts) const;
 
     // Whether p lies inside (one cast; false outside the mesh's box without one). `casts`
     // counts the casts made.

@@ -62,6 +62,7 @@ struct Settings {
     bool sobol = false;           // structured dimensions from Owen-scrambled Sobol (rng.h)
     ScatterChoice scatter = ScatterChoice::Auto;  // scatter vertices: free path, or reservoir per segment
     bool equiangular = true;      // local lights: also equiangular points, MIS with the free path (equiangular.h)
+    bool film_transparent = false;  // Cycles' Film > Transparent: the background seen straight through is alpha 0
 };
 
 // What the renderer actually runs, resolved from the settings and the scene
@@ -91,6 +92,9 @@ struct Scene {
     bool chromatic = false;  // any volume with channel-dependent coefficients
     bool emissive = false;   // any emitter
     bool world_volume = false;  // a medium fills all space: camera rays are tracked past the clip end
+    // Surfaces without a volume material, as black holdouts: they end rays, block light and
+    // make what a camera ray sees through to them transparent (null: none).
+    std::shared_ptr<const MeshBoundary> occluders;
     double build_seconds = 0.0;  // majorant structures
     double load_seconds = 0.0;   // reading grids (files or arrays)
     // The scene as built, before its view (camera, settings) was applied: what

@@ -41,6 +41,7 @@ Settings parse_settings(const Obj& d) {
     s.adaptive_min_samples = int(d.integer("adaptive_min_samples"));
     s.light_passes = d.flag("light_passes");
     s.denoising_passes = d.flag("denoising_passes");
+    s.film_transparent = d.flag("film_transparent");
     s.reuse_structures = d.flag("reuse_structures");
     s.max_bounces = int(d.integer("max_bounces"));
     s.seed = uint64_t(d.integer("seed"));
@@ -620,6 +621,30 @@ void parse_world(const Obj& w, Scene& scene) {
     if (!px.empty()) scene.environment = std::make_shared<const EnvironmentMap>(wd, h, std::move(px));
 }
 
+// Every holdout surface in one Embree scene (world space): indices checked as a mesh domain's.
+void parse_holdouts(const Obj& d, Scene& scene) {
+    std::vector<float> verts;
+    std::vector<uint32_t> tris;
+    for (const Obj& h : d.children("holdouts")) {
+        const ArrayView v = h.array("vertices"), t = h.array("triangles");
+        if (v.shape[0] > (int64_t(1) << 24))
+            throw SchemaError(h.at("vertices") + ": more than 2^24 vertices (indices travel as float32)");
+        const uint32_t base = uint32_t(verts.size() / 3);
+        for (size_t i = 0; i < t.size(); ++i) {
+            const float x = t.data[i];
+            if (!(x >= 0.0f) || x != std::floor(x) || x >= float(v.shape[0]))
+                throw SchemaError(h.at("triangles") + ": row " + std::to_string(i / 3) + " holds " + std::to_string(x) +
+                                  ", not a vertex index (0 .. " + std::to_string(v.shape[0] - 1) + ")");
+            tris.push_back(base + uint32_t(x));
+        }
+        verts.insert(verts.end(), v.data, v.data + v.size());
+        if (verts.size() / 3 > (size_t(1) << 31)) throw SchemaError(h.at("vertices") + ": too many vertices in all");
+    }
+    if (!tris.empty())
+        scene.occluders = std::make_shared<const MeshBoundary>(std::move(verts), std::move(tris),
+                                                               MeshBoundary::Role::Occluders);
+}
+
 // The world's Volume output: closures without grids (Cycles supports no volume attributes in
 // the world), a homogeneous medium filling all space.
 ShaderSpec parse_world_volume(const Obj& w, Scene& scene) {
@@ -696,6 +721,7 @@ std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress_in
     }
     for (const Obj& l : d.children("lights")) scene->lights.push_back(parse_light(l));
     const ShaderSpec world_volume = parse_world_volume(d.child("world"), *scene);
+    parse_holdouts(d, *scene);
 
     std::vector<VolumeDesc> descs;
     {

@@ -81,6 +81,8 @@ std::vector<KindSpec> make_schema() {
         object("suns", KeyType::ObjectList, "sun", "sun (distant) lights"),
         object("lights", KeyType::ObjectList, "light", "point, spot and area lights"),
         object("world", KeyType::Object, "world", "the background"),
+        object("holdouts", KeyType::ObjectList, "holdout",
+               "surfaces without a volume material: black holdouts that end rays and block light"),
         object("settings", KeyType::Object, "settings", "render settings"),
     }});
     s.push_back({"view", "What Scene.with_view changes on a built scene: the camera, the image size and the "
@@ -98,6 +100,9 @@ std::vector<KindSpec> make_schema() {
         flag("light_passes", true,
              "keep the Volume Direct, Volume Indirect and Emission passes (off: Combined only, 36 bytes less "
              "per pixel; the viewport reads none)"),
+        flag("film_transparent", false,
+             "Cycles' Film > Transparent: the background seen straight through the volumes is transparent "
+             "(alpha = 1 - transmittance, without the background's colour)"),
         flag("denoising_passes", false,
              "also keep the Denoising Albedo and Denoising Normal passes (Cycles' features of a camera ray's "
              "volume segment, for a denoiser; 24 bytes more per pixel, one lookup more per camera path that "
@@ -237,6 +242,13 @@ std::vector<KindSpec> make_schema() {
         key("grids", KeyType::ArrayMap, "arrays: more named grids: an array (placed as density_array) or a "
             "'grid' object with its own placement"),
         in_words(key("index_to_world", KeyType::Matrix, "arrays: index to world, 4 rows of 4"), "identity"),
+    }});
+    s.push_back({"holdout", "A surface Nimbus does not shade (a mesh object without a volume material): "
+                 "it ends the rays that meet it, blocks light, and what a camera ray sees through to it is "
+                 "transparent, as Cycles' Holdout.", {
+        text("name", "", "for messages"),
+        required(key("vertices", KeyType::Triples, "n x 3 vertex positions, world space")),
+        required(key("triangles", KeyType::Triples, "m x 3 vertex indices per triangle")),
     }});
     s.push_back({"mesh", "A mesh domain: triangles in world space, the medium inside them (where the faces wind "
                  "around a point, as Cycles' volume stack sees a closed mesh).", {

@@ -14,6 +14,7 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
     accum_.assign(size_t(cam.width) * cam.height * 3 * passes_, 0.0f);
     lookups_.assign(size_t(cam.width) * cam.height, 0.0f);
     valid_.assign(size_t(cam.width) * cam.height, 0u);
+    transparent_.assign(size_t(cam.width) * cam.height, 0.0f);
     tile_samples_.assign(tiles_.size(), 0);
     tile_locks_.reset(new std::mutex[tiles_.size()]);
     const Settings& st = scene_->settings;
@@ -77,7 +78,8 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
     // Adaptive sampling: a pass renders only after the tile's earlier passes decided which
     // pixels converged, so which pixels sample never depends on timing.
     if (adaptive && !wait_turn()) return;
-    std::vector<float> sums(npix * 3 * kPassCount, 0.0f), looks(npix, 0.0f), odd(adaptive ? npix * 3 : 0, 0.0f);
+    std::vector<float> sums(npix * 3 * kPassCount, 0.0f), looks(npix, 0.0f), odd(adaptive ? npix * 3 : 0, 0.0f),
+        trans(npix, 0.0f);
     std::vector<uint32_t> valid(npix, 0u), odd_valid(adaptive ? npix : 0, 0u);
     for (int y = t.y; y < t.y + t.h; ++y) {
         for (int x = t.x; x < t.x + t.w; ++x) {
@@ -98,6 +100,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 bool finite = true;
                 for (int p = 0; p < kPassCount; ++p)
                     for (int c = 0; c < 3; ++c) finite = finite && std::isfinite(ps.L[p][c]);
+                finite = finite && std::isfinite(ps.transparent);
                 if (!finite) {
                     ++stats.nonfinite;  // never let one bad sample poison a pixel, nor count towards its mean
                     continue;
@@ -105,6 +108,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 ++valid[local];
                 for (int p = 0; p < kPassCount; ++p)
                     for (int c = 0; c < 3; ++c) sums[(p * npix + local) * 3 + c] += ps.L[p][c];
+                trans[local] += ps.transparent;
                 if (adaptive && (s & 1)) {  // the half buffer of the error estimate: odd samples
                     ++odd_valid[local];
                     for (int c = 0; c < 3; ++c) odd[local * 3 + c] += ps.L[kCombined][c];
@@ -125,6 +129,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
             for (int p = 0; p < passes_; ++p)
                 for (int c = 0; c < 3; ++c) accum_[(p * image + pixel) * 3 + c] += sums[(p * npix + local) * 3 + c];
             lookups_[pixel] += looks[local];
+            transparent_[pixel] += trans[local];
             valid_[pixel] += valid[local];
             if (adaptive) {
                 for (int c = 0; c < 3; ++c) odd_[pixel * 3 + c] += odd[local * 3 + c];
@@ -242,7 +247,9 @@ void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
             o[0] = a[0] * inv;
             o[1] = a[1] * inv;
             o[2] = a[2] * inv;
-            o[3] = 1.0f;
+            // Combined's alpha: 1 - what was seen straight through to a holdout or a transparent
+            // background (1 without either, and for a pixel without samples).
+            o[3] = pass == kCombined ? 1.0f - transparent_[pixel] * inv : 1.0f;
         }
 }
 

@@ -44,7 +44,8 @@ public:
     const std::vector<Tile>& tiles() const { return tiles_; }
     // Mean radiance of a pixel rectangle in one pass over the pixel's finite
     // samples (NaN/Inf samples are dropped and not counted; a pixel without a
-    // finite sample reads 0), RGBA rows top-down (alpha = 1). A light pass the session does
+    // finite sample reads 0), RGBA rows top-down (Combined's alpha: 1 - the mean of
+    // PathSample::transparent; the light passes' 1). A light pass the session does
     // not keep (settings.light_passes off) throws std::runtime_error.
     void read_pixels(const Tile& t, float* rgba, int pass = kCombined) const;
     bool has_light_passes() const { return passes_ > 1; }
@@ -69,6 +70,7 @@ private:
     std::vector<Tile> tiles_;
     std::vector<float> accum_;    // RGB sums per pixel and pass (pass-major)
     std::vector<float> lookups_;  // density lookups per pixel
+    std::vector<float> transparent_;  // sums of PathSample::transparent per pixel (alpha = 1 - mean)
     std::vector<int> tile_samples_;
     std::vector<uint32_t> valid_;  // finite samples per pixel (the divisor of its mean)
     // One lock per tile: in progressive mode two passes of a tile may be in flight.

@@ -65,8 +65,9 @@ def make_blend(tmp_path, body):
     return blend
 
 
-def render_pair(blend, engine, tmp_path, frames=None, spp=SPP):
-    """Two renders with independent seeds: {frame: (mean image, per-pixel variance of the mean)}."""
+def render_pair(blend, engine, tmp_path, frames=None, spp=SPP, alpha=False):
+    """Two renders with independent seeds: {frame: (mean image, per-pixel variance of the mean)}
+    (RGBA with alpha=True)."""
     imgs = {}
     for seed in SEEDS:
         out = tmp_path / f"{engine}_{seed}.exr"
@@ -79,9 +80,9 @@ def render_pair(blend, engine, tmp_path, frames=None, spp=SPP):
         if frames:
             first, _, last = frames.partition("-")
             for f in range(int(first), int(last or first) + 1):
-                imgs.setdefault(f, []).append(read_exr(out.with_name(f"{out.stem}_{f:04d}.exr")))
+                imgs.setdefault(f, []).append(read_exr(out.with_name(f"{out.stem}_{f:04d}.exr"), alpha))
         else:
-            imgs.setdefault(None, []).append(read_exr(out))
+            imgs.setdefault(None, []).append(read_exr(out, alpha))
     return {f: ((a + b) / 2, (a - b) ** 2 / 4) for f, (a, b) in imgs.items()}
 
 

@@ -6,7 +6,7 @@ conventions), so the core receives dicts, lists and file paths only.
 from .camera import export_camera, render_resolution
 from .common import ExportError, Warnings
 from .lights import export_lights
-from .meshes import MESH_TYPES, export_mesh_volume
+from .meshes import MESH_TYPES, export_holdout, export_mesh_volume
 from .volumes import export_volumes
 from .world import export_world
 
@@ -23,6 +23,7 @@ def export_scene(depsgraph, settings, camera=True):
         "suns": [],
         "lights": [],
         "world": export_world(scene, warnings),
+        "holdouts": [],
         "settings": settings,
     }
     if camera:
@@ -40,6 +41,10 @@ def export_scene(depsgraph, settings, camera=True):
                 volume_objects += 1
                 if mesh_volume:
                     desc["volumes"].append(mesh_volume)
+            else:
+                holdout = export_holdout(inst)
+                if holdout:
+                    desc["holdouts"].append(holdout)
         elif ob.type == "LIGHT":
             for kind, light in export_lights(inst, warnings):
                 desc[kind].append(light)

@@ -39,6 +39,15 @@ def _triangles(ob, matrix):
     return world.astype(np.float32), tris.reshape(-1, 3), attributes
 
 
+def export_holdout(inst):
+    """A surface without a volume material, as a holdout (Nimbus does not shade surfaces: it
+    ends rays, blocks light and is transparent where a camera ray sees it), or None."""
+    verts, tris, _ = _triangles(inst.object, inst.matrix_world)
+    if verts is None or len(tris) == 0:
+        return None
+    return {"name": inst.object.name, "vertices": verts, "triangles": tris}
+
+
 def export_mesh_volume(inst, warnings):
     """The mesh domain of one object instance, or None (after saying why, where it matters).
     Objects without a volume material are not for this exporter (returns False)."""

@@ -1,0 +1,94 @@
+"""Holdout surfaces (mesh objects without a volume material) and Film Transparent: alpha is 1
+minus the mean of what a camera ray sees straight through the media of a holdout or of a
+transparent background (within 4 standard errors of 1 - T), holdouts end rays and block light,
+and without either alpha stays 1."""
+import numpy as np
+import pytest
+from scenes import GREY, camera_looking_along_y, scene
+from test_mesh_domains import box_mesh
+from test_transmittance import sigma_t
+
+SUN = {"to_light": (0.0, 0.0, 1.0), "irradiance": (3.0, 3.0, 3.0)}
+
+
+def fog(lo=(-0.5, -0.5, -0.5), hi=(0.5, 0.5, 0.5), material=GREY):
+    v, t = box_mesh(lo, hi)
+    return {"name": "fog", "mesh": {"vertices": v, "triangles": t}, "material": material}
+
+
+def plane(y, half=5.0, name="wall"):
+    """A square facing -y at depth y (the camera looks along +y)."""
+    v = np.array([[-half, y, -half], [half, y, -half], [half, y, half], [-half, y, half]], float)
+    return {"name": name, "vertices": v, "triangles": [[0, 1, 2], [0, 2, 3]]}
+
+
+def render(desc):
+    from nimbus import core
+    img, s = core.render(desc)
+    return img, s
+
+
+def footprint(res, half_view, half_box):
+    """Pixels of an orthographic view whose rays cross the box's full depth."""
+    c = (np.arange(res) + 0.5) / res * 2 * half_view - half_view
+    inside = np.abs(c) < half_box - 1e-3
+    return np.outer(inside, inside)
+
+
+@pytest.mark.parametrize("scatter", ["reservoir", "free-path"])  # closed-form and binary escapes
+@pytest.mark.parametrize("how", ["film_transparent", "holdout behind"])
+def test_alpha_is_one_minus_transmittance(core, how, scatter):
+    thin = dict(GREY, density=0.8)
+    T = float(np.exp(-sigma_t(core, thin)[0] * 1.0))  # the box is 1 deep along the view
+    desc = scene([fog(material=thin)], camera=camera_looking_along_y(half=1.0), res=(32, 32), spp=64,
+                 world=(0.4, 0.5, 0.6), film_transparent=how == "film_transparent", scatter=scatter)
+    if how == "holdout behind":
+        desc["holdouts"] = [plane(2.0)]
+    img, s = core.render(desc)
+    alpha = img[..., 3]
+    inside = footprint(32, 1.0, 0.5)
+    # Outside the box the ray sees the background or the wall: alpha 0 and no colour.
+    assert np.all(alpha[~inside & ~np.roll(inside, 1, 0) & ~np.roll(inside, -1, 0)
+                        & ~np.roll(inside, 1, 1) & ~np.roll(inside, -1, 1)] == 0.0)
+    a = alpha[inside]
+    se = a.std(ddof=1) / np.sqrt(a.size)
+    # (The reservoir's transmittance of a homogeneous box is exact: float rounding only; the free
+    # path's escapes are 0 or 1.)
+    assert abs(a.mean() - (1 - T)) <= 4 * se + 1e-6, (a.mean(), 1 - T, se)
+    assert np.all(img[~inside, :3][alpha[~inside] == 0] == 0.0)
+
+
+def test_no_holdout_no_transparency(core):
+    img, _ = core.render(scene([fog()], res=(16, 16), spp=4, world=(0.4, 0.5, 0.6)))
+    assert np.all(img[..., 3] == 1.0)
+    assert img[0, 0, :3] == pytest.approx((0.4, 0.5, 0.6))
+
+
+def test_holdout_in_front_hides_the_volume(core):
+    desc = scene([fog()], camera=camera_looking_along_y(half=1.0), res=(16, 16), spp=8, world=(0.4, 0.5, 0.6),
+                 suns=[SUN])
+    desc["holdouts"] = [plane(-2.0)]
+    img, s = core.render(desc)
+    assert np.all(img == 0.0), img.max()  # colour 0, alpha 0 everywhere
+    assert s.stats()["paths"] > 0 and s.stats()["real_collisions"] == 0
+
+
+def test_holdouts_block_light(core):
+    # A roof between the sun and the fog: no direct sun light inside (the world is black).
+    desc = scene([fog()], res=(16, 16), spp=16, suns=[SUN])
+    lit, _ = core.render(desc)
+    roof = {"name": "roof", "vertices": np.array([[-3, -3, 1.5], [3, -3, 1.5], [3, 3, 1.5], [-3, 3, 1.5]], float),
+            "triangles": [[0, 1, 2], [0, 2, 3]]}
+    desc["holdouts"] = [roof]
+    dark, s = core.render(desc)
+    assert lit[..., :3].mean() > 0.01
+    assert np.all(dark[..., :3] == 0.0), dark[..., :3].max()
+    assert np.all(dark[..., 3] == 1.0)  # the background behind the fog is not a holdout
+    assert s.stats()["mesh_casts"] > 0
+
+
+def test_bad_holdouts_are_refused(core):
+    desc = scene([fog()])
+    desc["holdouts"] = [dict(plane(2.0), triangles=[[0, 1, 7]])]
+    with pytest.raises(RuntimeError, match="not a vertex index"):
+        core.Session(desc)
