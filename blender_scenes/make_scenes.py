@@ -11,6 +11,8 @@ Scenes:
   fog              sparse fog around a dense core (benchmark)
   fog_box          a mesh-derived fog: constant density inside a rounded box, as Mesh to Volume
                    makes it (a two-voxel falloff at the surface; the interior stored as tiles)
+  fog_cube         the fog most Blender users make: a cube mesh with a Principled Volume (a mesh
+                   domain, no VDB), lit as fog_box (benchmark)
   cloud_hdri       a dense, bright, forward-scattering cloud lit by an HDRI, 64 bounces (benchmark)
   fog_lamp         a point light inside a thin fog, no sun (benchmark: Cycles' equiangular case)
   fire             an emissive plume: smoke whose blackbody emission comes from a temperature grid
@@ -26,7 +28,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "generated"
 sys.path.insert(0, str(HERE.parent / "addon"))
-VERSION = "14"  # bump when the scenes change
+VERSION = "15"  # bump when the scenes change
 
 
 # ---------------------------------------------------------------- procedural density
@@ -233,15 +235,24 @@ def build_plume_sequence(frames=4):
 
 # ---------------------------------------------------------------- .blend files
 
-def build_blend(path, vdb_name, material, camera, res, sun, world, samples, bounces, lights=(), denoise=False):
+def build_blend(path, vdb_name, material, camera, res, sun, world, samples, bounces, lights=(), denoise=False,
+                cube=None):
+    """A scene with one Volume object reading `vdb_name`, or with cube={"scale", "rotation"} a
+    cube mesh with the volume material instead (a mesh domain, as Blender users make fog)."""
     import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
 
-    vol = bpy.data.volumes.new("Cloud")
-    vol.filepath = "//" + vdb_name
-    ob = bpy.data.objects.new("Cloud", vol)
-    scene.collection.objects.link(ob)
+    if cube is None:
+        vol = bpy.data.volumes.new("Cloud")
+        vol.filepath = "//" + vdb_name
+        ob = bpy.data.objects.new("Cloud", vol)
+        scene.collection.objects.link(ob)
+    else:
+        bpy.ops.mesh.primitive_cube_add(size=2.0, rotation=cube["rotation"], scale=cube["scale"])
+        ob = bpy.context.object
+        ob.name = "Fog"
+        vol = ob.data
     mat = bpy.data.materials.new("CloudMaterial")
     tree = mat.node_tree
     tree.nodes.clear()
@@ -355,6 +366,12 @@ def build_all():
                 {"density": 2.0, "color": (0.9, 0.9, 0.9), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.3},
                 {"location": (4.2, -7.4, 2.4), "rotation": (np.radians(74.3), 0, np.radians(29.6)), "data": {"lens": 45}},
                 (320, 180), SUN, SKY, samples=64, bounces=8)
+    # The same fog as a cube mesh with the material (a mesh domain: Embree finds the inside).
+    build_blend(OUT / "fog_cube.blend", None,
+                {"density": 2.0, "color": (0.9, 0.9, 0.9), "absorption_color": (0.0, 0.0, 0.0), "anisotropy": 0.3},
+                {"location": (4.2, -7.4, 2.4), "rotation": (np.radians(74.3), 0, np.radians(29.6)), "data": {"lens": 45}},
+                (320, 180), SUN, SKY, samples=64, bounces=8,
+                cube={"scale": (1.52, 1.12, 0.96), "rotation": (0.0, 0.0, 0.3)})
     # A dense, bright, strongly forward-scattering cloud lit by an HDRI only, 64 bounces:
     # long multiple-scattering paths, where guiding and splitting pay.
     build_blend(OUT / "cloud_hdri.blend", "cloud.vdb",
@@ -389,7 +406,7 @@ def is_stale():
     newest = Path(__file__).stat().st_mtime
     return any(not (OUT / f).is_file() or (OUT / f).stat().st_mtime < newest
                for f in ("cloud.blend", "grey_small.blend", "chromatic_small.blend", "chromatic_cloud.blend",
-                         "fog.blend", "fog_box.blend", "fog_box.vdb", "fog_lamp.blend", "fog_lamp.vdb", "cloud_hdri.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb", "plume_sequence.blend", "fire.blend", "fire.vdb",
+                         "fog.blend", "fog_box.blend", "fog_box.vdb", "fog_cube.blend", "fog_lamp.blend", "fog_lamp.vdb", "cloud_hdri.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb", "plume_sequence.blend", "fire.blend", "fire.vdb",
                          "plume_0001.vdb"))
 
 

@@ -32,6 +32,7 @@ SCENES = {
     "fire": "emissive plume (blackbody emission from a temperature grid)",
     "fog_lamp": "point light inside a thin fog (equiangular sampling's case)",
     "cloud_hdri": "dense cloud (albedo 0.99, g 0.85) lit by an HDRI, 64 bounces",
+    "fog_cube": "fog in a cube mesh (a mesh domain: homogeneous, no VDB)",
 }
 ADAPTIVE_THRESHOLD = 0.01  # Cycles' default noise threshold, for both renderers' adaptive rows
 METHODS = [

@@ -31,6 +31,22 @@ struct CastContext {
     std::vector<MeshBoundary::Hit>* hits;
 };
 
+// A ray o + t d, t in [tnear, tfar], with no hit yet.
+RTCRayHit ray_hit(Vec3 o, Vec3 d, float tnear, float tfar) {
+    RTCRayHit rh;
+    rh.ray.org_x = o.x, rh.ray.org_y = o.y, rh.ray.org_z = o.z;
+    rh.ray.dir_x = d.x, rh.ray.dir_y = d.y, rh.ray.dir_z = d.z;
+    rh.ray.tnear = tnear;
+    rh.ray.tfar = tfar;
+    rh.ray.time = 0.0f;
+    rh.ray.mask = ~0u;
+    rh.ray.id = 0;
+    rh.ray.flags = 0;
+    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    return rh;
+}
+
 // Records every crossing and rejects it, so that the traversal goes on to the next one.
 void record(const RTCFilterFunctionNArguments* args) {
     const auto* c = reinterpret_cast<const CastContext*>(args->context);
@@ -121,17 +137,7 @@ float MeshBoundary::first_hit(Vec3 o, Vec3 d, float tmin, float tmax, uint64_t& 
     if (!(tmax > tmin)) return kInf;
     RTCIntersectContext ctx;
     rtcInitIntersectContext(&ctx);
-    RTCRayHit rh;
-    rh.ray.org_x = o.x, rh.ray.org_y = o.y, rh.ray.org_z = o.z;
-    rh.ray.dir_x = d.x, rh.ray.dir_y = d.y, rh.ray.dir_z = d.z;
-    rh.ray.tnear = std::max(tmin, 0.0f);
-    rh.ray.tfar = tmax;
-    rh.ray.time = 0.0f;
-    rh.ray.mask = ~0u;
-    rh.ray.id = 0;
-    rh.ray.flags = 0;
-    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    RTCRayHit rh = ray_hit(o, d, std::max(tmin, 0.0f), tmax);
     rtcIntersect1(rtc_->scene, &ctx, &rh);
     ++casts;
     return rh.hit.geomID == RTC_INVALID_GEOMETRY_ID ? kInf : rh.ray.tfar;
@@ -157,17 +163,7 @@ void MeshBoundary::crossings(Vec3 o, Vec3 d, float tfar, std::vector<Hit>& hits)
     c.normals = &normals_;
     c.d = d;
     c.hits = &hits;
-    RTCRayHit rh;
-    rh.ray.org_x = o.x, rh.ray.org_y = o.y, rh.ray.org_z = o.z;
-    rh.ray.dir_x = d.x, rh.ray.dir_y = d.y, rh.ray.dir_z = d.z;
-    rh.ray.tnear = 0.0f;
-    rh.ray.tfar = tfar;
-    rh.ray.time = 0.0f;
-    rh.ray.mask = ~0u;
-    rh.ray.id = 0;
-    rh.ray.flags = 0;
-    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    RTCRayHit rh = ray_hit(o, d, 0.0f, tfar);
     const size_t first = hits.size();
     rtcIntersect1(rtc_->scene, &c.ctx, &rh);
     // A ray through a shared edge or vertex may report each face there (their distances

@@ -162,12 +162,17 @@ void plan_scene(Scene& scene) {
     // (efficiency against the free path): the emissive fire 1.4x, the chromatic cloud 1.2x,
     // the thin sun-lit fog (optical depth ~1.8 across) 1.2x; the dense cloud (~5.6) 0.84x,
     // its HDRI-lit twin 0.7x, and a thin fog lit by a point light 0.7x (equiangular points
-    // already give its segments their direct light).
+    // already give its segments their direct light). Homogeneous media (mesh domains, the world
+    // volume) cost the reservoir no walk (one exact piece per segment): the dense fog cube
+    // 1.4x (fog_cube's own run, bench/results/2026-12-21-fog-cube).
+    bool all_homogeneous = scatters;
+    for (const Volume& v : scene.volumes)
+        if (!v.emits() && !v.coeff.sigma_s.is_zero()) all_homogeneous &= v.homogeneous();
     switch (st.scatter) {
         case ScatterChoice::FreePath: plan.reservoir = false; break;
         case ScatterChoice::Reservoir: plan.reservoir = true; break;
         case ScatterChoice::Auto:
-            plan.reservoir = st.method == Method::Auto && (scene.emissive || scene.chromatic ||
+            plan.reservoir = st.method == Method::Auto && (scene.emissive || scene.chromatic || all_homogeneous ||
                                                            (scatters && depth < kThinDepth && !plan.equiangular));
             break;
     }
@@ -177,11 +182,17 @@ void plan_scene(Scene& scene) {
         case ShadowChoice::Ratio: plan.shadow = ShadowEstimator::Ratio; break;
         case ShadowChoice::ResidualRatio: plan.shadow = ShadowEstimator::ResidualRatio; break;
         case ShadowChoice::UnbiasedRayMarching: plan.shadow = ShadowEstimator::UnbiasedRayMarching; break;
-        case ShadowChoice::Auto:
+        case ShadowChoice::Auto: {
+            // A homogeneous medium (a mesh domain, the world volume) is all control: residual
+            // ratio tracking passes it in closed form, where ratio tracking's estimate is 0 or
+            // 1 (every tentative collision of an exact cell weighs 1 - mu / mu_bar = 0).
+            bool homogeneous = false;
+            for (const Volume& v : scene.volumes) homogeneous |= v.homogeneous() && !v.emits();
             plan.shadow = m == Method::RayMarching ? ShadowEstimator::RayMarching
-                          : (fp.control == ControlMode::Tracked ? ShadowEstimator::ResidualRatio
-                                                                : ShadowEstimator::Ratio);
+                          : (fp.control == ControlMode::Tracked || homogeneous ? ShadowEstimator::ResidualRatio
+                                                                               : ShadowEstimator::Ratio);
             break;
+        }
     }
 
     for (const Volume& v : scene.volumes) {

@@ -24,7 +24,6 @@ struct Ray {
     float clip = kInf;
 };
 
-
 // A ray expressed in one volume's index coordinates (t is still world distance).
 struct VolumeRay {
     Vec3 o, d;
