@@ -30,6 +30,17 @@ STRIP_PIXELS = 1 << 20
 LAST_RENDER = {}
 
 
+def mist_settings(scene, view_layer):
+    """The Mist pass (View Layer > Passes > Mist) with the World's Mist Pass settings."""
+    if not getattr(view_layer, "use_pass_mist", False):
+        return {}
+    mist = scene.world.mist_settings if scene.world is not None else None
+    if mist is None:
+        return {"mist_pass": True}
+    return {"mist_pass": True, "mist_start": max(float(mist.start), 0.0), "mist_depth": max(float(mist.depth), 1e-6),
+            "mist_falloff": mist.falloff}
+
+
 def render_settings(scene):
     s = scene.nimbus
     r = scene.render
@@ -119,7 +130,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
     @staticmethod
     def _passes(session, x, y, w, h):
         """{Blender pass name: pixels} of the light passes and the denoising data the session keeps."""
-        extra = DENOISING_PASSES if session.has_denoising_passes else ()
+        extra = (DENOISING_PASSES if session.has_denoising_passes else ()) + \
+            ((("Mist", "mist"),) if session.has_mist_pass else ())
         return {name: session.read(x, y, w, h, key) for name, key in LIGHT_PASSES + extra}
 
     def _write_session(self, session, width, height, denoised=None):
@@ -232,7 +244,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             self._write_empty(width, height)
             return
         try:
-            desc, messages = export_scene(depsgraph, render_settings(scene))
+            desc, messages = export_scene(depsgraph, {**render_settings(scene),
+                                                      **mist_settings(scene, depsgraph.view_layer)})
         except ExportError as e:
             self._fail(str(e), width, height)
             return
@@ -242,6 +255,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         self.update_stats("Nimbus", "Loading volumes")
         self.add_pass("Lookups", 1, "X")
         self.add_pass("Sample Count", 1, "X")
+        if desc["settings"].get("mist_pass"):
+            self.add_pass("Mist", 1, "Z")
         for name, _ in LIGHT_PASSES:
             self.add_pass(name, 3, "RGB")
         ns = scene.nimbus
@@ -336,6 +351,8 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
         self.register_pass(scene, renderlayer, "Lookups", 1, "X", "VALUE")
         self.register_pass(scene, renderlayer, "Sample Count", 1, "X", "VALUE")
+        if getattr(renderlayer, "use_pass_mist", False):
+            self.register_pass(scene, renderlayer, "Mist", 1, "Z", "VALUE")
         ns = scene.nimbus
         if ns.denoising_store_passes:  # Cycles' names and types: the compositor's Denoise node takes them
             self.register_pass(scene, renderlayer, "Denoising Albedo", 3, "RGB", "COLOR")

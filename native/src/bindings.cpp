@@ -193,8 +193,9 @@ int pass_index(const std::string& name) {
     if (name == "emission") return kEmission;
     if (name == "denoising_albedo") return kDenoisingAlbedo;
     if (name == "denoising_normal") return kDenoisingNormal;
+    if (name == "mist") return kMistPass;
     fail("unknown pass '" + name +
-         "' (combined, volume_direct, volume_indirect, emission, denoising_albedo, denoising_normal)");
+         "' (combined, volume_direct, volume_indirect, emission, denoising_albedo, denoising_normal, mist)");
 }
 
 // One value per pixel as an H x W array, rows top-down.
@@ -395,6 +396,7 @@ PYBIND11_MODULE(_nimbus_core, m) {
         .def_property_readonly("emissive", [](const Session& s) { return s.scene().emissive; })
         .def_property_readonly("has_denoising_passes",
                                [](const Session& s) { return s.scene().settings.denoising_passes; })
+        .def_property_readonly("has_mist_pass", [](const Session& s) { return s.scene().settings.mist_pass; })
         .def("lookups_image", [](const Session& s) { return pixel_image(s, s.lookups_per_pixel()); })
         .def("samples_image", [](const Session& s) { return pixel_image(s, s.samples_per_pixel()); })
         .def("stats", [](const Session& s) { return stats_dict(s.stats()); })

@@ -95,6 +95,12 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
     return L;
 }
 
+// Blender's mist at distance d from the camera (World > Mist Pass).
+float mist_at(const Settings& st, float d) {
+    const float m = std::min(std::max((d - st.mist_start) / st.mist_depth, 0.0f), 1.0f);
+    return st.mist_falloff == 1.0f ? m : st.mist_falloff == 2.0f ? m * m : std::sqrt(m);
+}
+
 RGB escaped_radiance(const Scene& scene, Vec3 d) {
     RGB L = scene.environment ? scene.environment->eval(d) : scene.world;
     for (const SunLight& sun : scene.suns)
@@ -149,6 +155,16 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
     if (scene.world_volume && !holdout) tmax = kInf;
     const bool reservoir = scene.plan.reservoir;
     const bool equiangular = scene.plan.equiangular;
+    const Vec3 eye = ray.o;
+    // The reservoir has no first collision: the Mist pass then takes one free path of its own,
+    // with numbers of its own (the path's stay as they are).
+    if (scene.settings.mist_pass && reservoir) {
+        Rng mist_rng = rng.fork(0x6D697374ull);
+        RGB wm = w;
+        const FreePath fm = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, wm, mist_rng, stats);
+        if (fm.type != FreePath::Escape)
+            out.mist = (1.0f - mist_at(scene.settings, fm.t)) * (wm[0] + wm[1] + wm[2]) / 3.0f;
+    }
     PointMedium at;
     for (int vertex = 1;; ++vertex) {
         if (cancel && vertex > 1 && cancel->load(std::memory_order_relaxed)) break;
@@ -177,6 +193,8 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
             const FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng,
                                                  stats, emission ? &emitted : nullptr);
             rng.unprime();
+            if (vertex == 1 && scene.settings.mist_pass && fp.type != FreePath::Escape)
+                out.mist = (1.0f - mist_at(scene.settings, length(ray.o + ray.d * fp.t - eye))) * (w[0] + w[1] + w[2]) / 3.0f;
             if (fp.type == FreePath::Escape) through = w;
             scatters = fp.type == FreePath::Scatter, volume = fp.volume, t = fp.t;
         }

@@ -20,7 +20,11 @@ struct PathSample {
     // Transparent, of the background: the average of its weight there (Cycles' "transparent");
     // the pixel's alpha is 1 - its mean.
     float transparent = 0.0f;
+    // Cycles' mist accumulation, (1 - mist(d)) times the average weight, at the camera ray's
+    // first real collision (settings.mist_pass): the Mist pass is 1 - its mean.
+    float mist = 0.0f;
 };
+constexpr int kMistPass = kPassCount;  // Session::read_pixels: the Mist pass (not an RGB pass)
 
 // The channel a camera path tracks and its starting weight. Model no more than the
 // scene needs: grey media track one channel that stands for all three (0, weight 1);

@@ -133,6 +133,17 @@ public:
         }
         return uniform();
     }
+    // An independent random stream derived from this one's state, which stays as it is: an
+    // auxiliary estimate (the Mist pass) leaves the path's own numbers unchanged.
+    Rng fork(uint64_t salt) const {
+        Rng r = *this;
+        const uint64_t h = splitmix64(state_ ^ splitmix64(inc_ + salt));
+        r.inc_ = (splitmix64(h + 1) << 1) | 1u;
+        r.state_ = h;
+        r.next();
+        r.sobol_ = false, r.primed_ = false;
+        return r;
+    }
     // The next uniform() returns u: a structured number for a draw made deep inside a
     // tracker (a free path's first exponential) without threading it through every one.
     void prime(float u) { prime_ = u, primed_ = true; }

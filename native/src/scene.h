@@ -63,6 +63,10 @@ struct Settings {
     ScatterChoice scatter = ScatterChoice::Auto;  // scatter vertices: free path, or reservoir per segment
     bool equiangular = true;      // local lights: also equiangular points, MIS with the free path (equiangular.h)
     bool film_transparent = false;  // Cycles' Film > Transparent: the background seen straight through is alpha 0
+    // The Mist pass (Blender's World > Mist Pass): mist(d) = clamp((d - start) / depth, 0, 1)^falloff
+    // at the camera distance d of the camera ray's first real collision (Session, kMistPass).
+    bool mist_pass = false;
+    float mist_start = 5.0f, mist_depth = 25.0f, mist_falloff = 2.0f;
 };
 
 // What the renderer actually runs, resolved from the settings and the scene

@@ -42,6 +42,11 @@ Settings parse_settings(const Obj& d) {
     s.light_passes = d.flag("light_passes");
     s.denoising_passes = d.flag("denoising_passes");
     s.film_transparent = d.flag("film_transparent");
+    s.mist_pass = d.flag("mist_pass");
+    s.mist_start = float(d.number("mist_start"));
+    s.mist_depth = float(d.number("mist_depth"));
+    const std::string falloff = d.str("mist_falloff");
+    s.mist_falloff = falloff == "LINEAR" ? 1.0f : falloff == "QUADRATIC" ? 2.0f : 0.5f;
     s.reuse_structures = d.flag("reuse_structures");
     s.max_bounces = int(d.integer("max_bounces"));
     s.seed = uint64_t(d.integer("seed"));

@@ -100,6 +100,14 @@ std::vector<KindSpec> make_schema() {
         flag("light_passes", true,
              "keep the Volume Direct, Volume Indirect and Emission passes (off: Combined only, 36 bytes less "
              "per pixel; the viewport reads none)"),
+        flag("mist_pass", false,
+             "keep the Mist pass: 1 - the mean of (1 - mist) at the camera distance of the camera ray's first "
+             "real collision in a volume (Cycles' definition at a surface; the background's mist is 1)"),
+        num("mist_start", 5, 0, 1e30, "World > Mist Pass > Start: distance where the mist begins", "mist start"),
+        num("mist_depth", 25, 1e-6, 1e30, "World > Mist Pass > Depth: distance over which it rises to 1",
+            "mist depth"),
+        choice("mist_falloff", "QUADRATIC", {"QUADRATIC", "LINEAR", "INVERSE_QUADRATIC"},
+               "World > Mist Pass > Falloff: mist^2, mist, or sqrt(mist)", "mist falloff"),
         flag("film_transparent", false,
              "Cycles' Film > Transparent: the background seen straight through the volumes is transparent "
              "(alpha = 1 - transmittance, without the background's colour)"),

@@ -15,6 +15,7 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
     lookups_.assign(size_t(cam.width) * cam.height, 0.0f);
     valid_.assign(size_t(cam.width) * cam.height, 0u);
     transparent_.assign(size_t(cam.width) * cam.height, 0.0f);
+    if (scene_->settings.mist_pass) mist_.assign(size_t(cam.width) * cam.height, 0.0f);
     tile_samples_.assign(tiles_.size(), 0);
     tile_locks_.reset(new std::mutex[tiles_.size()]);
     const Settings& st = scene_->settings;
@@ -79,7 +80,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
     // pixels converged, so which pixels sample never depends on timing.
     if (adaptive && !wait_turn()) return;
     std::vector<float> sums(npix * 3 * kPassCount, 0.0f), looks(npix, 0.0f), odd(adaptive ? npix * 3 : 0, 0.0f),
-        trans(npix, 0.0f);
+        trans(npix, 0.0f), mist(mist_.empty() ? 0 : npix, 0.0f);
     std::vector<uint32_t> valid(npix, 0u), odd_valid(adaptive ? npix : 0, 0u);
     for (int y = t.y; y < t.y + t.h; ++y) {
         for (int x = t.x; x < t.x + t.w; ++x) {
@@ -100,7 +101,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 bool finite = true;
                 for (int p = 0; p < kPassCount; ++p)
                     for (int c = 0; c < 3; ++c) finite = finite && std::isfinite(ps.L[p][c]);
-                finite = finite && std::isfinite(ps.transparent);
+                finite = finite && std::isfinite(ps.transparent) && std::isfinite(ps.mist);
                 if (!finite) {
                     ++stats.nonfinite;  // never let one bad sample poison a pixel, nor count towards its mean
                     continue;
@@ -109,6 +110,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 for (int p = 0; p < kPassCount; ++p)
                     for (int c = 0; c < 3; ++c) sums[(p * npix + local) * 3 + c] += ps.L[p][c];
                 trans[local] += ps.transparent;
+                if (!mist.empty()) mist[local] += ps.mist;
                 if (adaptive && (s & 1)) {  // the half buffer of the error estimate: odd samples
                     ++odd_valid[local];
                     for (int c = 0; c < 3; ++c) odd[local * 3 + c] += ps.L[kCombined][c];
@@ -130,6 +132,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 for (int c = 0; c < 3; ++c) accum_[(p * image + pixel) * 3 + c] += sums[(p * npix + local) * 3 + c];
             lookups_[pixel] += looks[local];
             transparent_[pixel] += trans[local];
+            if (!mist_.empty()) mist_[pixel] += mist[local];
             valid_[pixel] += valid[local];
             if (adaptive) {
                 for (int c = 0; c < 3; ++c) odd_[pixel * 3 + c] += odd[local * 3 + c];
@@ -227,12 +230,13 @@ std::vector<Tile> Session::poll(double timeout_s) {
 }
 
 void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
-    if (pass < 0 || pass >= passes_)
+    if (pass == kMistPass && mist_.empty()) throw std::runtime_error("this session keeps no Mist pass (settings.mist_pass is off)");
+    if (pass != kMistPass && (pass < 0 || pass >= passes_))
         throw std::runtime_error(pass >= kLightPassCount
                                      ? "this session keeps no denoising passes (settings.denoising_passes is off)"
                                      : "this session keeps no light passes (settings.light_passes is off)");
     const int width = scene_->camera.width;
-    const size_t offset = size_t(pass) * width * scene_->camera.height * 3;
+    const size_t offset = pass == kMistPass ? 0 : size_t(pass) * width * scene_->camera.height * 3;
     size_t idx = 0;
     while (idx < tiles_.size() && !(tiles_[idx].x == t.x && tiles_[idx].y == t.y)) ++idx;
     if (idx == tiles_.size()) return;
@@ -242,8 +246,13 @@ void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
             const size_t pixel = size_t(t.y + y) * width + (t.x + x);
             const uint32_t n = valid_[pixel];
             const float inv = n > 0 ? 1.0f / float(n) : 0.0f;
-            const float* a = &accum_[offset + pixel * 3];
             float* o = &rgba[(size_t(y) * t.w + x) * 4];
+            if (pass == kMistPass) {  // 1 - the mean accumulation, as Cycles' film reads it (1: no mist seen)
+                o[0] = o[1] = o[2] = n > 0 ? 1.0f - mist_[pixel] * inv : 1.0f;
+                o[3] = 1.0f;
+                continue;
+            }
+            const float* a = &accum_[offset + pixel * 3];
             o[0] = a[0] * inv;
             o[1] = a[1] * inv;
             o[2] = a[2] * inv;

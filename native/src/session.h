@@ -71,6 +71,7 @@ private:
     std::vector<float> accum_;    // RGB sums per pixel and pass (pass-major)
     std::vector<float> lookups_;  // density lookups per pixel
     std::vector<float> transparent_;  // sums of PathSample::transparent per pixel (alpha = 1 - mean)
+    std::vector<float> mist_;         // sums of PathSample::mist per pixel (settings.mist_pass; Mist = 1 - mean)
     std::vector<int> tile_samples_;
     std::vector<uint32_t> valid_;  // finite samples per pixel (the divisor of its mean)
     // One lock per tile: in progressive mode two passes of a tile may be in flight.

@@ -305,3 +305,33 @@ def test_volume_precision_is_exported_and_halves_the_grid(tmp_path):
     assert r["HALF"]["key"] == "half" and r["FULL"]["key"] == "full"
     assert not r["HALF"]["errors"] and not r["FULL"]["errors"]
     assert r["HALF"]["bytes"] < r["FULL"]["bytes"], r
+
+
+def test_mist_pass_in_multilayer_exr(tmp_path):
+    """View Layer > Passes > Mist with the World's Mist settings: a Mist pass in [0, 1], 1 where
+    the background is seen, lower where the cloud is, nearer than the mist's end."""
+    import OpenEXR
+    out = tmp_path / "mist.exr"
+    run_bpy_json(bpy_script(f"""
+        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+        scene = bpy.context.scene
+        scene.render.engine = "NIMBUS"
+        scene.nimbus.samples = 16
+        scene.view_layers[0].use_pass_mist = True
+        scene.world.mist_settings.start = 0.0
+        scene.world.mist_settings.depth = 100.0
+        scene.world.mist_settings.falloff = "LINEAR"
+        im = scene.render.image_settings
+        im.media_type = "MULTI_LAYER_IMAGE"
+        im.color_depth = "32"
+        scene.render.filepath = {str(out)!r}
+        scene.render.use_file_extension = False
+        bpy.ops.render.render(write_still=True)
+        result(done=True)
+    """))
+    with OpenEXR.File(str(out)) as f:
+        chans = {k: c.pixels for p in f.parts for k, c in p.channels.items()}
+    key = next(k for k in chans if "Mist" in k)
+    mist = np.asarray(chans[key], np.float64)
+    assert np.isfinite(mist).all() and mist.min() >= 0.0 and mist.max() <= 1.0
+    assert mist.max() == 1.0 and mist.min() < 0.99  # the background, and the cloud in front of the mist

@@ -92,3 +92,33 @@ def test_bad_holdouts_are_refused(core):
     desc["holdouts"] = [dict(plane(2.0), triangles=[[0, 1, 7]])]
     with pytest.raises(RuntimeError, match="not a vertex index"):
         core.Session(desc)
+
+
+@pytest.mark.parametrize("falloff, power", [("LINEAR", 1.0), ("QUADRATIC", 2.0), ("INVERSE_QUADRATIC", 0.5)])
+@pytest.mark.parametrize("scatter", ["reservoir", "free-path"])  # the reservoir takes a free path of its own
+def test_mist_pass(core, scatter, falloff, power):
+    # Cycles' Mist at the camera ray's first real collision: 1 - E[(1 - mist(d))], with
+    # mist(d) = clamp((d - start) / depth)^falloff; through a box 1 deep at distance 4.5 .. 5.5.
+    thin = dict(GREY, density=0.8)
+    sig = float(sigma_t(core, thin)[0])
+    start, depth = 4.0, 2.0
+    t = np.linspace(4.5, 5.5, 200001)
+    mist = np.clip((t - start) / depth, 0, 1) ** power
+    f = sig * np.exp(-sig * (t - 4.5)) * (1 - mist)
+    exact = 1.0 - float(np.sum((f[1:] + f[:-1]) * 0.5 * np.diff(t)))
+    desc = scene([fog(material=thin)], camera=camera_looking_along_y(half=1.0), res=(32, 32), spp=64,
+                 scatter=scatter, mist_pass=True, mist_start=start, mist_depth=depth, mist_falloff=falloff)
+    s = core.Session(desc)
+    s.start()
+    s.wait()
+    m = s.read(0, 0, 32, 32, "mist")[..., 0]
+    inside = footprint(32, 1.0, 0.5)
+    a = m[inside]
+    se = a.std(ddof=1) / np.sqrt(a.size)
+    assert abs(a.mean() - exact) <= 4 * se, (a.mean(), exact, se)
+    far = ~inside & ~np.roll(inside, 1, 0) & ~np.roll(inside, -1, 0) & ~np.roll(inside, 1, 1) & ~np.roll(inside, -1, 1)
+    assert np.all(m[far] == 1.0)  # the background: no mist seen (Cycles' 1)
+    # Without the pass the session keeps none.
+    s2 = core.Session(scene([fog()], res=(8, 8), spp=1))
+    with pytest.raises(RuntimeError, match="no Mist pass"):
+        s2.read(0, 0, 8, 8, "mist")

@@ -41,8 +41,12 @@ def _triangles(ob, matrix):
 
 def export_holdout(inst):
     """A surface without a volume material, as a holdout (Nimbus does not shade surfaces: it
-    ends rays, blocks light and is transparent where a camera ray sees it), or None."""
-    verts, tris, _ = _triangles(inst.object, inst.matrix_world)
+    ends rays, blocks light and is transparent where a camera ray sees it), or None. An object
+    hidden from camera, shadow and volume rays alike (Object > Visibility) is left out."""
+    ob = inst.object
+    if not any(getattr(ob, k, True) for k in ("visible_camera", "visible_shadow", "visible_volume_scatter")):
+        return None
+    verts, tris, _ = _triangles(ob, inst.matrix_world)
     if verts is None or len(tris) == 0:
         return None
     return {"name": inst.object.name, "vertices": verts, "triangles": tris}
