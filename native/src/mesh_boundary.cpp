@@ -127,12 +127,6 @@ MeshBoundary::MeshBoundary(std::vector<float> vertices, std::vector<uint32_t> tr
 
 MeshBoundary::~MeshBoundary() = default;
 
-size_t MeshBoundary::bytes() const {
-    // Embree's BVH is not counted by Embree itself; about 1.5x the triangles' own bytes.
-    return verts_.size() * sizeof(float) + tris_.size() * sizeof(uint32_t) + normals_.size() * sizeof(Vec3) +
-           tris_.size() / 3 * 64;
-}
-
 float MeshBoundary::first_hit(Vec3 o, Vec3 d, float tmin, float tmax, uint64_t& casts) const {
     if (!(tmax > tmin)) return kInf;
     RTCIntersectContext ctx;

@@ -36,17 +36,15 @@ public:
     // one cast, counted in `casts`.
     float first_hit(Vec3 o, Vec3 d, float tmin, float tmax, uint64_t& casts) const;
 
-    // Whether p lies inside (one cast; false outside the mesh's box without one). `casts`
-    // counts the casts made.
+    // (Domains.) Whether p lies inside (one cast; false outside the mesh's box without one).
+    // `casts` counts the casts made.
     bool contains(Vec3 p, uint64_t& casts) const;
 
     Vec3 lo() const { return lo_; }
     Vec3 hi() const { return hi_; }
-    size_t triangles() const { return normals_.size(); }
     // Edges not shared by exactly two triangles of opposite orientation (0: closed, and
     // consistently oriented: the inside is well defined, as for Cycles' volume stack).
     size_t open_edges() const { return open_edges_; }
-    size_t bytes() const;
 
     struct Hit {
         float t;
@@ -54,7 +52,8 @@ public:
     };
 
 private:
-    // Every crossing of the ray o + t d, t in [0, tfar], appended to `hits` (unsorted).
+    // (Domains.) Every crossing of the ray o + t d, t in [0, tfar], appended to `hits` in order
+    // of t, one per crossing (the faces that meet at an edge or vertex report one each).
     void crossings(Vec3 o, Vec3 d, float tfar, std::vector<Hit>& hits) const;
 
     std::vector<float> verts_;

@@ -21,8 +21,12 @@ def volume_material(ob):
 
 
 def _triangles(ob, matrix):
-    """(vertices n x 3 in world space, triangles m x 3), float32 / int32, of the evaluated object."""
-    me = ob.to_mesh()
+    """(vertices n x 3 in world space, triangles m x 3, the mesh's attribute names), float32 /
+    int32, of the evaluated object; Nones where it has no mesh."""
+    try:
+        me = ob.to_mesh()
+    except RuntimeError:  # an object type or state that gives no mesh
+        return None, None, None
     try:
         if me is None:
             return None, None, None
