@@ -155,7 +155,6 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
     if (scene.world_volume && !holdout) tmax = kInf;
     const bool reservoir = scene.plan.reservoir;
     const bool equiangular = scene.plan.equiangular;
-    const Vec3 eye = ray.o;
     // The reservoir has no first collision: the Mist pass then takes one free path of its own,
     // with numbers of its own (the path's stay as they are).
     if (scene.settings.mist_pass && reservoir) {
@@ -163,7 +162,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         RGB wm = w;
         const FreePath fm = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, wm, mist_rng, stats);
         if (fm.type != FreePath::Escape)
-            out.mist = (1.0f - mist_at(scene.settings, fm.t)) * (wm[0] + wm[1] + wm[2]) / 3.0f;
+            out.mist = (1.0f - mist_at(scene.settings, fm.t)) * wm.avg();
     }
     PointMedium at;
     for (int vertex = 1;; ++vertex) {
@@ -194,7 +193,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
                                                  stats, emission ? &emitted : nullptr);
             rng.unprime();
             if (vertex == 1 && scene.settings.mist_pass && fp.type != FreePath::Escape)
-                out.mist = (1.0f - mist_at(scene.settings, length(ray.o + ray.d * fp.t - eye))) * (w[0] + w[1] + w[2]) / 3.0f;
+                out.mist = (1.0f - mist_at(scene.settings, fp.t)) * w.avg();  // (the camera ray: d is a unit vector)
             if (fp.type == FreePath::Escape) through = w;
             scatters = fp.type == FreePath::Scatter, volume = fp.volume, t = fp.t;
         }
@@ -215,7 +214,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         // Rays leaving a scattering vertex were already counted by NEE.
         if (vertex == 1 && !through.is_zero()) {
             // A holdout surface, or with Film Transparent the background: transparency, no colour.
-            if (holdout || scene.settings.film_transparent) out.transparent += (through[0] + through[1] + through[2]) / 3.0f;
+            if (holdout || scene.settings.film_transparent) out.transparent += through.avg();
             else L[kCombined] += through * escaped_radiance(scene, ray.d);
         }
         if (!scatters) break;

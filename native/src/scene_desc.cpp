@@ -186,7 +186,8 @@ struct VolumeDesc {
     std::vector<std::string> colour_grids;  // colour (vector) grids, read per component
     std::vector<GridEntry> arrays;  // for array volumes
     bool from_mesh = false;         // a mesh domain: `vertices` and `triangles`, no grids
-    ArrayView vertices, triangles;
+    ArrayView vertices;
+    std::vector<uint32_t> triangles;  // checked vertex indices, three per triangle
     int index_min[3] = {0, 0, 0};
     Affine object_to_world, index_to_world;
     bool from_file = false;
@@ -203,6 +204,23 @@ struct VolumeDesc {
 
 void push_unique(std::vector<std::string>& v, const std::string& s) {
     if (!s.empty() && std::find(v.begin(), v.end(), s) == v.end()) v.push_back(s);
+}
+
+// A mesh's triangles (of a mesh domain or a holdout) as vertex indices, each checked against
+// `vertices` (indices travel as float32: whole numbers, at most 2^24 vertices).
+std::vector<uint32_t> vertex_indices(const Obj& m, const ArrayView& vertices) {
+    if (vertices.shape[0] > (int64_t(1) << 24))
+        throw SchemaError(m.at("vertices") + ": more than 2^24 vertices (indices travel as float32)");
+    const ArrayView t = m.array("triangles");
+    std::vector<uint32_t> out(t.size());
+    for (size_t i = 0; i < t.size(); ++i) {
+        const float x = t.data[i];
+        if (!(x >= 0.0f) || x != std::floor(x) || x >= float(vertices.shape[0]))
+            throw SchemaError(m.at("triangles") + ": row " + std::to_string(i / 3) + " holds " + std::to_string(x) +
+                              ", not a vertex index (0 .. " + std::to_string(vertices.shape[0] - 1) + ")");
+        out[i] = uint32_t(x);
+    }
+    return out;
 }
 
 VolumeDesc parse_volume(const Obj& d, size_t i) {
@@ -243,15 +261,7 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
                               "; a mesh domain has no grids (name none: '' fills the mesh)");
         const Obj m = d.child("mesh");
         v.vertices = m.array("vertices");
-        v.triangles = m.array("triangles");
-        for (size_t i = 0; i < v.triangles.size(); ++i) {
-            const float x = v.triangles.data[i];
-            if (!(x >= 0.0f) || x != std::floor(x) || x >= float(v.vertices.shape[0]))
-                throw SchemaError(m.at("triangles") + ": row " + std::to_string(i / 3) + " holds " + std::to_string(x) +
-                                  ", not a vertex index (0 .. " + std::to_string(v.vertices.shape[0] - 1) + ")");
-        }
-        if (v.vertices.shape[0] > (int64_t(1) << 24))
-            throw SchemaError(m.at("vertices") + ": more than 2^24 vertices (indices travel as float32)");
+        v.triangles = vertex_indices(m, v.vertices);
         return v;
     }
     // With no grid read, the domain still comes from the volume's grid.
@@ -371,10 +381,8 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
     if (v.from_mesh) {
         stage("building the mesh of '" + v.name + "'");
         std::vector<float> verts(v.vertices.data, v.vertices.data + v.vertices.size());
-        std::vector<uint32_t> tris(v.triangles.size());
-        for (size_t i = 0; i < tris.size(); ++i) tris[i] = uint32_t(v.triangles.data[i]);
         try {
-            mesh = std::make_shared<const MeshBoundary>(std::move(verts), std::move(tris));
+            mesh = std::make_shared<const MeshBoundary>(std::move(verts), v.triangles);
         } catch (const std::runtime_error& e) {
             fail(e.what());
         }
@@ -631,17 +639,9 @@ void parse_holdouts(const Obj& d, Scene& scene) {
     std::vector<float> verts;
     std::vector<uint32_t> tris;
     for (const Obj& h : d.children("holdouts")) {
-        const ArrayView v = h.array("vertices"), t = h.array("triangles");
-        if (v.shape[0] > (int64_t(1) << 24))
-            throw SchemaError(h.at("vertices") + ": more than 2^24 vertices (indices travel as float32)");
+        const ArrayView v = h.array("vertices");
         const uint32_t base = uint32_t(verts.size() / 3);
-        for (size_t i = 0; i < t.size(); ++i) {
-            const float x = t.data[i];
-            if (!(x >= 0.0f) || x != std::floor(x) || x >= float(v.shape[0]))
-                throw SchemaError(h.at("triangles") + ": row " + std::to_string(i / 3) + " holds " + std::to_string(x) +
-                                  ", not a vertex index (0 .. " + std::to_string(v.shape[0] - 1) + ")");
-            tris.push_back(base + uint32_t(x));
-        }
+        for (uint32_t x : vertex_indices(h, v)) tris.push_back(base + x);
         verts.insert(verts.end(), v.data, v.data + v.size());
         if (verts.size() / 3 > (size_t(1) << 31)) throw SchemaError(h.at("vertices") + ": too many vertices in all");
     }
