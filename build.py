@@ -232,7 +232,9 @@ FUZZ_FLAGS = ["-std=c++17", "-g", "-O1", "-fno-omit-frame-pointer", "-Wno-deprec
 FUZZ_MAX_LEN = 32768  # seeds above this are cut to it
 # Unoptimised builds call Imath's half conversion instead of inlining it (libimath-dev).
 DEBUG_LIBS = LIBS + ["-lImath"]
-SANITIZE_DESELECT = ["tests/core/test_render.py::test_cancel_stops_quickly"]
+SANITIZE_DESELECT = ["tests/core/test_render.py::test_cancel_stops_quickly",
+                     # compiles its own driver from the sources without sanitizers: a repeat
+                     "tests/core/test_majorant_cancel.py::test_majorant_build_stops_on_cancel"]
 SANITIZE_FLAGS = ["-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=undefined"]
 
 

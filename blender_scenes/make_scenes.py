@@ -13,6 +13,7 @@ Scenes:
                    makes it (a two-voxel falloff at the surface; the interior stored as tiles)
   fog_cube         the fog most Blender users make: a cube mesh with a Principled Volume (a mesh
                    domain, no VDB), lit as fog_box (benchmark)
+  noise_cloud      a procedural cloud: Noise Texture -> Color Ramp -> Density in that cube (benchmark)
   cloud_hdri       a dense, bright, forward-scattering cloud lit by an HDRI, 64 bounces (benchmark)
   fog_lamp         a point light inside a thin fog, no sun (benchmark: Cycles' equiangular case)
   fire             an emissive plume: smoke whose blackbody emission comes from a temperature grid
@@ -28,7 +29,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "generated"
 sys.path.insert(0, str(HERE.parent / "addon"))
-VERSION = "15"  # bump when the scenes change
+VERSION = "16"  # bump when the scenes change
 
 
 # ---------------------------------------------------------------- procedural density
@@ -265,6 +266,23 @@ def build_blend(path, vdb_name, material, camera, res, sun, world, samples, boun
     pv.inputs["Anisotropy"].default_value = material["anisotropy"]
     for sock, value in material.get("inputs", {}).items():  # any other Principled Volume input
         pv.inputs[sock].default_value = value
+    if "noise" in material:
+        # The classic procedural cloud: Noise Texture on Object coordinates through a Color
+        # Ramp into Density (scaled by Math), which Nimbus samples with Blender's nodes.
+        nz = material["noise"]
+        coord = tree.nodes.new("ShaderNodeTexCoord")
+        noise = tree.nodes.new("ShaderNodeTexNoise")
+        noise.inputs["Scale"].default_value = nz["scale"]
+        noise.inputs["Detail"].default_value = nz["detail"]
+        ramp = tree.nodes.new("ShaderNodeValToRGB")
+        ramp.color_ramp.elements[0].position, ramp.color_ramp.elements[1].position = nz["ramp"]
+        mul = tree.nodes.new("ShaderNodeMath")
+        mul.operation = "MULTIPLY"
+        mul.inputs[1].default_value = material["density"]
+        tree.links.new(coord.outputs["Object"], noise.inputs["Vector"])
+        tree.links.new(noise.outputs["Fac"], ramp.inputs["Fac"])
+        tree.links.new(ramp.outputs["Color"], mul.inputs[0])
+        tree.links.new(mul.outputs["Value"], pv.inputs["Density"])
     vol.materials.append(mat)
 
     cam_data = bpy.data.cameras.new("Camera")
@@ -372,6 +390,13 @@ def build_all():
                 {"location": (4.2, -7.4, 2.4), "rotation": (np.radians(74.3), 0, np.radians(29.6)), "data": {"lens": 45}},
                 (320, 180), SUN, SKY, samples=64, bounces=8,
                 cube={"scale": (1.52, 1.12, 0.96), "rotation": (0.0, 0.0, 0.3)})
+    # A procedural cloud in a cube: a Noise Texture into Density (sampled with Blender's nodes).
+    build_blend(OUT / "noise_cloud.blend", None,
+                {"density": 12.0, "color": (0.95, 0.95, 0.95), "absorption_color": (0.0, 0.0, 0.0),
+                 "anisotropy": 0.4, "noise": {"scale": 1.2, "detail": 3.0, "ramp": (0.45, 0.7)}},
+                {"location": (4.2, -7.4, 2.4), "rotation": (np.radians(74.3), 0, np.radians(29.6)), "data": {"lens": 45}},
+                (320, 180), SUN, SKY, samples=64, bounces=8,
+                cube={"scale": (1.52, 1.12, 0.96), "rotation": (0.0, 0.0, 0.3)})
     # A dense, bright, strongly forward-scattering cloud lit by an HDRI only, 64 bounces:
     # long multiple-scattering paths, where guiding and splitting pay.
     build_blend(OUT / "cloud_hdri.blend", "cloud.vdb",
@@ -406,7 +431,7 @@ def is_stale():
     newest = Path(__file__).stat().st_mtime
     return any(not (OUT / f).is_file() or (OUT / f).stat().st_mtime < newest
                for f in ("cloud.blend", "grey_small.blend", "chromatic_small.blend", "chromatic_cloud.blend",
-                         "fog.blend", "fog_box.blend", "fog_box.vdb", "fog_cube.blend", "fog_lamp.blend", "fog_lamp.vdb", "cloud_hdri.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb", "plume_sequence.blend", "fire.blend", "fire.vdb",
+                         "fog.blend", "fog_box.blend", "fog_box.vdb", "fog_cube.blend", "noise_cloud.blend", "fog_lamp.blend", "fog_lamp.vdb", "cloud_hdri.blend", "cloud.vdb", "small_cloud.vdb", "fog.vdb", "plume_sequence.blend", "fire.blend", "fire.vdb",
                          "plume_0001.vdb"))
 
 

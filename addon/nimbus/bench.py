@@ -33,6 +33,7 @@ SCENES = {
     "fog_lamp": "point light inside a thin fog (equiangular sampling's case)",
     "cloud_hdri": "dense cloud (albedo 0.99, g 0.85) lit by an HDRI, 64 bounces",
     "fog_cube": "fog in a cube mesh (a mesh domain: homogeneous, no VDB)",
+    "noise_cloud": "procedural cloud: Noise Texture into Density in a cube (sampled with Blender's nodes)",
 }
 ADAPTIVE_THRESHOLD = 0.01  # Cycles' default noise threshold, for both renderers' adaptive rows
 METHODS = [

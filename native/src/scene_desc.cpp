@@ -229,7 +229,10 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
     // A mesh domain reads no grid: its default material fills the mesh (as in Cycles, where
     // the missing density attribute reads as 1).
     v.from_mesh = d.has("mesh");
-    const std::string density_grid = v.from_mesh ? std::string() : d.str("grid");
+    // A mesh domain may carry fields sampled inside it (procedural density: arrays placed by
+    // index_to_world); the mesh still bounds the medium.
+    const bool sampled = v.from_mesh && d.has("density_array");
+    const std::string density_grid = v.from_mesh && !sampled ? std::string() : d.str("grid");
     v.shader = parse_shader(d, density_grid, float(d.number("density_scale")));
     v.clipping = float(d.number("clipping"));
     v.padding = int(d.integer("padding"));
@@ -249,23 +252,30 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
             std::find(v.colour_grids.begin(), v.colour_grids.end(), g) == v.colour_grids.end())
             push_unique(v.domain_only, g);
     if (v.from_mesh) {
-        for (const char* k : {"filepath", "density_array", "grids", "grid", "domain_grids"})
+        for (const char* k : {"filepath", "domain_grids"})
             if (d.has(k))
-                throw SchemaError(d.at(k) + ": volume '" + v.name + "' is a mesh domain, which reads no grids (drop '" +
+                throw SchemaError(d.at(k) + ": volume '" + v.name + "' is a mesh domain, which reads no VDB (drop '" +
                                   k + "' or 'mesh')");
+        if (!sampled)
+            for (const char* k : {"grids", "grid"})
+                if (d.has(k))
+                    throw SchemaError(d.at(k) + ": volume '" + v.name + "' is a mesh domain without sampled fields "
+                                      "(density_array), so it reads no grids (drop '" + k + "' or 'mesh')");
         std::vector<std::string> named = v.grid_names;
         for (const std::string& g : v.colour_grids) push_unique(named, g);
-        if (!named.empty())
+        if (!sampled && !named.empty())
             throw SchemaError(d.at("shader") + ": volume '" + v.name + "' is a mesh domain, but its closures read grid(s) " +
                               "'" + named[0] + "'" + (named.size() > 1 ? " and more" : "") +
-                              "; a mesh domain has no grids (name none: '' fills the mesh)");
+                              "; a mesh domain without sampled fields (density_array) has no grids (name none: '' "
+                              "fills the mesh)");
         const Obj m = d.child("mesh");
         v.vertices = m.array("vertices");
         v.triangles = vertex_indices(m, v.vertices);
-        return v;
+        if (!sampled) return v;
+    } else if (v.grid_names.empty() && v.colour_grids.empty() && v.domain_only.empty()) {
+        // With no grid read, the domain still comes from the volume's grid (a mesh's is its box).
+        v.domain_only.push_back(density_grid);
     }
-    // With no grid read, the domain still comes from the volume's grid.
-    if (v.grid_names.empty() && v.colour_grids.empty() && v.domain_only.empty()) v.domain_only.push_back(density_grid);
     if (d.has("filepath")) {
         v.from_file = true;
         v.filepath = d.str("filepath");
@@ -391,7 +401,8 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
                                std::to_string(mesh->open_edges()) +
                                " edges are not shared by exactly two faces facing the same way); Nimbus fills "
                                "where its faces wind around a point, which may differ from Cycles");
-    } else if (v.from_file) {
+    }
+    if (v.from_file) {
         if (!finite(v.object_to_world)) fail("its object matrix is not finite");
         auto load = [&](const std::string& g, const std::string& role) {
             stage("loading '" + v.name + "' (" + role + "'" + g + "')");
@@ -409,7 +420,7 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
         for (const std::string& g : v.colour_grids) colours[g] = load(g, "colour grid ");
         // Cycles' domain counts vector grids too (their components' boxes).
         for (const std::string& g : domain_only) grids[g] = load(g, "grid for the domain ");
-    } else {
+    } else if (!v.arrays.empty()) {
         if (!finite(v.index_to_world)) fail("its index_to_world matrix is not finite");
         stage("reading '" + v.name + "' (arrays)");
         std::map<std::string, const GridEntry*> given;

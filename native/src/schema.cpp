@@ -225,7 +225,8 @@ std::vector<KindSpec> make_schema() {
         text("filepath", "", "VDB file (one of filepath, density_array and mesh is required)"),
         object("mesh", KeyType::Object, "mesh",
                "a mesh domain: the medium fills the inside of this closed mesh (a mesh object with a volume "
-               "material); its closures name no grid"),
+               "material); its closures name no grid, unless it has fields sampled inside it (density_array "
+               "and grids: procedural density), which the mesh then bounds"),
         text("grid", "density", "the density grid of 'material' and the domain's grid when none is named"),
         key("domain_grids", KeyType::StringList, "grids the shader requests: Cycles shades the box of every one "
             "(loaded only where a closure fills the domain)"),

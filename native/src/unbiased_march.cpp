@@ -86,6 +86,10 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
         for (const PointReader& pr : readers) {
             const Vec3 p = pr.ray.at(float(t));
             if (!pr.vol->maj().in_data(p)) continue;
+            // (A mesh's sampled fields count only inside it; the pieces know no more than that
+            // some volume is there.)
+            if (pr.vol->boundary && !pr.vol->boundary->contains(ray.o + ray.d * float(t), stats.mesh_casts))
+                continue;
             RGB mt, ms;
             read_coefficients(*pr.vol, pr.rd, p, mt, ms, stats);
             mu += mt;

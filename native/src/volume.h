@@ -82,8 +82,9 @@ struct Volume {
     std::string name;
     GridPtr grid;    // density (or an emitter's temperatures); null for a domain (`box`)
     IndexBox box;    // a domain's cells in its index space (nearest reads: 1 inside, 0 outside)
-    // A mesh domain: the medium is `box` (the mesh's bounding box) cut to the mesh's inside,
-    // which the segment stream finds along each ray. Null for grids and box domains.
+    // A mesh domain: the medium is `box` (the mesh's bounding box), or `grid` where it has
+    // fields sampled inside it, cut to the mesh's inside, which the segment stream finds
+    // along each ray. Null for volume objects and the world.
     std::shared_ptr<const MeshBoundary> boundary;
     // The world volume (the world's Volume output): fills all space; its box (one voxel of one
     // world unit) and majorants are placeholders with its value.
@@ -102,9 +103,9 @@ struct Volume {
     double build_seconds = 0.0;
 
     bool nearest() const { return !grid; }
-    // One value wherever the medium is, with exact bounds (all control): a mesh domain or the
-    // world volume. Reads at arbitrary points must test the mesh (or need none).
-    bool homogeneous() const { return boundary || everywhere; }
+    // One value wherever the medium is, with exact bounds (all control): a mesh domain without
+    // sampled fields, or the world volume. Reads at arbitrary points must test the mesh.
+    bool homogeneous() const { return (boundary || everywhere) && !grid && !colour; }
     bool emits() const { return emitter.kind != Emitter::None; }
     const Majorants& maj() const { return *majorants; }
     // Principled Volume's Color Attribute: scattering and absorption per unit density

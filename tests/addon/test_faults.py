@@ -391,6 +391,40 @@ def test_mesh_domains_in_the_engine(tmp_path):
     assert np.abs(img[h // 2, w // 2, :3] - img[0, 0, :3]).max() > 0.02, (img[h // 2, w // 2], img[0, 0])
 
 
+def test_procedural_density_in_the_engine(tmp_path):
+    """A Noise Texture into Density is sampled with Blender's nodes, and the engine reports the
+    lattice and its error; a texture Nimbus cannot sample (White Noise: no two neighbours
+    agree) is named, and the input keeps its unconnected value."""
+    r = run_bpy_json(script(tmp_path, """
+        for ob in list(bpy.data.objects):
+            if ob.type == "VOLUME":
+                bpy.data.objects.remove(ob)
+        for name, tex, x in (("Noisy", "ShaderNodeTexNoise", -0.7), ("Speckled", "ShaderNodeTexWhiteNoise", 0.7)):
+            bpy.ops.mesh.primitive_cube_add(size=1.0, location=(x, 0, 0))
+            ob = bpy.context.object
+            ob.name = name
+            mat = bpy.data.materials.new(name + "Mat")
+            tree = mat.node_tree
+            tree.nodes.clear()
+            out = tree.nodes.new("ShaderNodeOutputMaterial")
+            pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+            tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+            t = tree.nodes.new(tex)
+            tree.links.new(t.outputs[0], pv.inputs["Density"])
+            ob.data.materials.append(mat)
+        raised = render()
+        result(raised=raised, reports=reports)
+    """))
+    assert not r["raised"] and not errors_of(r), r
+    infos = [m for sev, m in r["reports"] if sev == "INFO"]
+    warns = [m for sev, m in r["reports"] if sev == "WARNING"]
+    assert any("'Noisy'" in m and "sampled with Blender's nodes at" in m and "interpolation error" in m
+               for m in infos), r["reports"]
+    assert any("'SpeckledMat'" in m and "White Noise Texture" in m and "unconnected value" in m for m in warns), warns
+    img = read_exr(tmp_path / "f.exr")
+    assert np.isfinite(img).all()
+
+
 def test_world_volume_in_the_engine(tmp_path):
     """A World Volume alone is a volume (no 'no visible volume' message), and a point light in
     it renders."""

@@ -17,14 +17,18 @@ def finite_numbers(x, path="results"):
         yield path, x
 
 
-# Two of the six scenes (a sun-lit cloud; a point light in fog, where equiangular sampling
-# runs): every row and section still runs, at a third of the time of all six.
-SMOKE_SCENES = ["cloud", "fog_lamp"]
+# One of the scenes (the sun-lit cloud, which the depth table needs): every row runs, and
+# every section but the viewport's, which test_viewport_section runs on its own. The rows
+# are the same code on every scene; CI's time is better spent on the agreement tests.
+SMOKE_SCENES = ["cloud"]
+SMOKE_SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "farm", "first", "cancel", "load_cancel",
+                  "renders", "stability"]
 
 
 def test_quick_benchmark(tmp_path):
     out = tmp_path / "bench"
-    run_python(["-m", "nimbus.bench", "--quick", "--scenes", ",".join(SMOKE_SCENES), "--out", str(out)], timeout=900)
+    run_python(["-m", "nimbus.bench", "--quick", "--scenes", ",".join(SMOKE_SCENES), "--sections",
+                ",".join(SMOKE_SECTIONS), "--out", str(out)], timeout=900)
     report = (out / "report.md").read_text()
     results = json.loads((out / "results.json").read_text())
     assert report.startswith("# Nimbus benchmark (quick)")

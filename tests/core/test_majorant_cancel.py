@@ -77,7 +77,8 @@ def test_majorant_build_stops_on_cancel(tmp_path):
     src = ROOT / "native" / "src"
     (tmp_path / "driver.cpp").write_text(DRIVER)
     exe = tmp_path / "driver"
-    subprocess.run(["g++", "-std=c++17", "-O2", "-pthread", "-I", str(src), str(tmp_path / "driver.cpp"),
+    # (-O1: half the compile time of -O2, which is most of this test's time.)
+    subprocess.run(["g++", "-std=c++17", "-O1", "-pthread", "-I", str(src), str(tmp_path / "driver.cpp"),
                     str(src / "majorant.cpp"), "-o", str(exe), "-lopenvdb", "-ltbb", "-lImath"],
                    check=True, timeout=300)
     # A generous guard against a build that never sees the cancel (no timing assertion).

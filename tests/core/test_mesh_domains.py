@@ -87,6 +87,55 @@ def media(material):
     ]
 
 
+def sampled_medium(name, origin, direction, length):
+    """A rotated cube holding sampled fields (procedural density): density 1 + 0.4 x on a
+    lattice that reaches past the mesh on every side. Trilinear interpolation of a linear
+    field is exact, so the optical depth is the integral over the chords inside the mesh;
+    the lattice outside the mesh (up to 1.7 there) must not count."""
+    h, lo, n = 0.1, -1.8, 37
+    x = lo + h * np.arange(n)
+    dens = np.broadcast_to((1.0 + 0.4 * x)[:, None, None], (n, n, n)).astype(np.float32).copy()
+    m = np.diag([h, h, h, 1.0])
+    m[:3, 3] = lo
+    v, t = box_mesh((-1, -1, -1), (1, 1, 1), R)
+    vol = {"name": name, "mesh": {"vertices": v, "triangles": t}, "density_array": dens, "index_to_world": m.tolist(),
+           "material": CHROMATIC}
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    chords = box_chords(origin, d, [((-1, -1, -1), (1, 1, 1), R)])
+
+    def tau1(s):
+        s = np.asarray(s, float)
+        out = 0.0 * s
+        for a, b in chords:
+            a0, b0 = max(a, 0.0), np.clip(s, max(a, 0.0), max(b, 0.0))
+            out = out + (b0 - a0) + 0.4 * (origin[0] * (b0 - a0) + d[0] * (b0 ** 2 - a0 ** 2) / 2)
+        return out
+    return Medium(name, vol, origin, d, length, tau1)
+
+
+SAMPLED = [("sampled, through", (-5.0, 0.13, -0.07), (1, 0.1, 0.05), 10.0),
+           ("sampled, from inside", (0.1, -0.2, 0.3), (0.3, 1, -0.2), 5.0)]
+
+
+@pytest.mark.parametrize("method, extra", METHODS, ids=[m + "".join(f"-{v}" for v in e.values()) for m, e in METHODS])
+def test_sampled_fields_inside_a_mesh(core, method, extra):
+    for k, args in enumerate(SAMPLED):
+        r = check_medium(core, sampled_medium(*args), CHROMATIC, method, extra, seed=500 + k)
+        assert r["stats"]["mesh_casts"] > 0, r["stats"]
+
+
+@pytest.mark.parametrize("estimator", ESTIMATORS)
+def test_sampled_fields_transmittance(core, estimator):
+    sig = sigma_t(core, CHROMATIC)
+    for k, args in enumerate(SAMPLED):
+        med = sampled_medium(*args)
+        exact = np.exp(-sig * med.tau1(med.length))
+        v = core.native.estimate(scene([med.volume]), med.origin, med.direction, 0.0, med.length, estimator, -1,
+                                 N, 60 + k)
+        for ch in range(3):
+            check_mean(v[:, ch], exact[ch], f"{med.name} {estimator} ch{ch}")
+
+
 @pytest.mark.parametrize("method, extra", METHODS, ids=[m + "".join(f"-{v}" for v in e.values()) for m, e in METHODS])
 def test_free_paths(core, method, extra):
     for k, med in enumerate(media(CHROMATIC)):
@@ -158,8 +207,10 @@ def test_furnace_without_lookups(core):
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda vol: vol.update(filepath="/tmp/x.vdb"), "mesh domain, which reads no grids"),
-    (lambda vol: vol.update(shader=[{"type": "principled", "grid": "density"}]), "a mesh domain has no grids"),
+    (lambda vol: vol.update(filepath="/tmp/x.vdb"), "mesh domain, which reads no VDB"),
+    (lambda vol: vol.update(shader=[{"type": "principled", "grid": "density"}]),
+     "a mesh domain without sampled fields"),
+    (lambda vol: vol.update(grids={"t": np.ones((2, 2, 2))}), "without sampled fields"),
     (lambda vol: vol["mesh"].update(triangles=[[0, 1, 8]]), "not a vertex index"),
     (lambda vol: vol["mesh"].update(triangles=[[0, 1, 2.5]]), "not a vertex index"),
     (lambda vol: vol["mesh"].update(vertices=[[0, 0, float("nan")]]), "not finite"),

@@ -3,6 +3,8 @@
 Supported: Principled Volume, Volume Scatter, Volume Absorption, Emission,
 Add Shader, Mix Shader (constant factor), and for Density an Attribute node,
 a Value node or Math Multiply chains of them (the common ways to scale a grid).
+In a mesh domain, Density and Temperature may also come from a procedural node graph
+(Noise Texture and the rest: export/procedural.py), which is sampled into a grid.
 Anything else gets a warning naming the node and the nearest supported meaning.
 """
 from .common import rgb
@@ -33,9 +35,12 @@ def _source(link):
 
 
 class _Graph:
-    def __init__(self, mat, ob, warnings, label="material"):
+    def __init__(self, mat, ob, warnings, label="material", fields=None):
         self.mat, self.ob, self.warnings, self.label = mat, ob, warnings, label
         self.requested = []  # grid names the shader requests (Cycles loads those, they make the domain)
+        # A mesh domain's procedural inputs: {grid name: field description} to sample
+        # (export/procedural.py), with the space its coordinates need; None elsewhere.
+        self.fields = fields
 
     def warn(self, msg):
         self.warnings.add(f"{self.label} '{self.mat.name}': {msg}")
@@ -45,18 +50,34 @@ class _Graph:
             self.requested.append(name)
 
     # -------------------------------------------------------- scalar inputs
-    def scalar(self, node, name):
-        """(constant, grid or None) for a float input: constant x grid value."""
+    def scalar(self, node, name, field=False):
+        """(constant, grid or None) for a float input: constant x grid value. With field=True,
+        in a mesh domain, a procedural graph becomes a field to sample (its name as the grid)."""
         inp = node.inputs[name]
         if not inp.is_linked:
             return float(inp.default_value), None
         src, sock = _source(inp.links[0])
         got = self._scalar_node(src, sock)
+        if got is None and field and self.fields is not None:
+            from .procedural import field_of
+            desc, why = field_of(inp, *self.fields.space)
+            if desc is not None:
+                grid = f"{node.name}.{name}"
+                self.fields[grid] = desc
+                return 1.0, grid
+            bad, reason = why
+            self.warn(f"input '{name}' of '{node.name}' depends on '{bad.name}' ({bad.bl_label})"
+                      + (f", {reason}," if reason else ",") + " which Nimbus cannot evaluate in a procedural "
+                      "volume; Nimbus uses the input's unconnected value")
+            return float(inp.default_value), None
         if got is None:
             self.warn(f"input '{name}' of '{node.name}' is connected to '{src.name}' ({src.bl_label}), which "
                       "Nimbus does not evaluate; Nimbus uses its unconnected value")
             return float(inp.default_value), None
         return got
+
+    def is_field(self, grid):
+        return bool(grid) and self.fields is not None and grid in self.fields
 
     def _scalar_node(self, node, sock):
         kind = node.bl_idname
@@ -109,12 +130,12 @@ class _Graph:
             if phase != "HENYEY_GREENSTEIN":
                 self.warn(f"'{node.name}' uses the {phase.replace('_', ' ').title()} phase function; Nimbus "
                           "renders it as Henyey-Greenstein with its Anisotropy")
-            density, grid = self.scalar(node, "Density")
+            density, grid = self.scalar(node, "Density", field=True)
             g, g_grid = self.scalar(node, "Anisotropy")
             return [{"type": "scatter", "color": self.color(node, "Color"), "density": density, "grid": grid or "",
                      "anisotropy": g, "weight": weight}]
         if kind == "ShaderNodeVolumeAbsorption":
-            density, grid = self.scalar(node, "Density")
+            density, grid = self.scalar(node, "Density", field=True)
             return [{"type": "absorption", "color": self.color(node, "Color"), "density": density,
                      "grid": grid or "", "weight": weight}]
         if kind == "ShaderNodeEmission":
@@ -138,11 +159,13 @@ class _Graph:
         return out
 
     def principled(self, node, weight):
-        density, d_grid = self.scalar(node, "Density")
+        density, d_grid = self.scalar(node, "Density", field=True)
         attr = node.inputs["Density Attribute"].default_value
         self.request(attr)
         grid = attr
-        if d_grid:
+        if self.is_field(d_grid):
+            grid = d_grid  # (a mesh has no grids: its Density Attribute reads as 1)
+        elif d_grid:
             if attr and attr != d_grid:
                 self.warn(f"'{node.name}': Density from grid '{d_grid}' times Density Attribute '{attr}' is a "
                           f"product of two grids; Nimbus uses '{d_grid}' only")
@@ -157,12 +180,14 @@ class _Graph:
         if s_grid:
             self.warn(f"'{node.name}': Emission Strength from grid '{s_grid}' is not supported; Nimbus uses "
                       f"{strength:g} everywhere in the volume")
-        temperature, t_grid = self.scalar(node, "Temperature")
+        temperature, t_grid = self.scalar(node, "Temperature", field=True)
         t_attr = node.inputs["Temperature Attribute"].default_value
         self.request(t_attr)
         blackbody, _ = self.scalar(node, "Blackbody Intensity")
         g, _ = self.scalar(node, "Anisotropy")
-        if t_grid:
+        if self.is_field(t_grid):
+            t_attr = t_grid
+        elif t_grid:
             self.warn(f"'{node.name}': Temperature from grid '{t_grid}' is used as the temperature grid")
             t_attr = t_grid
         return {"type": "principled", "weight": weight, "density": density, "grid": grid or "",
@@ -180,9 +205,10 @@ def material_has_volume(mat):
     return out is not None and out.inputs["Volume"].is_linked
 
 
-def volume_shader(ob, warnings, mat=None):
+def volume_shader(ob, warnings, mat=None, fields=None):
     """(closures, requested grid names) for a volume object (or `mat` of a mesh domain), or None
-    when it renders nothing."""
+    when it renders nothing. A mesh domain passes `fields` (a procedural.Fields), which gets
+    the procedural inputs its closures name as grids."""
     mat = mat or _material(ob)
     if mat is None:
         return [dict(DEFAULT_PRINCIPLED)], ["density", "temperature"]
@@ -194,6 +220,6 @@ def volume_shader(ob, warnings, mat=None):
     if out is None or not out.inputs["Volume"].is_linked:
         warnings.add(f"material '{mat.name}' on '{ob.name}' has no volume shader; the volume is not rendered")
         return None
-    graph = _Graph(mat, ob, warnings)
+    graph = _Graph(mat, ob, warnings, fields=fields)
     closures = graph.closures(_source(out.inputs["Volume"].links[0])[0], 1.0)
     return closures, graph.requested

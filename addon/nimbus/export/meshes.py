@@ -3,9 +3,12 @@ evaluated mesh (Cycles' volume stack over a closed mesh); the core finds the ins
 each ray with Embree. A mesh has no grids, so every closure fills the mesh (a missing
 attribute reads as 1 in Cycles), and the object's scale does not rescale density (Cycles'
 object density factor applies to Volume objects only)."""
+import subprocess
+
 import numpy as np
 
 from .materials import material_has_volume, volume_shader
+from .procedural import Fields, sample_fields
 
 # Object types Blender evaluates to a mesh, as Cycles renders them.
 MESH_TYPES = ("MESH", "CURVE", "SURFACE", "META", "FONT")
@@ -20,27 +23,38 @@ def volume_material(ob):
     return None
 
 
+class _Mesh:
+    """The evaluated object's triangles: vertices (n x 3, world space, float32), triangles
+    (m x 3, int32), attribute names, the object-space box and texture space."""
+
+    def __init__(self, co, tris, attributes, texspace, matrix):
+        m = np.array([list(r) for r in matrix], np.float64)
+        co = co.reshape(-1, 3).astype(np.float64)
+        self.vertices = (co @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+        self.triangles = tris.reshape(-1, 3)
+        self.attributes, self.texspace = attributes, texspace
+        self.lo, self.hi = (co.min(axis=0), co.max(axis=0)) if len(co) else (np.zeros(3), np.zeros(3))
+
+
 def _triangles(ob, matrix):
-    """(vertices n x 3 in world space, triangles m x 3, the mesh's attribute names), float32 /
-    int32, of the evaluated object; Nones where it has no mesh."""
+    """The evaluated object's _Mesh, or None where it has no mesh."""
     try:
         me = ob.to_mesh()
     except RuntimeError:  # an object type or state that gives no mesh
-        return None, None, None
+        return None
     try:
         if me is None:
-            return None, None, None
+            return None
         me.calc_loop_triangles()
         co = np.empty(len(me.vertices) * 3, np.float32)
         me.vertices.foreach_get("co", co)
         tris = np.empty(len(me.loop_triangles) * 3, np.int32)
         me.loop_triangles.foreach_get("vertices", tris)
         attributes = {a.name for a in me.attributes}
+        texspace = (tuple(me.texspace_location), tuple(me.texspace_size))
     finally:
         ob.to_mesh_clear()
-    m = np.array([list(r) for r in matrix], np.float64)
-    world = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    return world.astype(np.float32), tris.reshape(-1, 3), attributes
+    return _Mesh(co, tris, attributes, texspace, matrix)
 
 
 def export_holdout(inst):
@@ -50,10 +64,10 @@ def export_holdout(inst):
     ob = inst.object
     if not any(getattr(ob, k, True) for k in ("visible_camera", "visible_shadow", "visible_volume_scatter")):
         return None
-    verts, tris, _ = _triangles(ob, inst.matrix_world)
-    if verts is None or len(tris) == 0:
+    mesh = _triangles(ob, inst.matrix_world)
+    if mesh is None or len(mesh.triangles) == 0:
         return None
-    return {"name": inst.object.name, "vertices": verts, "triangles": tris}
+    return {"name": inst.object.name, "vertices": mesh.vertices, "triangles": mesh.triangles}
 
 
 def export_mesh_volume(inst, warnings):
@@ -74,23 +88,62 @@ def export_mesh_volume(inst, warnings):
         if out is not None and out.inputs["Surface"].is_linked:
             warnings.add(f"material '{mat.name}' on '{ob.name}' also has a surface shader, which Nimbus does not "
                          "render (it renders the volume inside the mesh, as if the surface were transparent)")
-    shader = volume_shader(ob, warnings, mat)
+    mesh = _triangles(ob, inst.matrix_world)
+    if mesh is None or len(mesh.triangles) == 0:
+        warnings.add(f"object '{ob.name}' has a volume material but no faces; it renders nothing")
+        return None
+    fields = Fields(inst.matrix_world, mesh.texspace)
+    shader = volume_shader(ob, warnings, mat, fields=fields)
     if shader is None:
         return None
     closures, _requested = shader
-    got = _triangles(ob, inst.matrix_world)
-    if got[0] is None or len(got[1]) == 0:
-        warnings.add(f"object '{ob.name}' has a volume material but no faces; it renders nothing")
-        return None
-    verts, tris, attributes = got
     for c in closures:
         for key in GRID_KEYS:
             name = c.get(key)
-            if name and name in attributes:
+            if name in fields and (key != "temperature_grid" or c.get("blackbody_intensity", 0.0) > 0.0):
+                continue  # (a temperature field is sampled only where blackbody emission reads it)
+            if name and name in mesh.attributes:
                 warnings.add(f"object '{ob.name}': Nimbus does not read mesh attribute '{name}' in a volume; "
                              "it reads as 1 throughout the mesh")
             if key in c:
                 c[key] = ""
     if not closures:
         return None
-    return {"name": ob.name, "mesh": {"vertices": verts, "triangles": tris}, "shader": closures}
+    desc = {"name": ob.name, "mesh": {"vertices": mesh.vertices, "triangles": mesh.triangles}, "shader": closures}
+    used = [g for g in fields if any(c.get(k) == g for c in closures for k in GRID_KEYS)]
+    if used and not _add_fields(desc, ob, inst.matrix_world, mesh, {g: fields[g] for g in used}, warnings):
+        return None
+    return desc
+
+
+def _add_fields(desc, ob, matrix, mesh, fields, warnings):
+    """Sample the procedural inputs over the mesh's box into the desc's arrays (the core bounds
+    them by the mesh). False after an error."""
+    names = list(fields)
+    try:
+        got = sample_fields([fields[g] for g in names], mesh.lo, mesh.hi, ob.name)
+    except (RuntimeError, OSError, subprocess.SubprocessError) as e:
+        warnings.error(str(e) if isinstance(e, RuntimeError) else
+                       f"could not evaluate the procedural shader of '{ob.name}': {e}")
+        return False
+    h, origin = got["step"], got["origin"]
+    to_object = np.diag([h, h, h, 1.0])
+    to_object[:3, 3] = origin
+    m = np.array([list(r) for r in matrix], np.float64) @ to_object
+    desc["grid"] = names[0]
+    desc["density_array"] = got["arrays"][0]
+    if len(names) > 1:
+        desc["grids"] = {g: a for g, a in zip(names[1:], got["arrays"][1:])}
+    desc["index_to_world"] = m.tolist()
+    shape = "x".join(map(str, got["shape"]))
+    err = max(got["errors"])
+    what = ", ".join(f"'{g}'" for g in names)
+    if err > got["target"]:
+        warnings.add(f"object '{ob.name}': procedural {what} sampled at the size limit, {shape} points "
+                     f"{h:.3g} apart, where linear interpolation still differs from the shader by "
+                     f"{err:.1%} of its mean value (target {got['target']:.0%}): the texture's finest "
+                     "detail is smoothed; lower its Detail or Scale for an exact match")
+    else:
+        warnings.add(f"object '{ob.name}': procedural {what} sampled with Blender's nodes at {shape} points "
+                     f"{h:.3g} apart (interpolation error {err:.2%} of the mean value)", "INFO")
+    return True
