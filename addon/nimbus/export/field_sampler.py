@@ -24,13 +24,6 @@ LUMINANCE = (0.2126729, 0.7151522, 0.0721750)
 CHECKED_CELLS = 1 << 18  # cell centres evaluated to measure the interpolation error
 
 
-def socket(sockets, identifier):
-    for s in sockets:
-        if s.identifier == identifier:
-            return s
-    raise KeyError(identifier)
-
-
 class Builder:
     def __init__(self, tree, position):
         self.tree, self.position = tree, position

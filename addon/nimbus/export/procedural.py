@@ -25,6 +25,8 @@ import tempfile
 
 import numpy as np
 
+from .materials import _source
+
 # The trilinear interpolation error the lattice is refined to: the mean |interpolated - true|
 # at the lattice cells' centres, over the mean |value| (1 %: far below what the agreement
 # tests resolve in a block mean, where errors of both signs average out).
@@ -43,14 +45,6 @@ REWRITTEN = {"ShaderNodeMapping", "ShaderNodeRGB", "ShaderNodeSeparateColor", "S
 TEXTURES = {"ShaderNodeTexNoise", "ShaderNodeTexVoronoi", "ShaderNodeTexWave", "ShaderNodeTexGradient",
             "ShaderNodeTexMagic"}
 _BASE_PROPS = None
-
-
-def _source(link):
-    node, sock = link.from_node, link.from_socket
-    while node.bl_idname == "NodeReroute" and node.inputs[0].is_linked:
-        link = node.inputs[0].links[0]
-        node, sock = link.from_node, link.from_socket
-    return node, sock
 
 
 def _value(v):
@@ -230,8 +224,7 @@ def sample_fields(fields, lo, hi, name):
         with open(req, "w") as f:
             f.write(text)
         script = os.path.join(os.path.dirname(__file__), "field_sampler.py")
-        env = dict(os.environ)
-        proc = subprocess.run(_command(script, req), capture_output=True, text=True, env=env, timeout=1800)
+        proc = subprocess.run(_command(script, req), capture_output=True, text=True, timeout=1800)
         result_path = os.path.join(tmp, "result.json")
         if proc.returncode != 0 or not os.path.isfile(result_path):
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
