@@ -229,9 +229,9 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
     // A mesh domain reads no grid: its default material fills the mesh (as in Cycles, where
     // the missing density attribute reads as 1).
     v.from_mesh = d.has("mesh");
-    // A mesh domain may carry fields sampled inside it (procedural density: arrays placed by
-    // index_to_world); the mesh still bounds the medium.
-    const bool sampled = v.from_mesh && d.has("density_array");
+    // A mesh domain may carry fields sampled inside it (procedural density, temperature and
+    // colour: arrays placed by index_to_world); the mesh still bounds the medium.
+    const bool sampled = v.from_mesh && (d.has("density_array") || d.has("grids"));
     const std::string density_grid = v.from_mesh && !sampled ? std::string() : d.str("grid");
     v.shader = parse_shader(d, density_grid, float(d.number("density_scale")));
     v.clipping = float(d.number("clipping"));
@@ -260,13 +260,13 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
             for (const char* k : {"grids", "grid"})
                 if (d.has(k))
                     throw SchemaError(d.at(k) + ": volume '" + v.name + "' is a mesh domain without sampled fields "
-                                      "(density_array), so it reads no grids (drop '" + k + "' or 'mesh')");
+                                      "(density_array, grids), so it reads no grids (drop '" + k + "' or 'mesh')");
         std::vector<std::string> named = v.grid_names;
         for (const std::string& g : v.colour_grids) push_unique(named, g);
         if (!sampled && !named.empty())
             throw SchemaError(d.at("shader") + ": volume '" + v.name + "' is a mesh domain, but its closures read grid(s) " +
                               "'" + named[0] + "'" + (named.size() > 1 ? " and more" : "") +
-                              "; a mesh domain without sampled fields (density_array) has no grids (name none: '' "
+                              "; a mesh domain without sampled fields (density_array, grids) has no grids (name none: '' "
                               "fills the mesh)");
         const Obj m = d.child("mesh");
         v.vertices = m.array("vertices");
@@ -280,13 +280,18 @@ VolumeDesc parse_volume(const Obj& d, size_t i) {
         v.from_file = true;
         v.filepath = d.str("filepath");
         v.object_to_world = d.matrix("matrix");
-    } else if (d.has("density_array")) {
+    } else if (d.has("density_array") || sampled) {
         d.index3("index_min", v.index_min);
         v.index_to_world = d.matrix("index_to_world");
-        GridEntry density;
-        density.name = density_grid;
-        density.array = d.array("density_array");
-        v.arrays.push_back(density);
+        if (d.has("density_array")) {
+            GridEntry density;
+            density.name = density_grid;
+            density.array = d.array("density_array");
+            if (density.array.shape.size() != 3)
+                throw SchemaError(d.at("density_array") +
+                                  ": must be a scalar 3D array [x][y][z] (a colour goes in 'grids')");
+            v.arrays.push_back(density);
+        }
         for (GridEntry& e : d.grid_map("grids")) {
             for (const GridEntry& x : v.arrays)
                 if (x.name == e.name)
@@ -435,9 +440,14 @@ std::vector<Volume> build_volumes(VolumeDesc& v, const Settings& st, std::vector
             }
             const ArrayView& a = it->second->array;
             const int n[3] = {int(a.shape[0]), int(a.shape[1]), int(a.shape[2])};
+            const int comp = a.shape.size() == 4 ? 3 : 1;  // [x][y][z][3]: a colour
+            if (comp == 3 && std::string(role) == "grid")
+                fail("grid '" + g + "' holds colours (an [x][y][z][3] array); a density or temperature needs a "
+                     "scalar array");
             if (!finite(it->second->index_to_world)) fail("grid '" + g + "' has a non-finite index_to_world matrix");
-            GridPtr grid = grid_from_dense(g, it->second->index_min, n, a.data, size_t(n[1]) * n[2], size_t(n[2]), 1,
-                                           it->second->index_to_world, 1, &progress, v.precision);
+            GridPtr grid = grid_from_dense(g, it->second->index_min, n, a.data, size_t(n[1]) * n[2] * comp,
+                                           size_t(n[2]) * comp, size_t(comp), it->second->index_to_world, comp,
+                                           &progress, v.precision);
             return Placed{grid, it->second->index_to_world};
         };
         for (const std::string& g : v.grid_names) grids[g] = grid_of(g, "grid");

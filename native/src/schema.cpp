@@ -246,10 +246,10 @@ std::vector<KindSpec> make_schema() {
         in_words(object("material", KeyType::Object, "principled",
                         "a Principled Volume, used when 'shader' is absent; its grid defaults to 'grid'"),
                  "Principled Volume defaults"),
-        key("density_array", KeyType::Array3D, "arrays: the density grid [x][y][z] (named by 'grid')"),
+        key("density_array", KeyType::Array3D, "arrays: the density grid [x][y][z] (named by 'grid'; scalar)"),
         in_words(key("index_min", KeyType::Index3, "arrays: index of element [0][0][0]"), "(0, 0, 0)"),
-        key("grids", KeyType::ArrayMap, "arrays: more named grids: an array (placed as density_array) or a "
-            "'grid' object with its own placement"),
+        key("grids", KeyType::ArrayMap, "arrays: more named grids: an array (placed as density_array; "
+            "[x][y][z][3] for a colour grid) or a 'grid' object with its own placement"),
         in_words(key("index_to_world", KeyType::Matrix, "arrays: index to world, 4 rows of 4"), "identity"),
     }});
     s.push_back({"holdout", "A surface Nimbus does not shade (a mesh object without a volume material): "
@@ -267,7 +267,7 @@ std::vector<KindSpec> make_schema() {
     }});
     s.push_back({"grid", "arrays: one named grid with its own placement (grids of a VDB each have their own "
                  "transform too).", {
-        required(key("array", KeyType::Array3D, "the values [x][y][z]")),
+        required(key("array", KeyType::Array3D, "the values [x][y][z] ([x][y][z][3]: a colour)")),
         in_words(key("index_min", KeyType::Index3, "index of element [0][0][0]"), "the volume's index_min"),
         in_words(key("index_to_world", KeyType::Matrix, "index to world, 4 rows of 4"), "the volume's index_to_world"),
     }});
@@ -562,10 +562,12 @@ void validate_value(const Value& v, const KeySpec& k, const std::string& path) {
         case KeyType::Image: {
             ArrayView a;
             const bool image = k.type == KeyType::Image;
-            const char* want = image ? "a height x width x 3 (or 4) array" : "a 3D array indexed [x][y][z]";
+            const char* want = image ? "a height x width x 3 (or 4) array"
+                                     : "a 3D array indexed [x][y][z] (or [x][y][z][3]: a colour)";
             if (!flatten(v, a, why)) fail(path, std::string("must be ") + want + "; " + why);
-            if (a.shape.size() != 3) fail(path, std::string("must be ") + want + ", got " +
-                                                    std::to_string(a.shape.size()) + " dimensions");
+            const bool colour = !image && a.shape.size() == 4 && a.shape[3] == 3;
+            if (a.shape.size() != 3 && !colour)
+                fail(path, std::string("must be ") + want + ", got " + std::to_string(a.shape.size()) + " dimensions");
             for (int64_t n : a.shape)
                 if (n < 1) fail(path, "is empty");
             if (image && a.shape[2] < 3) fail(path, std::string("must be ") + want);

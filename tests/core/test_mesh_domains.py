@@ -136,6 +136,23 @@ def test_sampled_fields_transmittance(core, estimator):
             check_mean(v[:, ch], exact[ch], f"{med.name} {estimator} ch{ch}")
 
 
+@pytest.mark.parametrize("estimator", ["ratio", "residual-ratio"])
+def test_a_sampled_colour_inside_a_mesh(core, estimator):
+    # A colour field ([x][y][z][3] in 'grids') read as Principled Volume's Color Attribute with
+    # a white Color: the extinction of CHROMATIC's colour, on the linear density's chords.
+    med = sampled_medium(*SAMPLED[0])
+    dens = med.volume["density_array"]
+    colour = np.broadcast_to(np.array(CHROMATIC["color"], np.float32), dens.shape + (3,)).copy()
+    vol = dict(med.volume, grids={"tint": colour})
+    del vol["material"]
+    vol["shader"] = [{"type": "principled", "grid": "density", "color_grid": "tint", "color": (1, 1, 1),
+                      "density": CHROMATIC["density"], "absorption_color": CHROMATIC["absorption_color"]}]
+    exact = np.exp(-sigma_t(core, CHROMATIC) * med.tau1(med.length))
+    v = core.native.estimate(scene([vol]), med.origin, med.direction, 0.0, med.length, estimator, -1, N, 70)
+    for ch in range(3):
+        check_mean(v[:, ch], exact[ch], f"sampled colour {estimator} ch{ch}")
+
+
 @pytest.mark.parametrize("method, extra", METHODS, ids=[m + "".join(f"-{v}" for v in e.values()) for m, e in METHODS])
 def test_free_paths(core, method, extra):
     for k, med in enumerate(media(CHROMATIC)):
@@ -210,7 +227,8 @@ def test_furnace_without_lookups(core):
     (lambda vol: vol.update(filepath="/tmp/x.vdb"), "mesh domain, which reads no VDB"),
     (lambda vol: vol.update(shader=[{"type": "principled", "grid": "density"}]),
      "a mesh domain without sampled fields"),
-    (lambda vol: vol.update(grids={"t": np.ones((2, 2, 2))}), "without sampled fields"),
+    (lambda vol: vol.update(grid="t"), "without sampled fields"),
+    (lambda vol: vol.update(density_array=np.ones((2, 2, 2, 3))), "must be a scalar 3D array"),
     (lambda vol: vol["mesh"].update(triangles=[[0, 1, 8]]), "not a vertex index"),
     (lambda vol: vol["mesh"].update(triangles=[[0, 1, 2.5]]), "not a vertex index"),
     (lambda vol: vol["mesh"].update(vertices=[[0, 0, float("nan")]]), "not finite"),

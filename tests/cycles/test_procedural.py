@@ -1,5 +1,6 @@
 """Procedural density: a Noise Texture (with Mapping and Texture Coordinate) through a Color
-Ramp and Math into a Principled Volume in a cube, the classic procedural cloud. Cycles
+Ramp and Math into a Principled Volume in a cube, the classic procedural cloud, and beside
+it a second noise on Generated coordinates with a colour from a Gradient Texture. Cycles
 evaluates the shader at each point; Nimbus samples the same nodes into a grid with Blender's
 Geometry Nodes (export/procedural.py). The same statistical agreement as test_sources."""
 from conftest import render_cli, summary
@@ -43,6 +44,14 @@ CLOUD = """
     remap.inputs["To Max"].default_value = 5.0
     tree.links.new(noise.outputs["Fac"], remap.inputs["Value"])
     tree.links.new(remap.outputs["Result"], tree.nodes["Principled Volume"].inputs["Density"])
+    # Its colour from a Gradient Texture through a Color Ramp (a colour field, read as Cycles
+    # reads Color: the scattering colour, and the absorption it leaves).
+    grad = tree.nodes.new("ShaderNodeTexGradient")
+    tint = tree.nodes.new("ShaderNodeValToRGB")
+    tint.color_ramp.elements[0].color = (0.2, 0.4, 0.95, 1.0)
+    tint.color_ramp.elements[1].color = (0.95, 0.6, 0.2, 1.0)
+    tree.links.new(grad.outputs["Fac"], tint.inputs["Fac"])
+    tree.links.new(tint.outputs["Color"], tree.nodes["Principled Volume"].inputs["Color"])
     bpy.context.object.data.materials.append(mat)
     camera_sun_sky(scene)
 """

@@ -8,7 +8,8 @@ Nodes tree whose Store Named Attribute nodes evaluate it at the vertices of a po
 lattice, and the centres of a fixed random subset of its cells. Where trilinear interpolation of the lattice misses
 the centres' values by more than the target (mean |error| over mean |value|), the lattice is
 refined (the error of trilinear interpolation falls about as the square of the spacing) and
-sampled again, up to max_points. Writes field_<i>.npy ([x][y][z] float32) and result.json
+sampled again, up to max_points. Writes field_<i>.npy ([x][y][z] float32, [x][y][z][3] for
+a colour) and result.json
 beside the request."""
 import json
 import math
@@ -216,9 +217,11 @@ def evaluate(tree, points, count):
     ev = ob.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
     out = []
     for i in range(count):
-        a = np.empty(len(points), np.float32)
-        ev.attributes[f"field_{i}"].data.foreach_get("value", a)
-        out.append(a)
+        attr = ev.attributes[f"field_{i}"]
+        vector = attr.data_type == "FLOAT_VECTOR"
+        a = np.empty(len(points) * (3 if vector else 1), np.float32)
+        attr.data.foreach_get("vector" if vector else "value", a)
+        out.append(a.reshape(len(points), 3) if vector else a)
     bpy.data.objects.remove(ob)
     bpy.data.meshes.remove(me)
     return out
@@ -236,8 +239,10 @@ def sample(tree, fields, lo, hi, n_long):
     mid = origin + (ci + 0.5) * h
     values = evaluate(tree, np.concatenate([grid, mid]), len(fields))
     arrays, errors = [], []
-    for v in values:
-        a = v[:len(grid)].reshape(tuple(n))
+    for f, v in zip(fields, values):
+        if f["as"] == "VALUE":
+            v = np.maximum(v, 0.0)  # a density or temperature: Cycles clamps the evaluated value at 0
+        a = v[:len(grid)].reshape(tuple(n) + v.shape[1:])  # (a colour: [x][y][z][3])
         # Trilinear interpolation at a cell's centre: the mean of its eight corners.
         pred = sum(a[ci[:, 0] + i, ci[:, 1] + j, ci[:, 2] + k] for i in (0, 1) for j in (0, 1) for k in (0, 1)) / 8
         scale = max(float(np.abs(a).mean()), 1e-12)

@@ -3,7 +3,7 @@
 Supported: Principled Volume, Volume Scatter, Volume Absorption, Emission,
 Add Shader, Mix Shader (constant factor), and for Density an Attribute node,
 a Value node or Math Multiply chains of them (the common ways to scale a grid).
-In a mesh domain, Density and Temperature may also come from a procedural node graph
+In a mesh domain, Density, Temperature and a Principled Volume's Color may also come from a procedural node graph
 (Noise Texture and the rest: export/procedural.py), which is sampled into a grid.
 Anything else gets a warning naming the node and the nearest supported meaning.
 """
@@ -75,6 +75,24 @@ class _Graph:
                       "Nimbus does not evaluate; Nimbus uses its unconnected value")
             return float(inp.default_value), None
         return got
+
+    def colour_field(self, node, name):
+        """(colour, colour grid or None): in a mesh domain, a procedural Color becomes a colour
+        field (read as Cycles' Color Attribute, with the Color itself white)."""
+        inp = node.inputs[name]
+        if inp.is_linked and self.fields is not None:
+            from .procedural import field_of
+            desc, why = field_of(inp, *self.fields.space)
+            if desc is not None:
+                grid = f"{node.name}.{name}"
+                self.fields[grid] = desc
+                return (1.0, 1.0, 1.0), grid
+            bad, reason = why
+            self.warn(f"input '{name}' of '{node.name}' depends on '{bad.name}' ({bad.bl_label})"
+                      + (f", {reason}," if reason else ",") + " which Nimbus cannot evaluate in a procedural "
+                      "volume; Nimbus uses the input's unconnected value")
+            return rgb(inp.default_value), None
+        return self.color(node, name), None
 
     def is_field(self, grid):
         return bool(grid) and self.fields is not None and grid in self.fields
@@ -176,6 +194,9 @@ class _Graph:
             grid = d_grid
         color_attr = node.inputs["Color Attribute"].default_value
         self.request(color_attr)
+        color, c_grid = self.colour_field(node, "Color")
+        if c_grid:
+            color_attr = c_grid  # (a mesh has no Color Attribute to multiply it by)
         strength, s_grid = self.scalar(node, "Emission Strength")
         if s_grid:
             self.warn(f"'{node.name}': Emission Strength from grid '{s_grid}' is not supported; Nimbus uses "
@@ -191,7 +212,7 @@ class _Graph:
             self.warn(f"'{node.name}': Temperature from grid '{t_grid}' is used as the temperature grid")
             t_attr = t_grid
         return {"type": "principled", "weight": weight, "density": density, "grid": grid or "",
-                "color": self.color(node, "Color"), "absorption_color": self.color(node, "Absorption Color"),
+                "color": color, "absorption_color": self.color(node, "Absorption Color"),
                 "anisotropy": g, "emission_strength": strength, "emission_color": self.color(node, "Emission Color"),
                 "blackbody_intensity": blackbody, "blackbody_tint": self.color(node, "Blackbody Tint"),
                 "temperature": temperature, "temperature_grid": t_attr or "", "color_grid": color_attr or ""}

@@ -119,7 +119,8 @@ def export_mesh_volume(inst, warnings):
 def _add_fields(desc, ob, matrix, mesh, fields, warnings):
     """Sample the procedural inputs over the mesh's box into the desc's arrays (the core bounds
     them by the mesh). False after an error."""
-    names = list(fields)
+    # Scalars first: the first is the density_array (a colour cannot be), the rest are grids.
+    names = sorted(fields, key=lambda g: fields[g]["as"] == "RGBA")
     try:
         got = sample_fields([fields[g] for g in names], mesh.lo, mesh.hi, ob.name)
     except (RuntimeError, OSError, subprocess.SubprocessError) as e:
@@ -130,10 +131,12 @@ def _add_fields(desc, ob, matrix, mesh, fields, warnings):
     to_object = np.diag([h, h, h, 1.0])
     to_object[:3, 3] = origin
     m = np.array([list(r) for r in matrix], np.float64) @ to_object
-    desc["grid"] = names[0]
-    desc["density_array"] = got["arrays"][0]
-    if len(names) > 1:
-        desc["grids"] = {g: a for g, a in zip(names[1:], got["arrays"][1:])}
+    arrays = dict(zip(names, got["arrays"]))
+    if fields[names[0]]["as"] != "RGBA":
+        desc["grid"] = names[0]
+        desc["density_array"] = arrays.pop(names[0])
+    if arrays:
+        desc["grids"] = arrays
     desc["index_to_world"] = m.tolist()
     shape = "x".join(map(str, got["shape"]))
     err = max(got["errors"])
