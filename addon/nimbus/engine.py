@@ -8,6 +8,7 @@ import bpy
 import numpy as np
 
 from . import core
+from . import cryptomatte
 from .export import ExportError, export_scene, render_resolution
 
 # Light passes under Cycles' names (so compositor set-ups carry over), with the core's pass keys.
@@ -28,6 +29,17 @@ STRIP_PIXELS = 1 << 20
 
 # What the last final render did, for the command line and tests (one render at a time in a process).
 LAST_RENDER = {}
+
+
+def volume_material_name(object_name):
+    """The name of the material a volume object renders with (Cryptomatte's material mattes)."""
+    from .export.materials import _material
+    from .export.meshes import volume_material
+    ob = bpy.data.objects.get(object_name)
+    if ob is None:
+        return ""
+    mat = _material(ob) if ob.type == "VOLUME" else volume_material(ob)
+    return mat.name if mat is not None else ""
 
 
 def mist_settings(scene, view_layer):
@@ -81,6 +93,7 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.session = None
+        self._mattes = None  # cryptomatte.Mattes of the final render, when the view layer asks for them
 
     def __del__(self):
         session = getattr(self, "session", None)
@@ -127,12 +140,15 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         zeros = np.zeros((rows, width, 4), np.float32)
         self._write_strips(width, height, lambda y, h: (zeros[:h], None, None, None))
 
-    @staticmethod
-    def _passes(session, x, y, w, h):
-        """{Blender pass name: pixels} of the light passes and the denoising data the session keeps."""
+    def _passes(self, session, x, y, w, h):
+        """{Blender pass name: pixels} of the light passes, the denoising data and the mattes the
+        session keeps."""
         extra = (DENOISING_PASSES if session.has_denoising_passes else ()) + \
             ((("Mist", "mist"),) if session.has_mist_pass else ())
-        return {name: session.read(x, y, w, h, key) for name, key in LIGHT_PASSES + extra}
+        out = {name: session.read(x, y, w, h, key) for name, key in LIGHT_PASSES + extra}
+        if self._mattes is not None and session.has_cryptomatte:
+            out.update(self._mattes.images(session.cryptomatte(x, y, w, h)))
+        return out
 
     def _write_session(self, session, width, height, denoised=None):
         """Everything the session rendered so far, every pass; with `denoised` (H x W x 4) that is
@@ -244,8 +260,10 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
             self._write_empty(width, height)
             return
         try:
+            mattes = cryptomatte.wanted(depsgraph.view_layer)
             desc, messages = export_scene(depsgraph, {**render_settings(scene),
-                                                      **mist_settings(scene, depsgraph.view_layer)})
+                                                      **mist_settings(scene, depsgraph.view_layer),
+                                                      **({"cryptomatte": True} if any(mattes.values()) else {})})
         except ExportError as e:
             self._fail(str(e), width, height)
             return
@@ -257,6 +275,15 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         self.add_pass("Sample Count", 1, "X")
         if desc["settings"].get("mist_pass"):
             self.add_pass("Mist", 1, "Z")
+        self._mattes = None
+        if desc["settings"].get("cryptomatte"):
+            self._mattes = cryptomatte.Mattes(desc, depsgraph.view_layer, volume_material_name)
+            for name in self._mattes.passes():
+                self.add_pass(name, 4, "RGBA")
+            # The manifest goes with the frame's result (as Cycles stamps it), not with a tile's.
+            frame = self.get_result()
+            for field, value in self._mattes.metadata() if frame is not None else ():
+                frame.stamp_data_add_field(field, value)
         for name, _ in LIGHT_PASSES:
             self.add_pass(name, 3, "RGB")
         ns = scene.nimbus
@@ -353,6 +380,10 @@ class NimbusRenderEngine(bpy.types.RenderEngine):
         self.register_pass(scene, renderlayer, "Sample Count", 1, "X", "VALUE")
         if getattr(renderlayer, "use_pass_mist", False):
             self.register_pass(scene, renderlayer, "Mist", 1, "Z", "VALUE")
+        depth = int(getattr(renderlayer, "pass_cryptomatte_depth", cryptomatte.DEFAULT_DEPTH))
+        for kind, on in cryptomatte.wanted(renderlayer).items():
+            for name in cryptomatte.pass_names(kind, depth) if on else ():
+                self.register_pass(scene, renderlayer, name, 4, "RGBA", "COLOR")
         ns = scene.nimbus
         if ns.denoising_store_passes:  # Cycles' names and types: the compositor's Denoise node takes them
             self.register_pass(scene, renderlayer, "Denoising Albedo", 3, "RGB", "COLOR")

@@ -397,6 +397,18 @@ PYBIND11_MODULE(_nimbus_core, m) {
         .def_property_readonly("has_denoising_passes",
                                [](const Session& s) { return s.scene().settings.denoising_passes; })
         .def_property_readonly("has_mist_pass", [](const Session& s) { return s.scene().settings.mist_pass; })
+        .def_property_readonly("has_cryptomatte", &Session::has_cryptomatte)
+        .def("cryptomatte",
+             [](const Session& s, int x, int y, int w, int h) {
+                 const Camera& cam = s.scene().camera;
+                 if (x < 0 || y < 0 || w < 0 || h < 0 || x + w > cam.width || y + h > cam.height)
+                     fail("cryptomatte: the rectangle lies outside the image");
+                 py::array_t<float> out({h, w, kCryptoSlots, 2});
+                 s.read_cryptomatte(Tile{x, y, w, h}, out.mutable_data());
+                 return out;
+             },
+             py::arg("x"), py::arg("y"), py::arg("w"), py::arg("h"),
+             "Per pixel, (volume description index, coverage) pairs, largest coverage first (-1, 0: unused)")
         .def("lookups_image", [](const Session& s) { return pixel_image(s, s.lookups_per_pixel()); })
         .def("samples_image", [](const Session& s) { return pixel_image(s, s.samples_per_pixel()); })
         .def("stats", [](const Session& s) { return stats_dict(s.stats()); })

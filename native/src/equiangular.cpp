@@ -64,6 +64,27 @@ void medium_at(const std::vector<Volume>& vols, Vec3 x, PointMedium& m, Stats& s
     }
 }
 
+int object_at(const std::vector<Volume>& vols, Vec3 x, float u, Stats& stats) {
+    SmallVec<std::pair<int, float>, kInlineOverlap> parts;
+    float total = 0.0f;
+    for (const Volume& v : vols) {
+        if (v.emits()) continue;
+        const Vec3 p = v.world_to_index.point(x);
+        if (!v.everywhere && !v.maj().in_data(p)) continue;
+        if (v.boundary && !v.boundary->contains(x, stats.mesh_casts)) continue;
+        RGB mt, ms;
+        read_coefficients(v, VolumeReader(v), p, mt, ms, stats);
+        const float m = mt.avg();
+        if (m > 0.0f && std::isfinite(m)) parts.push_back({v.object, m}), total += m;
+    }
+    float r = u * total;
+    for (int i = 0; i < parts.size(); ++i) {
+        if (r < parts[i].second) return parts[i].first;
+        r -= parts[i].second;
+    }
+    return parts.size() > 0 ? parts[parts.size() - 1].first : -1;
+}
+
 RGB equiangular_direct(const Scene& scene, const Ray& ray, float tmin, float a, float b, int c, const RGB& w,
                        Rng& rng, Stats& stats) {
     // One light, picked by its power: its technique's density is then P(k) p_e(t).

@@ -50,6 +50,10 @@ struct PointMedium {
 };
 void medium_at(const std::vector<Volume>& vols, Vec3 x, PointMedium& m, Stats& stats);
 
+// The description index (Volume::object) of one volume at world point x, picked with
+// probability in proportion to its extinction there (u uniform in [0, 1)); -1 if none.
+int object_at(const std::vector<Volume>& vols, Vec3 x, float u, Stats& stats);
+
 // One path segment's equiangular estimate of the local lights' single scattering: one light,
 // picked with probability plan.equiangular_pick (by power), and a point towards its centre;
 // times the path weight w and its MIS weight. The segment starts at ray.o + tmin ray.d;

@@ -164,6 +164,17 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         if (fm.type != FreePath::Escape)
             out.mist = (1.0f - mist_at(scene.settings, fm.t)) * wm.avg();
     }
+    // Cryptomatte's coverage: where the camera ray first meets a medium, on numbers of its own.
+    if (scene.settings.cryptomatte) {
+        Rng crypto_rng = rng.fork(0x63727970746Full);
+        RGB wc = w;
+        const FreePath fc = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, wc, crypto_rng,
+                                             stats);
+        if (fc.type != FreePath::Escape) {
+            out.crypto = object_at(scene.volumes, ray.o + ray.d * fc.t, crypto_rng.uniform(), stats);
+            out.crypto_w = out.crypto >= 0 ? wc.avg() : 0.0f;
+        }
+    }
     PointMedium at;
     for (int vertex = 1;; ++vertex) {
         if (cancel && vertex > 1 && cancel->load(std::memory_order_relaxed)) break;

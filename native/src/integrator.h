@@ -23,6 +23,10 @@ struct PathSample {
     // Cycles' mist accumulation, (1 - mist(d)) times the average weight, at the camera ray's
     // first real collision (settings.mist_pass): the Mist pass is 1 - its mean.
     float mist = 0.0f;
+    // Cryptomatte (settings.cryptomatte): the volume description of the camera ray's first real
+    // collision (-1: none) and the average path weight there, from a free path of its own.
+    int crypto = -1;
+    float crypto_w = 0.0f;
 };
 constexpr int kMistPass = kPassCount;  // Session::read_pixels: the Mist pass (not an RGB pass)
 

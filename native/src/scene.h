@@ -67,6 +67,9 @@ struct Settings {
     // at the camera distance d of the camera ray's first real collision (Session, kMistPass).
     bool mist_pass = false;
     float mist_start = 5.0f, mist_depth = 25.0f, mist_falloff = 2.0f;
+    // Cryptomatte: per pixel, the share of camera samples whose first real collision lies in
+    // each volume description (Session::read_cryptomatte; the add-on names and hashes them).
+    bool cryptomatte = false;
 };
 
 // What the renderer actually runs, resolved from the settings and the scene

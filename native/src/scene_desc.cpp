@@ -43,6 +43,7 @@ Settings parse_settings(const Obj& d) {
     s.denoising_passes = d.flag("denoising_passes");
     s.film_transparent = d.flag("film_transparent");
     s.mist_pass = d.flag("mist_pass");
+    s.cryptomatte = d.flag("cryptomatte");
     s.mist_start = float(d.number("mist_start"));
     s.mist_depth = float(d.number("mist_depth"));
     const std::string falloff = d.str("mist_falloff");
@@ -765,6 +766,7 @@ std::shared_ptr<Scene> build_scene(const Value& desc, BuildProgress* progress_in
             std::vector<Volume> built =
                 build_volumes(descs[i], st, warnings, progress, f0, f1, majorants, scene->load_seconds);
             for (Volume& v : built) {
+                v.object = int(i);
                 scene->build_seconds += v.build_seconds;
                 scene->volumes.push_back(std::move(v));
             }

@@ -103,6 +103,9 @@ std::vector<KindSpec> make_schema() {
         flag("mist_pass", false,
              "keep the Mist pass: 1 - the mean of (1 - mist) at the camera distance of the camera ray's first "
              "real collision in a volume (Cycles' definition at a surface; the background's mist is 1)"),
+        flag("cryptomatte", false,
+             "keep per-pixel coverage of each volume description (Cryptomatte): the share of camera samples whose "
+             "first real collision lies in it, weighted by the path weight"),
         num("mist_start", 5, 0, 1e30, "World > Mist Pass > Start: distance where the mist begins", "mist start"),
         num("mist_depth", 25, 1e-6, 1e30, "World > Mist Pass > Depth: distance over which it rises to 1",
             "mist depth"),

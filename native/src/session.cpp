@@ -1,8 +1,23 @@
 #include "session.h"
+#include <algorithm>
 #include <cmath>
 #include <stdexcept>
 
 namespace nimbus {
+
+void add_coverage(CryptoSlot* slots, int32_t object, float weight) {
+    if (object < 0 || !(weight != 0.0f)) return;
+    int smallest = 0;
+    for (int i = 0; i < kCryptoSlots; ++i) {
+        if (slots[i].object == object || slots[i].object < 0) {
+            slots[i].object = object;
+            slots[i].weight += weight;
+            return;
+        }
+        if (slots[i].weight < slots[smallest].weight) smallest = i;
+    }
+    if (weight > slots[smallest].weight) slots[smallest] = {object, weight};
+}
 
 Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) {
     const Camera& cam = scene_->camera;
@@ -16,6 +31,7 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
     valid_.assign(size_t(cam.width) * cam.height, 0u);
     transparent_.assign(size_t(cam.width) * cam.height, 0.0f);
     if (scene_->settings.mist_pass) mist_.assign(size_t(cam.width) * cam.height, 0.0f);
+    if (scene_->settings.cryptomatte) crypto_.assign(size_t(cam.width) * cam.height * kCryptoSlots, CryptoSlot());
     tile_samples_.assign(tiles_.size(), 0);
     tile_locks_.reset(new std::mutex[tiles_.size()]);
     const Settings& st = scene_->settings;
@@ -81,6 +97,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
     if (adaptive && !wait_turn()) return;
     std::vector<float> sums(npix * 3 * kPassCount, 0.0f), looks(npix, 0.0f), odd(adaptive ? npix * 3 : 0, 0.0f),
         trans(npix, 0.0f), mist(mist_.empty() ? 0 : npix, 0.0f);
+    std::vector<CryptoSlot> crypto(crypto_.empty() ? 0 : npix * kCryptoSlots);
     std::vector<uint32_t> valid(npix, 0u), odd_valid(adaptive ? npix : 0, 0u);
     for (int y = t.y; y < t.y + t.h; ++y) {
         for (int x = t.x; x < t.x + t.w; ++x) {
@@ -101,7 +118,8 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 bool finite = true;
                 for (int p = 0; p < kPassCount; ++p)
                     for (int c = 0; c < 3; ++c) finite = finite && std::isfinite(ps.L[p][c]);
-                finite = finite && std::isfinite(ps.transparent) && std::isfinite(ps.mist);
+                finite = finite && std::isfinite(ps.transparent) && std::isfinite(ps.mist) &&
+                         std::isfinite(ps.crypto_w);
                 if (!finite) {
                     ++stats.nonfinite;  // never let one bad sample poison a pixel, nor count towards its mean
                     continue;
@@ -111,6 +129,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                     for (int c = 0; c < 3; ++c) sums[(p * npix + local) * 3 + c] += ps.L[p][c];
                 trans[local] += ps.transparent;
                 if (!mist.empty()) mist[local] += ps.mist;
+                if (!crypto.empty()) add_coverage(&crypto[local * kCryptoSlots], ps.crypto, ps.crypto_w);
                 if (adaptive && (s & 1)) {  // the half buffer of the error estimate: odd samples
                     ++odd_valid[local];
                     for (int c = 0; c < 3; ++c) odd[local * 3 + c] += ps.L[kCombined][c];
@@ -133,6 +152,10 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
             lookups_[pixel] += looks[local];
             transparent_[pixel] += trans[local];
             if (!mist_.empty()) mist_[pixel] += mist[local];
+            if (!crypto_.empty())
+                for (int k = 0; k < kCryptoSlots; ++k)
+                    add_coverage(&crypto_[pixel * kCryptoSlots], crypto[local * kCryptoSlots + k].object,
+                                 crypto[local * kCryptoSlots + k].weight);
             valid_[pixel] += valid[local];
             if (adaptive) {
                 for (int c = 0; c < 3; ++c) odd_[pixel * 3 + c] += odd[local * 3 + c];
@@ -259,6 +282,30 @@ void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
             // Combined's alpha: 1 - what was seen straight through to a holdout or a transparent
             // background (1 without either, and for a pixel without samples).
             o[3] = pass == kCombined ? 1.0f - transparent_[pixel] * inv : 1.0f;
+        }
+}
+
+void Session::read_cryptomatte(const Tile& t, float* pairs) const {
+    if (crypto_.empty()) throw std::runtime_error("this session keeps no Cryptomatte (settings.cryptomatte is off)");
+    const int width = scene_->camera.width;
+    size_t idx = 0;
+    while (idx < tiles_.size() && !(tiles_[idx].x == t.x && tiles_[idx].y == t.y)) ++idx;
+    std::unique_lock<std::mutex> tile_lock;
+    if (idx < tiles_.size()) tile_lock = std::unique_lock<std::mutex>(tile_locks_[idx]);
+    for (int y = 0; y < t.h; ++y)
+        for (int x = 0; x < t.w; ++x) {
+            const size_t pixel = size_t(t.y + y) * width + (t.x + x);
+            const uint32_t n = valid_[pixel];
+            CryptoSlot s[kCryptoSlots];
+            std::copy(&crypto_[pixel * kCryptoSlots], &crypto_[pixel * kCryptoSlots] + kCryptoSlots, s);
+            std::stable_sort(s, s + kCryptoSlots, [](const CryptoSlot& a, const CryptoSlot& b) {
+                return (a.object >= 0) != (b.object >= 0) ? a.object >= 0 : a.weight > b.weight;
+            });
+            float* o = &pairs[(size_t(y) * t.w + x) * kCryptoSlots * 2];
+            for (int k = 0; k < kCryptoSlots; ++k) {
+                o[2 * k] = float(s[k].object);
+                o[2 * k + 1] = s[k].object >= 0 && n > 0 ? s[k].weight / float(n) : 0.0f;
+            }
         }
 }
 

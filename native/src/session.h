@@ -18,6 +18,16 @@ struct Tile {
     int x, y, w, h;  // pixel rectangle; y counts from the top row
 };
 
+// Cryptomatte's coverage of one pixel: the weight summed per volume description, in a few
+// slots (Cryptomatte keeps the top ranks only; past kCryptoSlots objects in one pixel, a new
+// one takes the slot of the smallest when it weighs more).
+constexpr int kCryptoSlots = 8;
+struct CryptoSlot {
+    int32_t object = -1;
+    float weight = 0.0f;
+};
+void add_coverage(CryptoSlot* slots, int32_t object, float weight);
+
 // Samples a pixel takes before adaptive sampling may stop it (settings.adaptive_min_samples,
 // or Cycles' automatic rule when that is 0).
 int adaptive_min_samples(const Settings& st);
@@ -48,6 +58,10 @@ public:
     // PathSample::transparent; the light passes' 1). A light pass the session does
     // not keep (settings.light_passes off) throws std::runtime_error.
     void read_pixels(const Tile& t, float* rgba, int pass = kCombined) const;
+    // Cryptomatte (settings.cryptomatte): per pixel, kCryptoSlots pairs (description index,
+    // coverage = weight / samples), by coverage, largest first; unused slots read (-1, 0).
+    void read_cryptomatte(const Tile& t, float* pairs) const;
+    bool has_cryptomatte() const { return !crypto_.empty(); }
     bool has_light_passes() const { return passes_ > 1; }
     Stats stats() const;
     std::vector<float> lookups_per_pixel() const;
@@ -72,6 +86,7 @@ private:
     std::vector<float> lookups_;  // density lookups per pixel
     std::vector<float> transparent_;  // sums of PathSample::transparent per pixel (alpha = 1 - mean)
     std::vector<float> mist_;         // sums of PathSample::mist per pixel (settings.mist_pass; Mist = 1 - mean)
+    std::vector<CryptoSlot> crypto_;  // kCryptoSlots per pixel (settings.cryptomatte)
     std::vector<int> tile_samples_;
     std::vector<uint32_t> valid_;  // finite samples per pixel (the divisor of its mean)
     // One lock per tile: in progressive mode two passes of a tile may be in flight.

@@ -89,6 +89,7 @@ struct Volume {
     // The world volume (the world's Volume output): fills all space; its box (one voxel of one
     // world unit) and majorants are placeholders with its value.
     bool everywhere = false;
+    int object = -1;  // index of its description in the scene's `volumes` (Cryptomatte); -1: the world
     std::shared_ptr<const Majorants> majorants;  // majorant / control structure (shared by equal volumes)
     Affine world_to_index, index_to_world;
     Coefficients coeff;

@@ -122,3 +122,38 @@ def test_mist_pass(core, scatter, falloff, power):
     s2 = core.Session(scene([fog()], res=(8, 8), spp=1))
     with pytest.raises(RuntimeError, match="no Mist pass"):
         s2.read(0, 0, 8, 8, "mist")
+
+
+@pytest.mark.parametrize("scatter", ["reservoir", "free-path"])
+def test_cryptomatte_coverage_is_one_minus_transmittance(core, scatter):
+    # settings.cryptomatte: per pixel, the share of camera samples whose first real collision
+    # lies in each volume description. Through two boxes side by side (descriptions 0 and 1)
+    # it is 1 - T of the box the pixel sees, and 0 for the other box and outside.
+    thin = dict(GREY, density=0.8)
+    T = float(np.exp(-sigma_t(core, thin)[0] * 1.0))
+    boxes = [fog((-0.9, -0.5, -0.5), (-0.1, 0.5, 0.5), thin), fog((0.1, -0.5, -0.5), (0.9, 0.5, 0.5), thin)]
+    boxes[1]["name"] = "right"
+    desc = scene(boxes, camera=camera_looking_along_y(half=1.0), res=(32, 32), spp=64, cryptomatte=True,
+                 scatter=scatter)
+    _, s = core.render(desc)
+    assert s.has_cryptomatte
+    pairs = s.cryptomatte(0, 0, 32, 32)
+    assert pairs.shape == (32, 32, 8, 2)
+    cov = np.zeros((2, 32, 32))
+    for k in range(2):
+        cov[k] = np.where(pairs[..., 0] == k, pairs[..., 1], 0.0).sum(axis=-1)
+    c = (np.arange(32) + 0.5) / 32 * 2 - 1  # pixel centres, world x (columns) and z (rows, top down)
+    rows = np.abs(c) < 0.5 - 1e-3
+    for k, (x0, x1) in enumerate(((-0.9, -0.1), (0.1, 0.9))):
+        cols = (c > x0 + 1e-3) & (c < x1 - 1e-3)
+        a = cov[k][np.outer(rows, cols)]
+        se = a.std(ddof=1) / np.sqrt(a.size)
+        assert abs(a.mean() - (1 - T)) <= 4 * se + 1e-6, (k, a.mean(), 1 - T, se)
+        assert np.all(cov[1 - k][np.outer(rows, cols)] == 0.0)
+    outside = ~np.outer(rows | np.roll(rows, 1) | np.roll(rows, -1), np.ones(32, bool))
+    assert np.all(cov[:, outside] == 0.0)
+    # Unused slots read (-1, 0); the first slot holds the largest coverage.
+    assert np.all(pairs[..., 1][pairs[..., 0] < 0] == 0.0)
+    assert np.all(pairs[..., 0, 1] >= pairs[..., 1, 1])
+    with pytest.raises(RuntimeError, match="keeps no Cryptomatte"):
+        core.render(scene(boxes, res=(8, 8), spp=1))[1].cryptomatte(0, 0, 8, 8)

@@ -59,39 +59,36 @@ class _Graph:
         src, sock = _source(inp.links[0])
         got = self._scalar_node(src, sock)
         if got is None and field and self.fields is not None:
-            from .procedural import field_of
-            desc, why = field_of(inp, *self.fields.space)
-            if desc is not None:
-                grid = f"{node.name}.{name}"
-                self.fields[grid] = desc
-                return 1.0, grid
-            bad, reason = why
-            self.warn(f"input '{name}' of '{node.name}' depends on '{bad.name}' ({bad.bl_label})"
-                      + (f", {reason}," if reason else ",") + " which Nimbus cannot evaluate in a procedural "
-                      "volume; Nimbus uses the input's unconnected value")
-            return float(inp.default_value), None
+            grid = self._field(node, name)
+            return (1.0, grid) if grid else (float(inp.default_value), None)
         if got is None:
             self.warn(f"input '{name}' of '{node.name}' is connected to '{src.name}' ({src.bl_label}), which "
                       "Nimbus does not evaluate; Nimbus uses its unconnected value")
             return float(inp.default_value), None
         return got
 
+    def _field(self, node, name):
+        """The grid name of a linked input's procedural field (registered to be sampled), or
+        None after a warning naming what cannot be evaluated."""
+        from .procedural import field_of
+        desc, why = field_of(node.inputs[name], *self.fields.space)
+        if desc is not None:
+            grid = f"{node.name}.{name}"
+            self.fields[grid] = desc
+            return grid
+        bad, reason = why
+        self.warn(f"input '{name}' of '{node.name}' depends on '{bad.name}' ({bad.bl_label})"
+                  + (f", {reason}," if reason else ",") + " which Nimbus cannot evaluate in a procedural "
+                  "volume; Nimbus uses the input's unconnected value")
+        return None
+
     def colour_field(self, node, name):
         """(colour, colour grid or None): in a mesh domain, a procedural Color becomes a colour
         field (read as Cycles' Color Attribute, with the Color itself white)."""
         inp = node.inputs[name]
         if inp.is_linked and self.fields is not None:
-            from .procedural import field_of
-            desc, why = field_of(inp, *self.fields.space)
-            if desc is not None:
-                grid = f"{node.name}.{name}"
-                self.fields[grid] = desc
-                return (1.0, 1.0, 1.0), grid
-            bad, reason = why
-            self.warn(f"input '{name}' of '{node.name}' depends on '{bad.name}' ({bad.bl_label})"
-                      + (f", {reason}," if reason else ",") + " which Nimbus cannot evaluate in a procedural "
-                      "volume; Nimbus uses the input's unconnected value")
-            return rgb(inp.default_value), None
+            grid = self._field(node, name)
+            return ((1.0, 1.0, 1.0), grid) if grid else (rgb(inp.default_value), None)
         return self.color(node, name), None
 
     def is_field(self, grid):
