@@ -5,15 +5,16 @@
 namespace nimbus {
 namespace {
 
-// The nearest holdout surface along the ray in [tmin, tmax], or kInf.
-float surface_hit(const Scene& scene, const Ray& ray, float tmin, float tmax, Stats& stats) {
-    return scene.occluders ? scene.occluders->first_hit(ray.o, ray.d, tmin, tmax, stats.mesh_casts) : kInf;
+// The nearest holdout surface visible to this kind of ray along it in [tmin, tmax], or kInf.
+float surface_hit(const Scene& scene, Scene::RayKind kind, const Ray& ray, float tmin, float tmax, Stats& stats) {
+    const auto& o = scene.occluders[kind];
+    return o ? o->first_hit(ray.o, ray.d, tmin, tmax, stats.mesh_casts) : kInf;
 }
 
 }  // namespace
 
 RGB visibility(const Scene& scene, const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats) {
-    if (surface_hit(scene, ray, tmin, tmax, stats) < kInf) return RGB(0.0f);  // surfaces block light
+    if (surface_hit(scene, Scene::ShadowRay, ray, tmin, tmax, stats) < kInf) return RGB(0.0f);  // surfaces block light
     const Settings& st = scene.settings;
     return transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, tmin, tmax, c, rng, stats);
 }
@@ -127,7 +128,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
     Ray ray = scene.camera.generate(u, v, tmin, tmax, &rng);
     // A holdout surface between the clipping planes ends the ray; volume objects end at the
     // clip end (or the surface), the world volume at the surface.
-    const float hit = surface_hit(scene, ray, tmin, tmax, stats);
+    const float hit = surface_hit(scene, Scene::CameraRay, ray, tmin, tmax, stats);
     const bool holdout = hit < kInf;
     if (holdout) tmax = hit;
     ray.clip = tmax;
@@ -253,7 +254,7 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         rng.dims2(u1, u2);
         ray = Ray{x, hg_sample(ray.d, vol.coeff.g, u1, u2)};
         tmin = 0.0f;
-        tmax = surface_hit(scene, ray, 0.0f, kInf, stats);  // a surface ends the path (black: it does not shade)
+        tmax = surface_hit(scene, Scene::ScatterRay, ray, 0.0f, kInf, stats);  // a surface ends the path (black)
     }
     return out;
 }

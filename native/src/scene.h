@@ -100,8 +100,11 @@ struct Scene {
     bool emissive = false;   // any emitter
     bool world_volume = false;  // a medium fills all space: camera rays are tracked past the clip end
     // Surfaces without a volume material, as black holdouts: they end rays, block light and
-    // make what a camera ray sees through to them transparent (null: none).
-    std::shared_ptr<const MeshBoundary> occluders;
+    // make what a camera ray sees through to them transparent. One Embree scene per kind of
+    // ray (Cycles' ray visibility: camera, shadow, volume scatter), shared where the same
+    // holdouts take part (null: none).
+    enum RayKind { CameraRay, ShadowRay, ScatterRay };
+    std::shared_ptr<const MeshBoundary> occluders[3];
     double build_seconds = 0.0;  // majorant structures
     double load_seconds = 0.0;   // reading grids (files or arrays)
     // The scene as built, before its view (camera, settings) was applied: what

@@ -656,20 +656,34 @@ void parse_world(const Obj& w, Scene& scene) {
     if (!px.empty()) scene.environment = std::make_shared<const EnvironmentMap>(wd, h, std::move(px));
 }
 
-// Every holdout surface in one Embree scene (world space): indices checked as a mesh domain's.
+// The holdout surfaces (world space; indices checked as a mesh domain's), one Embree scene
+// for each kind of ray that sees a different set of them.
 void parse_holdouts(const Obj& d, Scene& scene) {
-    std::vector<float> verts;
-    std::vector<uint32_t> tris;
-    for (const Obj& h : d.children("holdouts")) {
-        const ArrayView v = h.array("vertices");
-        const uint32_t base = uint32_t(verts.size() / 3);
-        for (uint32_t x : vertex_indices(h, v)) tris.push_back(base + x);
-        verts.insert(verts.end(), v.data, v.data + v.size());
-        if (verts.size() / 3 > (size_t(1) << 31)) throw SchemaError(h.at("vertices") + ": too many vertices in all");
+    const std::vector<Obj> all = d.children("holdouts");
+    const char* flags[3] = {"visible_camera", "visible_shadow", "visible_scatter"};
+    std::vector<std::vector<bool>> sets(3, std::vector<bool>(all.size()));
+    for (size_t i = 0; i < all.size(); ++i)
+        for (int k = 0; k < 3; ++k) sets[k][i] = all[i].flag(flags[k]);
+    for (int k = 0; k < 3; ++k) {
+        for (int j = 0; j < k && !scene.occluders[k]; ++j)
+            if (sets[j] == sets[k]) scene.occluders[k] = scene.occluders[j];
+        if (scene.occluders[k] || std::find(sets[k].begin(), sets[k].end(), true) == sets[k].end()) continue;
+        std::vector<float> verts;
+        std::vector<uint32_t> tris;
+        for (size_t i = 0; i < all.size(); ++i) {
+            const ArrayView v = all[i].array("vertices");
+            std::vector<uint32_t> idx = vertex_indices(all[i], v);  // (checked for every holdout, seen or not)
+            if (!sets[k][i]) continue;
+            const uint32_t base = uint32_t(verts.size() / 3);
+            for (uint32_t x : idx) tris.push_back(base + x);
+            verts.insert(verts.end(), v.data, v.data + v.size());
+            if (verts.size() / 3 > (size_t(1) << 31))
+                throw SchemaError(all[i].at("vertices") + ": too many vertices in all");
+        }
+        if (!tris.empty())
+            scene.occluders[k] = std::make_shared<const MeshBoundary>(std::move(verts), std::move(tris),
+                                                                      MeshBoundary::Role::Occluders);
     }
-    if (!tris.empty())
-        scene.occluders = std::make_shared<const MeshBoundary>(std::move(verts), std::move(tris),
-                                                               MeshBoundary::Role::Occluders);
 }
 
 // The world's Volume output: closures without grids (Cycles supports no volume attributes in

@@ -261,6 +261,10 @@ std::vector<KindSpec> make_schema() {
         text("name", "", "for messages"),
         required(key("vertices", KeyType::Triples, "n x 3 vertex positions, world space")),
         required(key("triangles", KeyType::Triples, "m x 3 vertex indices per triangle")),
+        flag("visible_camera", true, "Object > Visibility > Camera: camera rays end at it (else they pass)"),
+        flag("visible_shadow", true, "Object > Visibility > Shadow: it blocks light (else light passes)"),
+        flag("visible_scatter", true,
+             "Object > Visibility > Volume Scatter: rays scattered in a volume end at it (else they pass)"),
     }});
     s.push_back({"mesh", "A mesh domain: triangles in world space, the medium inside them (where the faces wind "
                  "around a point, as Cycles' volume stack sees a closed mesh).", {

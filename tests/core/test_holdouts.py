@@ -124,6 +124,42 @@ def test_mist_pass(core, scatter, falloff, power):
         s2.read(0, 0, 8, 8, "mist")
 
 
+ROOF = {"name": "roof", "vertices": np.array([[-3, -3, 1.5], [3, -3, 1.5], [3, 3, 1.5], [-3, 3, 1.5]], float),
+        "triangles": [[0, 1, 2], [0, 2, 3]]}
+# A wall in the plane x = 0 between two fog boxes (the sun shines straight down, past it).
+WALL = {"name": "wall", "vertices": np.array([[0, -3, -3], [0, 3, -3], [0, 3, 3], [0, -3, 3]], float),
+        "triangles": [[0, 1, 2], [0, 2, 3]]}
+
+
+@pytest.mark.parametrize("flag", ["visible_camera", "visible_shadow", "visible_scatter"])
+def test_ray_visibility_lets_that_kind_of_ray_pass(core, flag):
+    # Object > Visibility, as Cycles' ray visibility: a wall in front hidden from the camera;
+    # a roof over the fog hidden from shadow rays; a wall between two fogs, hidden from the
+    # camera, and from scattered rays (light scattered from one fog into the other). Hidden
+    # from that kind of ray, the surface lets it pass: the image is exactly the one without the
+    # surface (same random numbers); with the flag on it differs.
+    if flag == "visible_scatter":
+        vols = [fog((-0.9, -0.5, -0.5), (-0.1, 0.5, 0.5)), fog((0.1, -0.5, -0.5), (0.9, 0.5, 0.5))]
+        vols[1]["name"] = "right"
+        base = scene(vols, camera=camera_looking_along_y(half=1.0), res=(16, 16), spp=16, suns=[SUN],
+                     max_bounces=8)
+        surface = dict(WALL, visible_camera=False)
+    else:
+        # (A black world for the wall: no world light to be blocked by it on the camera's side.)
+        base = scene([fog()], camera=camera_looking_along_y(half=1.0), res=(16, 16), spp=8,
+                     world=(0.0, 0.0, 0.0) if flag == "visible_camera" else (0.4, 0.5, 0.6), suns=[SUN],
+                     max_bounces=0)
+        surface = plane(-2.0) if flag == "visible_camera" else ROOF
+    ref, _ = core.render(base)
+    img, s = core.render(dict(base, holdouts=[dict(surface, **{flag: False})]))
+    np.testing.assert_array_equal(img, ref)
+    seen, _ = core.render(dict(base, holdouts=[surface]))
+    assert not np.array_equal(seen, ref)  # the same surface with the flag on changes the image
+    if flag == "visible_scatter":
+        assert seen[..., :3].mean() < ref[..., :3].mean()  # it stops light scattered between the fogs
+    assert s.stats()["mesh_casts"] > 0
+
+
 @pytest.mark.parametrize("scatter", ["reservoir", "free-path"])
 def test_cryptomatte_coverage_is_one_minus_transmittance(core, scatter):
     # settings.cryptomatte: per pixel, the share of camera samples whose first real collision

@@ -57,17 +57,24 @@ def _triangles(ob, matrix):
     return _Mesh(co, tris, attributes, texspace, matrix)
 
 
+# Object > Visibility > Ray Visibility -> the holdout's flags (which rays it ends or blocks).
+RAY_VISIBILITY = (("visible_camera", "visible_camera"), ("visible_shadow", "visible_shadow"),
+                  ("visible_volume_scatter", "visible_scatter"))
+
+
 def export_holdout(inst):
     """A surface without a volume material, as a holdout (Nimbus does not shade surfaces: it
-    ends rays, blocks light and is transparent where a camera ray sees it), or None. An object
-    hidden from camera, shadow and volume rays alike (Object > Visibility) is left out."""
+    ends rays, blocks light and is transparent where a camera ray sees it), or None. Its ray
+    visibility (Object > Visibility) says which rays it ends; one hidden from all is left out."""
     ob = inst.object
-    if not any(getattr(ob, k, True) for k in ("visible_camera", "visible_shadow", "visible_volume_scatter")):
+    flags = {key: bool(getattr(ob, prop, True)) for prop, key in RAY_VISIBILITY}
+    if not any(flags.values()):
         return None
     mesh = _triangles(ob, inst.matrix_world)
     if mesh is None or len(mesh.triangles) == 0:
         return None
-    return {"name": inst.object.name, "vertices": mesh.vertices, "triangles": mesh.triangles}
+    return {"name": inst.object.name, "vertices": mesh.vertices, "triangles": mesh.triangles,
+            **{k: v for k, v in flags.items() if not v}}
 
 
 def _smoke_domain(ob, warnings):
