@@ -108,26 +108,34 @@ class Mattes:
         for kind in self.kinds:
             ids = self.ids[kind][idx]  # (index -1 reads the trailing 0)
             if kind == "Material":
-                ids, cov_k = _merge_equal(ids, cov)
+                ids, cov_k = merge_equal(ids, cov)
             else:
                 cov_k = cov
             order = np.argsort(-cov_k, axis=-1, kind="stable")
             ids = np.take_along_axis(ids, order, -1)
             cov_k = np.take_along_axis(cov_k, order, -1)
-            for layer, name in enumerate(pass_names(kind, self.depth)):
-                img = np.zeros(pairs.shape[:2] + (4,), np.float32)
-                for r in range(2):
-                    rank = 2 * layer + r
-                    if rank < ids.shape[-1] and rank < self.depth:
-                        img[..., 2 * r] = ids[..., rank]
-                        img[..., 2 * r + 1] = cov_k[..., rank]
-                out[name] = img
+            out.update(zip(pass_names(kind, self.depth), ranked_layers(ids, cov_k, self.depth)))
         return out
 
 
-def _merge_equal(ids, cov):
+def ranked_layers(ids, cov, depth):
+    """RGBA layers (two ranks each, Levels `depth`) from per-pixel ids and coverages sorted
+    largest first."""
+    out = []
+    for layer in range((max(1, depth) + 1) // 2):
+        img = np.zeros(ids.shape[:2] + (4,), np.float32)
+        for r in range(2):
+            rank = 2 * layer + r
+            if rank < ids.shape[-1] and rank < depth:
+                img[..., 2 * r] = ids[..., rank]
+                img[..., 2 * r + 1] = cov[..., rank]
+        out.append(img)
+    return out
+
+
+def merge_equal(ids, cov):
     """Per pixel, the coverage of slots with the same id summed into the first of them (several
-    objects share a material)."""
+    objects share a material; a farm's ranges each rank the same object)."""
     ids, cov = ids.copy(), cov.copy()
     k = ids.shape[-1]
     for i in range(k):

@@ -3,8 +3,11 @@
 A range's EXR (written by `nimbus.cli render --multilayer`) holds every pass as the mean of
 that range's finite samples per pixel, and the Sample Count pass holds how many there were.
 Merging weights each range by its per-pixel count, in double precision, so the merge of
-ranges [0, a) and [a, n) is the render of [0, n) up to float rounding. Every pass needs a
+ranges [0, a) and [a, n) is the render of [0, n) up to float rounding. Cryptomatte's layers
+merge by id: each range's coverages weighted the same way, summed per object, ranked again
+(exact while a pixel holds no more objects than the layers have ranks). Every pass needs a
 rule here: a pass without one is refused, never merged by guess."""
+import re
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +24,9 @@ MERGE_RULES = {
     "Sample Count": "sum",  # finite samples per pixel
 }
 COUNT_PASS = "Sample Count"
+# Cryptomatte's layers (CryptoObject00, ...): per kind, every range's (id, coverage) ranks are
+# weighted by its Sample Count, summed per id and ranked again (crypto_merge).
+CRYPTO = re.compile(r"^Crypto(Object|Material|Asset)(\d\d)$")
 
 
 class LayerError(ValueError):
@@ -70,8 +76,8 @@ def merge_layers(ranges):
         if sorted(r) != sorted(names):
             raise LayerError(f"ranges hold different passes: {sorted(names)} and {sorted(r)}")
     for name in names:
-        if name not in MERGE_RULES:
-            raise LayerError(f"pass '{name}' has no merge rule (known: {', '.join(MERGE_RULES)})")
+        if name not in MERGE_RULES and not CRYPTO.match(name):
+            raise LayerError(f"pass '{name}' has no merge rule (known: {', '.join(MERGE_RULES)}, Cryptomatte)")
     shape = ranges[0]["Combined"][0].shape[:2]
     for r in ranges:
         if r["Combined"][0].shape[:2] != shape:
@@ -79,7 +85,12 @@ def merge_layers(ranges):
     counts = [r[COUNT_PASS][0][..., 0].astype(np.float64) for r in ranges]
     total = np.sum(counts, axis=0)
     out = {}
+    for kind in sorted({CRYPTO.match(n).group(1) for n in names if CRYPTO.match(n)}):
+        out.update(crypto_merge(ranges, sorted(n for n in names if CRYPTO.match(n) and CRYPTO.match(n).group(1) == kind),
+                                counts, total))
     for name in names:
+        if name in out:
+            continue
         chans = ranges[0][name][1]
         if MERGE_RULES[name] == "sum":
             merged = np.sum([r[name][0].astype(np.float64) for r in ranges], axis=0)
@@ -89,6 +100,25 @@ def merge_layers(ranges):
             merged = np.where(total[..., None] > 0, acc / np.maximum(total, 1)[..., None], plain)
         out[name] = (merged.astype(np.float32), chans)
     return out
+
+
+def crypto_merge(ranges, layer_names, counts, total):
+    """One kind's Cryptomatte layers merged: each range's coverages weighted by its samples per
+    pixel, summed per id over the ranges, ranked again (largest first) into as many ranks."""
+    from ..cryptomatte import merge_equal, ranked_layers
+    ids, covs = [], []
+    for r, n in zip(ranges, counts):
+        w = np.where(total > 0, n / np.maximum(total, 1), 1.0 / len(ranges))
+        for name in layer_names:
+            img = r[name][0]
+            for k in (0, 2):
+                ids.append(img[..., k])
+                covs.append(img[..., k + 1] * w)
+    ids, cov = merge_equal(np.stack(ids, -1), np.stack(covs, -1).astype(np.float32))
+    order = np.argsort(-cov, axis=-1, kind="stable")
+    ids, cov = np.take_along_axis(ids, order, -1), np.take_along_axis(cov, order, -1)
+    merged = ranked_layers(ids, cov, 2 * len(layer_names))
+    return {name: (img, ranges[0][name][1]) for name, img in zip(layer_names, merged)}
 
 
 def write_layers(path, passes, header=None, layer="ViewLayer"):
