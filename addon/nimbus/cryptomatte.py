@@ -107,20 +107,17 @@ class Mattes:
         out = {}
         for kind in self.kinds:
             ids = self.ids[kind][idx]  # (index -1 reads the trailing 0)
-            if kind == "Material":
-                ids, cov_k = merge_equal(ids, cov)
-            else:
-                cov_k = cov
-            order = np.argsort(-cov_k, axis=-1, kind="stable")
-            ids = np.take_along_axis(ids, order, -1)
-            cov_k = np.take_along_axis(cov_k, order, -1)
-            out.update(zip(pass_names(kind, self.depth), ranked_layers(ids, cov_k, self.depth)))
+            out.update(zip(pass_names(kind, self.depth), ranked_layers(ids, cov, self.depth)))
         return out
 
 
 def ranked_layers(ids, cov, depth):
-    """RGBA layers (two ranks each, Levels `depth`) from per-pixel ids and coverages sorted
-    largest first."""
+    """RGBA layers (two ranks each, Levels `depth`) from per-pixel ids and coverages in any
+    order: equal ids summed (objects sharing a material, instances of one object, a farm's
+    ranges), then ranked largest first."""
+    ids, cov = merge_equal(ids, cov)
+    order = np.argsort(-cov, axis=-1, kind="stable")
+    ids, cov = np.take_along_axis(ids, order, -1), np.take_along_axis(cov, order, -1)
     out = []
     for layer in range((max(1, depth) + 1) // 2):
         img = np.zeros(ids.shape[:2] + (4,), np.float32)
@@ -134,8 +131,7 @@ def ranked_layers(ids, cov, depth):
 
 
 def merge_equal(ids, cov):
-    """Per pixel, the coverage of slots with the same id summed into the first of them (several
-    objects share a material; a farm's ranges each rank the same object)."""
+    """Per pixel, the coverage of slots with the same id summed into the first of them."""
     ids, cov = ids.copy(), cov.copy()
     k = ids.shape[-1]
     for i in range(k):

@@ -105,7 +105,7 @@ def merge_layers(ranges):
 def crypto_merge(ranges, layer_names, counts, total):
     """One kind's Cryptomatte layers merged: each range's coverages weighted by its samples per
     pixel, summed per id over the ranges, ranked again (largest first) into as many ranks."""
-    from ..cryptomatte import merge_equal, ranked_layers
+    from ..cryptomatte import ranked_layers
     ids, covs = [], []
     for r, n in zip(ranges, counts):
         w = np.where(total > 0, n / np.maximum(total, 1), 1.0 / len(ranges))
@@ -114,10 +114,7 @@ def crypto_merge(ranges, layer_names, counts, total):
             for k in (0, 2):
                 ids.append(img[..., k])
                 covs.append(img[..., k + 1] * w)
-    ids, cov = merge_equal(np.stack(ids, -1), np.stack(covs, -1).astype(np.float32))
-    order = np.argsort(-cov, axis=-1, kind="stable")
-    ids, cov = np.take_along_axis(ids, order, -1), np.take_along_axis(cov, order, -1)
-    merged = ranked_layers(ids, cov, 2 * len(layer_names))
+    merged = ranked_layers(np.stack(ids, -1), np.stack(covs, -1).astype(np.float32), 2 * len(layer_names))
     return {name: (img, ranges[0][name][1]) for name, img in zip(layer_names, merged)}
 
 
