@@ -48,9 +48,11 @@ bool scattering_range(const std::vector<Volume>& vols, const Ray& ray, float tmi
     return true;
 }
 
-void medium_at(const std::vector<Volume>& vols, Vec3 x, PointMedium& m, Stats& stats) {
-    m.mu_t = m.mu_s = RGB(0.0f);
-    m.parts.clear();
+namespace {
+
+// Calls f(volume, mu_t, mu_s) for every medium (not an emitter) present at world point x.
+template <class F>
+void for_each_medium_at(const std::vector<Volume>& vols, Vec3 x, Stats& stats, F&& f) {
     for (const Volume& v : vols) {
         if (v.emits()) continue;
         const Vec3 p = v.world_to_index.point(x);
@@ -58,25 +60,29 @@ void medium_at(const std::vector<Volume>& vols, Vec3 x, PointMedium& m, Stats& s
         if (v.boundary && !v.boundary->contains(x, stats.mesh_casts)) continue;  // in the mesh's box, not in it
         RGB mt, ms;
         read_coefficients(v, VolumeReader(v), p, mt, ms, stats);
+        f(v, mt, ms);
+    }
+}
+
+}  // namespace
+
+void medium_at(const std::vector<Volume>& vols, Vec3 x, PointMedium& m, Stats& stats) {
+    m.mu_t = m.mu_s = RGB(0.0f);
+    m.parts.clear();
+    for_each_medium_at(vols, x, stats, [&](const Volume& v, const RGB& mt, const RGB& ms) {
         m.mu_t = clamp_rate(m.mu_t + mt);
         m.mu_s = clamp_rate(m.mu_s + ms);
         if (!ms.is_zero()) m.parts.push_back({&v, ms});
-    }
+    });
 }
 
 int object_at(const std::vector<Volume>& vols, Vec3 x, float u, Stats& stats) {
     SmallVec<std::pair<int, float>, kInlineOverlap> parts;
     float total = 0.0f;
-    for (const Volume& v : vols) {
-        if (v.emits()) continue;
-        const Vec3 p = v.world_to_index.point(x);
-        if (!v.everywhere && !v.maj().in_data(p)) continue;
-        if (v.boundary && !v.boundary->contains(x, stats.mesh_casts)) continue;
-        RGB mt, ms;
-        read_coefficients(v, VolumeReader(v), p, mt, ms, stats);
+    for_each_medium_at(vols, x, stats, [&](const Volume& v, const RGB& mt, const RGB&) {
         const float m = mt.avg();
         if (m > 0.0f && std::isfinite(m)) parts.push_back({v.object, m}), total += m;
-    }
+    });
     float r = u * total;
     for (int i = 0; i < parts.size(); ++i) {
         if (r < parts[i].second) return parts[i].first;

@@ -662,8 +662,13 @@ void parse_holdouts(const Obj& d, Scene& scene) {
     const std::vector<Obj> all = d.children("holdouts");
     const char* flags[3] = {"visible_camera", "visible_shadow", "visible_scatter"};
     std::vector<std::vector<bool>> sets(3, std::vector<bool>(all.size()));
-    for (size_t i = 0; i < all.size(); ++i)
+    std::vector<ArrayView> vertices;
+    std::vector<std::vector<uint32_t>> indices;  // checked for every holdout, seen or not
+    for (size_t i = 0; i < all.size(); ++i) {
         for (int k = 0; k < 3; ++k) sets[k][i] = all[i].flag(flags[k]);
+        vertices.push_back(all[i].array("vertices"));
+        indices.push_back(vertex_indices(all[i], vertices.back()));
+    }
     for (int k = 0; k < 3; ++k) {
         for (int j = 0; j < k && !scene.occluders[k]; ++j)
             if (sets[j] == sets[k]) scene.occluders[k] = scene.occluders[j];
@@ -671,11 +676,10 @@ void parse_holdouts(const Obj& d, Scene& scene) {
         std::vector<float> verts;
         std::vector<uint32_t> tris;
         for (size_t i = 0; i < all.size(); ++i) {
-            const ArrayView v = all[i].array("vertices");
-            std::vector<uint32_t> idx = vertex_indices(all[i], v);  // (checked for every holdout, seen or not)
             if (!sets[k][i]) continue;
+            const ArrayView& v = vertices[i];
             const uint32_t base = uint32_t(verts.size() / 3);
-            for (uint32_t x : idx) tris.push_back(base + x);
+            for (uint32_t x : indices[i]) tris.push_back(base + x);
             verts.insert(verts.end(), v.data, v.data + v.size());
             if (verts.size() / 3 > (size_t(1) << 31))
                 throw SchemaError(all[i].at("vertices") + ": too many vertices in all");

@@ -252,6 +252,12 @@ std::vector<Tile> Session::poll(double timeout_s) {
     return out;
 }
 
+size_t Session::tile_index(const Tile& t) const {
+    size_t idx = 0;
+    while (idx < tiles_.size() && !(tiles_[idx].x == t.x && tiles_[idx].y == t.y)) ++idx;
+    return idx;  // tiles_.size(): no tile starts at t's corner
+}
+
 void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
     if (pass == kMistPass && mist_.empty()) throw std::runtime_error("this session keeps no Mist pass (settings.mist_pass is off)");
     if (pass != kMistPass && (pass < 0 || pass >= passes_))
@@ -260,8 +266,7 @@ void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
                                      : "this session keeps no light passes (settings.light_passes is off)");
     const int width = scene_->camera.width;
     const size_t offset = pass == kMistPass ? 0 : size_t(pass) * width * scene_->camera.height * 3;
-    size_t idx = 0;
-    while (idx < tiles_.size() && !(tiles_[idx].x == t.x && tiles_[idx].y == t.y)) ++idx;
+    const size_t idx = tile_index(t);
     if (idx == tiles_.size()) return;
     std::lock_guard<std::mutex> tile_lock(tile_locks_[idx]);
     for (int y = 0; y < t.h; ++y)
@@ -288,8 +293,7 @@ void Session::read_pixels(const Tile& t, float* rgba, int pass) const {
 void Session::read_cryptomatte(const Tile& t, float* pairs) const {
     if (crypto_.empty()) throw std::runtime_error("this session keeps no Cryptomatte (settings.cryptomatte is off)");
     const int width = scene_->camera.width;
-    size_t idx = 0;
-    while (idx < tiles_.size() && !(tiles_[idx].x == t.x && tiles_[idx].y == t.y)) ++idx;
+    const size_t idx = tile_index(t);
     std::unique_lock<std::mutex> tile_lock;
     if (idx < tiles_.size()) tile_lock = std::unique_lock<std::mutex>(tile_locks_[idx]);
     for (int y = 0; y < t.h; ++y)

@@ -77,6 +77,7 @@ private:
     void worker(int id);
     void render_tile(int tile, int s0, int s1, Stats& stats);
     void check_convergence(const Tile& t, int samples);
+    size_t tile_index(const Tile& t) const;  // the tile starting at t's corner (its lock), or tiles_.size()
     template <class T>
     std::vector<T> per_pixel(const std::vector<T>& values) const;  // a copy, tile by tile under its lock
 
