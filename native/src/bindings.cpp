@@ -460,6 +460,37 @@ PYBIND11_MODULE(_nimbus_core, m) {
     });
 
     m.def(
+        "read_grid",
+        [](const std::string& path, const std::string& name) {
+            // One grid of a VDB file as arrays (the add-on's readers of simulation caches):
+            // "array" [x][y][z] (or [x][y][z][3]) over its active box from "index_min", and
+            // "index_to_file", its own index -> file map (4 rows of 4). Loaded as render loads do.
+            GridPtr g;
+            std::vector<float> values;
+            int n[3];
+            {
+                py::gil_scoped_release nogil;
+                g = load_vdb_grid(path, name, Precision::Full);
+                values = dense_from_grid(*g, n);
+            }
+            std::vector<ssize_t> shape = {n[0], n[1], n[2]};
+            if (g->is_vector()) shape.push_back(3);
+            py::array_t<float> arr(shape);
+            std::copy(values.begin(), values.end(), arr.mutable_data());
+            py::list rows;
+            for (int r = 0; r < 3; ++r)
+                rows.append(py::make_tuple(g->index_to_file.m[r][0], g->index_to_file.m[r][1],
+                                           g->index_to_file.m[r][2], g->index_to_file.m[r][3]));
+            rows.append(py::make_tuple(0.0f, 0.0f, 0.0f, 1.0f));
+            py::dict d;
+            d["array"] = arr;
+            d["index_min"] = py::make_tuple(g->active.lo[0], g->active.lo[1], g->active.lo[2]);
+            d["index_to_file"] = rows;
+            return d;
+        },
+        py::arg("path"), py::arg("name"));
+
+    m.def(
         "write_vdb",
         [](const std::string& path, const py::dict& grids, py::handle index_to_world, float tolerance) {
             std::vector<std::string> names;

@@ -150,4 +150,30 @@ IndexBox domain_box(const std::vector<PlacedGrid>& grids, const Affine& mask_ind
     return out;
 }
 
+
+std::vector<float> dense_from_grid(const Grid& g, int n[3]) {
+    const IndexBox& b = g.active;
+    for (int a = 0; a < 3; ++a) n[a] = b.empty() ? 0 : b.hi[a] - b.lo[a] + 1;
+    const int comp = g.is_vector() ? 3 : 1;
+    std::vector<float> out(size_t(n[0]) * n[1] * n[2] * comp);
+    if (out.empty()) return out;
+    auto fill = [&](auto&& value) {
+        float* o = out.data();
+        for (int x = b.lo[0]; x <= b.hi[0]; ++x)
+            for (int y = b.lo[1]; y <= b.hi[1]; ++y)
+                for (int z = b.lo[2]; z <= b.hi[2]; ++z, o += comp) value(nanovdb::Coord(x, y, z), o);
+    };
+    if (g.is_vector()) {
+        VectorReader rd(*g.vector);
+        fill([&](const nanovdb::Coord& c, float* o) {
+            const nanovdb::Vec3f v = rd.voxel(c);
+            o[0] = v[0], o[1] = v[1], o[2] = v[2];
+        });
+    } else {
+        ScalarReader rd(g);
+        fill([&](const nanovdb::Coord& c, float* o) { *o = rd.voxel(c); });
+    }
+    return out;
+}
+
 }  // namespace nimbus

@@ -234,6 +234,11 @@ GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3]
                         size_t sy, size_t sz, const Affine& index_to_world, int components = 1,
                         const BuildProgress* progress = nullptr, Precision precision = Precision::Full);
 
+// The inverse of grid_from_dense: the grid's values over its active box (g.active) as a
+// dense block [x][y][z], a vector grid's 3 components consecutive per voxel, with the box's
+// size in n (all 0 when nothing is active). For the add-on's readers of simulation caches.
+std::vector<float> dense_from_grid(const Grid& g, int n[3]);
+
 struct GridInfo {
     std::string name, type;
     int64_t active_voxels = 0;

@@ -131,31 +131,37 @@ def test_a_volume_error_is_printed_once(tmp_path):
     assert text.count("truncated.vdb") == 1, text
 
 
-def test_a_smoke_domain_is_named_not_filled(tmp_path):
-    """A Mantaflow gas domain (Quick Smoke's cube with its Principled Volume): Nimbus does not
-    read fluid caches, and filling the cube would be a silently wrong image. It says so by
-    name, with the cache folder, and leaves the domain out; the frame still renders."""
-    blend = tmp_path / "smoke.blend"
+def test_a_smoke_domain_without_its_cache_is_named(tmp_path):
+    """A Mantaflow gas domain (Quick Smoke's cube with its Principled Volume) whose cache has
+    no files for the frame: an error names the domain and the missing file, the domain is
+    left out (filling the cube would be a silently wrong image), and the frame still
+    renders. The UNI cache format, which Nimbus does not read, is named too."""
     cache = tmp_path / "smoke_cache"
-    run_python(bpy_script(f"""
-        import os
-        bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
-        bpy.ops.mesh.primitive_cube_add(size=1.0)
-        dom = bpy.context.object
-        dom.name = "Smoke Domain"
-        m = dom.modifiers.new("Fluid", "FLUID")
-        m.fluid_type = "DOMAIN"
-        m.domain_settings.domain_type = "GAS"
-        m.domain_settings.cache_directory = {str(cache)!r}
-        dom.data.materials.append(bpy.data.volumes["Cloud"].materials[0])
-        bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
-        os._exit(0)  # (this bpy's Mantaflow aborts when it is torn down)
-    """))
-    proc = render_cli(blend, "--spp", "1", "--out", tmp_path / "s.exr", check=False)
-    text = proc.stdout + proc.stderr
-    assert proc.returncode == 1, text
-    assert "'Smoke Domain' is a smoke simulation domain" in proc.stderr and str(cache) in proc.stderr, text
-    assert read_exr(tmp_path / "s.exr").shape[2] == 3  # the cloud still renders
+    # (Replay mode: Blender itself writes the frame's config when it tries to bake; not its data.)
+    for fmt, expect in (("OPENVDB", f"its fluid cache has no frame 1: {cache}"),
+                        ("UNI", "its cache is in the UNI format")):
+        blend = tmp_path / f"smoke_{fmt}.blend"
+        run_python(bpy_script(f"""
+            import os
+            bpy.ops.wm.open_mainfile(filepath={str(SCENES / 'grey_small.blend')!r})
+            bpy.ops.mesh.primitive_cube_add(size=1.0)
+            dom = bpy.context.object
+            dom.name = "Smoke Domain"
+            m = dom.modifiers.new("Fluid", "FLUID")
+            m.fluid_type = "DOMAIN"
+            m.domain_settings.domain_type = "GAS"
+            m.domain_settings.cache_directory = {str(cache)!r}
+            m.domain_settings.cache_data_format = {fmt!r}
+            dom.data.materials.append(bpy.data.volumes["Cloud"].materials[0])
+            bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
+            os._exit(0)  # (this bpy's Mantaflow aborts when it is torn down)
+        """))
+        out = tmp_path / f"s_{fmt}.exr"
+        proc = render_cli(blend, "--spp", "1", "--out", out, check=False)
+        text = proc.stdout + proc.stderr
+        assert proc.returncode == 1, text
+        assert "smoke domain 'Smoke Domain'" in proc.stderr and expect in proc.stderr, text
+        assert read_exr(out).shape[2] == 3  # the cloud still renders
 
 
 def test_every_render_flag_states_its_default():

@@ -44,6 +44,28 @@ def test_file_matches_array_exactly(core, tmp_path):
     assert from_file.mean() < 0.99
 
 
+def test_read_grid_returns_the_written_values_over_their_box(core, tmp_path):
+    """read_grid (the smoke cache reader's): a scalar and a vector grid come back over their
+    active box, exactly, with the box's first index and the file's own transform."""
+    rng = np.random.default_rng(3)
+    a = np.zeros((9, 7, 6), np.float32)
+    a[2:8, 1:6, 3:5] = rng.uniform(0.1, 2.0, (6, 5, 2))
+    v = np.zeros((9, 7, 6, 3), np.float32)
+    v[1:4, 2:3, 0:6] = rng.uniform(0.1, 1.0, (3, 1, 6, 3))
+    xf = [[0.5, 0, 0, 1.0], [0, 0.25, 0, -2.0], [0, 0, 2.0, 0.5], [0, 0, 0, 1]]
+    path = str(tmp_path / "g.vdb")
+    core.native.write_vdb(path, {"density": a, "color": v}, xf)
+    got = core.native.read_grid(path, "density")
+    assert tuple(got["index_min"]) == (2, 1, 3)
+    np.testing.assert_array_equal(got["array"], a[2:8, 1:6, 3:5])
+    np.testing.assert_allclose(np.array(got["index_to_file"]), xf, rtol=1e-6)
+    got = core.native.read_grid(path, "color")
+    assert tuple(got["index_min"]) == (1, 2, 0) and got["array"].shape == (3, 1, 6, 3)
+    np.testing.assert_array_equal(got["array"], v[1:4, 2:3, 0:6])
+    with pytest.raises(RuntimeError, match="flame"):
+        core.native.read_grid(path, "flame")
+
+
 def test_active_tiles_are_read(core, tmp_path):
     # A large constant block becomes active tiles in the VDB tree (not leaf voxels).
     a = np.zeros((40, 40, 40), np.float32)

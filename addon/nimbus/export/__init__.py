@@ -7,6 +7,7 @@ from .camera import export_camera, render_resolution
 from .common import ExportError, Warnings
 from .lights import export_lights
 from .meshes import MESH_TYPES, export_holdout, export_mesh_volume
+from .smoke import export_smoke, fluid_domain
 from .volumes import export_volumes
 from .world import export_world
 
@@ -35,6 +36,12 @@ def export_scene(depsgraph, settings, camera=True):
         if ob.type == "VOLUME":
             volume_objects += 1
             desc["volumes"].extend(export_volumes(inst, depsgraph, warnings))
+        elif ob.type in MESH_TYPES and fluid_domain(ob, depsgraph) not in (None, "LIQUID"):
+            # A smoke domain is a volume with the cache's grids, with or without a volume material.
+            volume_objects += 1
+            smoke = export_smoke(inst, depsgraph, fluid_domain(ob, depsgraph), warnings)
+            if smoke:
+                desc["volumes"].append(smoke)
         elif ob.type in MESH_TYPES:
             mesh_volume = export_mesh_volume(inst, warnings)
             if mesh_volume is not False:

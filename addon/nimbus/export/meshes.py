@@ -77,27 +77,6 @@ def export_holdout(inst):
             **{k: v for k, v in flags.items() if not v}}
 
 
-def _smoke_domain(ob, warnings):
-    """Whether the object is a Mantaflow gas domain (Quick Smoke, Quick Fire) whose fluid
-    modifier renders: Cycles renders its cached grids, which Nimbus does not read yet, and
-    filling the box instead would be a silently wrong image. Says so, naming the cache."""
-    import bpy
-    for m in ob.modifiers:
-        if m.type != "FLUID" or m.fluid_type != "DOMAIN" or not m.show_render:
-            continue
-        d = m.domain_settings
-        if d.domain_type != "GAS":
-            return False  # a liquid renders as its surface: a holdout here
-        cache = bpy.path.abspath(d.cache_directory, library=ob.library)
-        ext = ".vdb" if d.cache_data_format == "OPENVDB" else ".uni"
-        warnings.error(f"object '{ob.name}' is a smoke simulation domain (fluid cache in {cache}); Nimbus does not "
-                       "read fluid caches yet, so the domain is not rendered. Load the cache's "
-                       f"data/fluid_data_####{ext} files as a Volume object (grids density, flame, temperature "
-                       "for heat) or render this object with Cycles")
-        return True
-    return False
-
-
 def export_mesh_volume(inst, warnings):
     """The mesh domain of one object instance, or None (after saying why, where it matters).
     Objects without a volume material are not for this exporter (returns False)."""
@@ -105,8 +84,6 @@ def export_mesh_volume(inst, warnings):
     mat = volume_material(ob)
     if mat is None:
         return False
-    if _smoke_domain(ob, warnings):
-        return None
     others = {s.material.name for s in ob.material_slots if s.material is not None and s.material is not mat
               and material_has_volume(s.material)}
     if others:
