@@ -234,7 +234,11 @@ FUZZ_MAX_LEN = 32768  # seeds above this are cut to it
 DEBUG_LIBS = LIBS + ["-lImath"]
 SANITIZE_DESELECT = ["tests/core/test_render.py::test_cancel_stops_quickly",
                      # compiles its own driver from the sources without sanitizers: a repeat
-                     "tests/core/test_majorant_cancel.py::test_majorant_build_stops_on_cancel"]
+                     "tests/core/test_majorant_cancel.py::test_majorant_build_stops_on_cancel",
+                     # long statistical runs (a sixth of the sanitized time) over code that the
+                     # other equiangular and overlapping-volume tests run under the sanitizers too
+                     "tests/core/test_equiangular.py::test_single_scattering_from_a_point_light_matches_quadrature",
+                     "tests/core/test_tracking_faults.py::test_twenty_coincident_volumes_act_as_one_twenty_times_denser"]
 SANITIZE_FLAGS = ["-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=undefined"]
 
 
@@ -399,7 +403,9 @@ def build_sanitized():
     """The core built with ASan and UBSan (g++) into native/build/asan, as a complete copy
     of the package (the .py files and the sanitized module) in native/build/asan/pkg."""
     py_inc, pb_inc, suffix = python_build_info()
-    flags = [f for f in CXXFLAGS if f not in ("-O3", "-DNDEBUG")] + ["-O1", "-g"] + SANITIZE_FLAGS
+    # -g1: line tables only, which is what the sanitizers' stack traces print (a third less
+    # compile time than -g).
+    flags = [f for f in CXXFLAGS if f not in ("-O3", "-DNDEBUG")] + ["-O1", "-g1"] + SANITIZE_FLAGS
     pkg = ASAN_BUILD / "pkg" / "nimbus"
     target = pkg / ("_nimbus_core" + suffix)
     ASAN_BUILD.mkdir(parents=True, exist_ok=True)

@@ -325,7 +325,7 @@ NIMBUS_WALK_INLINE int MajorantWalker::walk_block(F& f, uint64_t& visits) {
     for (;;) {
         const uint32_t pc = cb[idx];
         ++v;
-        const bool m0 = n0 <= n1 && n0 <= n2, m1 = !m0 && n1 <= n2, m2 = !m0 && !m1;
+        const bool m0 = n0 <= n1 && n0 <= n2, m1 = !m0 && n1 <= n2;
         const float tx = std::max(m0 ? n0 : m1 ? n1 : n2, t);
         const bool last = !(tx < tend);
         const float te = last ? tend : tx;

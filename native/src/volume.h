@@ -122,8 +122,8 @@ struct Volume {
     float colour_scale = 1.0f;  // d
     bool colored() const { return colour != nullptr; }
     bool in_box(Vec3 p) const {
-        return everywhere || p.x >= float(box.lo[0]) && p.x < float(box.hi[0] + 1) && p.y >= float(box.lo[1]) &&
-               p.y < float(box.hi[1] + 1) && p.z >= float(box.lo[2]) && p.z < float(box.hi[2] + 1);
+        return everywhere || (p.x >= float(box.lo[0]) && p.x < float(box.hi[0] + 1) && p.y >= float(box.lo[1]) &&
+                              p.y < float(box.hi[1] + 1) && p.z >= float(box.lo[2]) && p.z < float(box.hi[2] + 1));
     }
 };
 

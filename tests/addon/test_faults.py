@@ -395,7 +395,14 @@ def test_procedural_density_in_the_engine(tmp_path):
     """A Noise Texture into Density is sampled with Blender's nodes, and the engine reports the
     lattice and its error; a texture Nimbus cannot sample (White Noise: no two neighbours
     agree) is named, and the input keeps its unconnected value."""
-    r = run_bpy_json(script(tmp_path, """
+    body = """
+        from nimbus.export import procedural
+        procedural.DISK_CACHE = {cache!r}
+        if {again}:  # a second process asking the same: served from the disk cache, no sampler runs
+            import subprocess
+            def refuse(*args, **kwargs):
+                raise AssertionError("the field was sampled again")
+            subprocess.run = refuse
         for ob in list(bpy.data.objects):
             if ob.type == "VOLUME":
                 bpy.data.objects.remove(ob)
@@ -414,15 +421,21 @@ def test_procedural_density_in_the_engine(tmp_path):
             ob.data.materials.append(mat)
         raised = render()
         result(raised=raised, reports=reports)
-    """))
-    assert not r["raised"] and not errors_of(r), r
-    infos = [m for sev, m in r["reports"] if sev == "INFO"]
-    warns = [m for sev, m in r["reports"] if sev == "WARNING"]
-    assert any("'Noisy'" in m and "sampled with Blender's nodes at" in m and "interpolation error" in m
-               for m in infos), r["reports"]
-    assert any("'SpeckledMat'" in m and "White Noise Texture" in m and "unconnected value" in m for m in warns), warns
-    img = read_exr(tmp_path / "f.exr")
-    assert np.isfinite(img).all()
+    """
+    cache = str(tmp_path / "field_cache")
+    images = []
+    for again in (False, True):
+        r = run_bpy_json(script(tmp_path, body.format(cache=cache, again=again)))
+        assert not r["raised"] and not errors_of(r), r
+        infos = [m for sev, m in r["reports"] if sev == "INFO"]
+        warns = [m for sev, m in r["reports"] if sev == "WARNING"]
+        assert any("'Noisy'" in m and "sampled with Blender's nodes at" in m and "interpolation error" in m
+                   for m in infos), r["reports"]
+        assert any("'SpeckledMat'" in m and "White Noise Texture" in m and "unconnected value" in m
+                   for m in warns), warns
+        images.append(read_exr(tmp_path / "f.exr"))
+        assert np.isfinite(images[-1]).all()
+    np.testing.assert_array_equal(images[0], images[1])  # the same field, the same seed: the same image
 
 
 def test_world_volume_in_the_engine(tmp_path):

@@ -23,7 +23,9 @@ ROOT = HERE.parents[1]
 
 
 def test_scene_description_fuzz():
-    budget = float(os.environ.get("NIMBUS_FUZZ_SECONDS", "30"))
+    # CI runs this twice, plainly and under ASan and UBSan; the sanitized run, which also
+    # catches memory errors that do not crash, gets the longer budget.
+    budget = float(os.environ.get("NIMBUS_FUZZ_SECONDS", "30" if os.environ.get("NIMBUS_SANITIZED") else "10"))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "addon"), str(HERE),
                                                        os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run([sys.executable, str(Path(__file__)), "--seconds", str(budget), "--seed", "9"],

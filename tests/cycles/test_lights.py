@@ -18,17 +18,22 @@ LIGHTS = {
     "area_ellipse_unnormalized": 'light("AREA", location=(-0.6, -0.5, 1.4), rotation=(0.35, -0.3, 0.0), '
                                  'energy=100.0, shape="ELLIPSE", size=0.8, size_y=0.4, normalize=False)',
 }
+# Two lights per render, lighting the blob from different sides (right, left; top, right),
+# so that each one's light dominates its own blocks: half the renders of one light each.
+PAIRS = [("point", "area_disk"), ("point_sphere", "area_ellipse_unnormalized"), ("spot", "area_rect")]
+assert sorted(sum(PAIRS, ())) == sorted(LIGHTS)
 
 
-@pytest.mark.parametrize("kind", sorted(LIGHTS))
-def test_light_matches_cycles(tmp_path, kind):
+@pytest.mark.parametrize("pair", PAIRS, ids="+".join)
+def test_light_matches_cycles(tmp_path, pair):
     blend = make_blend(tmp_path, f"""
         write_vdb("blob.vdb", {{"density": blob(32)}}, 0.05)
         mat = principled("Grey", Density=4.0, Color=(0.8, 0.8, 0.8), Anisotropy=0.2)
         volume_object("Blob", "//blob.vdb", mat)
         camera(location=(0, -4, 0), type="ORTHO", ortho_scale=1.8)
         world((0, 0, 0))
-        {LIGHTS[kind]}
+        {LIGHTS[pair[0]]}
+        {LIGHTS[pair[1]]}
     """)
     cyc, _ = render(blend, "cycles", SPP, tmp_path)
     # Nimbus at 4x the samples (cheap here): its equiangular points multiply two shadow-ray

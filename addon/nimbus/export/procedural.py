@@ -19,6 +19,7 @@ unconnected value, with a warning naming the node (as before this existed).
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -198,6 +199,68 @@ def field_of(inp, ob_matrix, texspace):
 # ---------------------------------------------------------------- sampling
 
 _CACHE = {}  # request digest -> result (the viewport re-exports on every edit; fields rarely change)
+# Results on disk too, for the next process that asks the same (each render of a farm's sample
+# ranges, each frame of an animation, the next CLI render): keyed by the request, Blender's
+# version and the sampler's source, so a change to either samples again.
+# One folder per user (0700), used only when it is the user's own.
+DISK_CACHE = os.path.join(tempfile.gettempdir(), f"nimbus_fields_{os.getuid()}" if hasattr(os, "getuid")
+                          else "nimbus_fields")
+DISK_CACHE_ENTRIES = 16
+
+
+def _disk_cache_ok():
+    try:
+        os.makedirs(DISK_CACHE, mode=0o700, exist_ok=True)
+        st = os.stat(DISK_CACHE)
+        return not hasattr(os, "getuid") or (st.st_uid == os.getuid() and not st.st_mode & 0o022)
+    except OSError:
+        return False
+
+
+def _disk_key(text):
+    import bpy
+    with open(os.path.join(os.path.dirname(__file__), "field_sampler.py"), "rb") as f:
+        sampler = f.read()
+    h = hashlib.sha1(text.encode())
+    h.update(bpy.app.version_string.encode())
+    h.update(sampler)
+    return h.hexdigest()
+
+
+def _disk_load(key, n):
+    folder = os.path.join(DISK_CACHE, key)
+    if not _disk_cache_ok():
+        return None
+    try:
+        with open(os.path.join(folder, "result.json")) as f:
+            result = json.load(f)
+        result["arrays"] = [np.load(os.path.join(folder, f"field_{i}.npy")) for i in range(n)]
+        os.utime(folder)  # (recently used: pruned last)
+        return result
+    except (OSError, ValueError):
+        return None
+
+
+def _disk_store(key, tmp):
+    """Move a finished sampling folder into the cache (another process may have stored the same
+    key first: then its copy stays), keeping the most recently used entries."""
+    if not _disk_cache_ok():
+        return
+    try:
+        staged = tempfile.mkdtemp(prefix=".staging_", dir=DISK_CACHE)
+        for name in os.listdir(tmp):
+            if name != "request.json":
+                shutil.move(os.path.join(tmp, name), os.path.join(staged, name))
+        try:
+            os.rename(staged, os.path.join(DISK_CACHE, key))
+        except OSError:
+            shutil.rmtree(staged, ignore_errors=True)
+        entries = sorted((e for e in os.scandir(DISK_CACHE) if e.is_dir() and not e.name.startswith(".")),
+                         key=lambda e: e.stat().st_mtime, reverse=True)
+        for e in entries[DISK_CACHE_ENTRIES:]:
+            shutil.rmtree(e.path, ignore_errors=True)
+    except OSError:
+        pass  # a cache that cannot be written only costs the next process a resampling
 
 
 def _command(script, request):
@@ -219,6 +282,11 @@ def sample_fields(fields, lo, hi, name):
     digest = hashlib.sha1(text.encode()).hexdigest()
     if digest in _CACHE:
         return _CACHE[digest]
+    key = _disk_key(text)
+    result = _disk_load(key, len(fields))
+    if result is not None:
+        _CACHE[digest] = result
+        return result
     with tempfile.TemporaryDirectory(prefix="nimbus_field_") as tmp:
         req = os.path.join(tmp, "request.json")
         with open(req, "w") as f:
@@ -233,6 +301,7 @@ def sample_fields(fields, lo, hi, name):
         with open(result_path) as f:
             result = json.load(f)
         result["arrays"] = [np.load(os.path.join(tmp, f"field_{i}.npy")) for i in range(len(fields))]
+        _disk_store(key, tmp)
     if len(_CACHE) > 8:
         _CACHE.clear()
     _CACHE[digest] = result

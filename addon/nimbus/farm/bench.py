@@ -20,7 +20,7 @@ RAY = Path(sys.executable).with_name("ray")
 PROFILES = {
     # scene, resolution, ranges per job, samples per range, frames of the shipping job
     "full": {"scene": "cloud", "res": (160, 90), "ranges": 16, "range_spp": 64, "frames": 10},
-    "quick": {"scene": "cloud", "res": (48, 27), "ranges": 4, "range_spp": 8, "frames": 3},
+    "quick": {"scene": "cloud", "res": (48, 27), "ranges": 2, "range_spp": 8, "frames": 2},
 }
 THROUGHPUT_TARGET = 1.8  # two workers over one
 
