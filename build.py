@@ -154,6 +154,11 @@ def compile_parallel(jobs, flags, what):
         local = [] if "openvdb/" in Path(src).read_text() else LOCAL_FLAGS
         return subprocess.run(["g++", *flags, *local, "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
 
+    def cost(job):  # the slowest first, so that no long compile starts last: OpenVDB's headers, pybind11's
+        text = Path(job[0]).read_text()
+        return ("openvdb/" in text, "pybind11" in text, len(text))
+
+    jobs = sorted(jobs, key=cost, reverse=True)
     with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
         for (src, _), res in zip(jobs, pool.map(compile_one, jobs)):
             if res.returncode != 0:
@@ -226,7 +231,7 @@ FUZZ_DIR = ROOT / "native" / "fuzz"
 # Nimbus' loader code, built with the fuzzer's instrumentation (libopenvdb is not).
 FUZZ_SOURCES = [FUZZ_DIR / "vdb_fuzz.cpp", NATIVE_SRC / "vdb_loader.cpp", NATIVE_SRC / "vdb_io.cpp",
                 NATIVE_SRC / "grid.cpp"]
-FUZZ_FLAGS = ["-std=c++17", "-g", "-O1", "-fno-omit-frame-pointer", "-Wno-deprecated-declarations",
+FUZZ_FLAGS = ["-std=c++17", "-g1", "-O1", "-fno-omit-frame-pointer", "-Wno-deprecated-declarations",
               "-fsanitize=fuzzer,address,undefined", "-fno-sanitize=vptr", "-fno-sanitize-recover=undefined",
               "-pthread"]
 FUZZ_MAX_LEN = 32768  # seeds above this are cut to it
@@ -258,7 +263,7 @@ def build_fuzzer():
     exe = FUZZ_BUILD / "vdb_fuzz"
     headers = sorted(NATIVE_SRC.glob("*.h"))
     compile_flags = [f.replace("-fsanitize=fuzzer,", "-fsanitize=fuzzer-no-link,") for f in FUZZ_FLAGS]
-    objects = []
+    objects, todo = [], []
     for src in FUZZ_SOURCES:
         obj = FUZZ_BUILD / (src.stem + ".o")
         objects.append(obj)
@@ -268,8 +273,17 @@ def build_fuzzer():
         cmd = ["clang++", *compile_flags, *extra, "-I", NATIVE_SRC, "-c", src, "-o", obj]
         stamp = FUZZ_BUILD / (src.stem + ".flags")
         if stale(obj, [src] + headers, " ".join(map(str, cmd)), stamp):
-            log(f"compiling {src.name} for the fuzzer (clang, -fsanitize=fuzzer,address,undefined)")
-            run(cmd)
+            todo.append((src, cmd, stamp))
+    if todo:
+        log(f"compiling {', '.join(src.name for src, _, _ in todo)} for the fuzzer "
+            "(clang, -fsanitize=fuzzer,address,undefined)")
+        with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
+            results = list(pool.map(lambda t: subprocess.run([str(a) for a in t[1]], capture_output=True,
+                                                             text=True), todo))
+        for (src, cmd, stamp), res in zip(todo, results):
+            if res.returncode != 0:
+                sys.stderr.write(res.stdout + res.stderr)
+                sys.exit(f"[build] compiling {src.name} for the fuzzer failed")
             stamp.write_text(" ".join(map(str, cmd)))
     if stale(exe, objects):
         run(["clang++", *FUZZ_FLAGS, *objects, "-o", exe, *DEBUG_LIBS])

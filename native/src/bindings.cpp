@@ -464,7 +464,8 @@ PYBIND11_MODULE(_nimbus_core, m) {
         [](const std::string& path, const std::string& name) {
             // One grid of a VDB file as arrays (the add-on's readers of simulation caches):
             // "array" [x][y][z] (or [x][y][z][3]) over its active box from "index_min", and
-            // "index_to_file", its own index -> file map (4 rows of 4). Loaded as render loads do.
+            // "index_to_file", its own index -> file map (4 rows of 4). Loaded as render loads do
+            // (NaN/Inf and negative scalars read as 0, counted in "nonfinite" and "negative").
             GridPtr g;
             std::vector<float> values;
             int n[3];
@@ -486,6 +487,8 @@ PYBIND11_MODULE(_nimbus_core, m) {
             d["array"] = arr;
             d["index_min"] = py::make_tuple(g->active.lo[0], g->active.lo[1], g->active.lo[2]);
             d["index_to_file"] = rows;
+            d["nonfinite"] = g->nonfinite_replaced;  // NaN/Inf values, read as 0
+            d["negative"] = g->negative_voxels;      // negative scalars, read as 0
             return d;
         },
         py::arg("path"), py::arg("name"));

@@ -1,5 +1,6 @@
 """Faults on the command line (issue 9): Ctrl-C, over-large resolutions, flag ranges and
 messages, bad --out paths. Each render runs in its own Blender process."""
+import json
 import os
 import resource
 import signal
@@ -162,6 +163,39 @@ def test_a_smoke_domain_without_its_cache_is_named(tmp_path):
         assert proc.returncode == 1, text
         assert "smoke domain 'Smoke Domain'" in proc.stderr and expect in proc.stderr, text
         assert read_exr(out).shape[2] == 3  # the cloud still renders
+
+
+def test_a_bad_smoke_cache_config_is_named(tmp_path):
+    """The smoke reader's config parser: a file that is not gzip, one of the wrong size, and
+    one whose resolution is not a grid's each raise a message; a good one gives its fields."""
+    import gzip
+    import struct
+    fmt = "<i3iff3f3f3f3i3f16f3i3i3i3fi4s"
+    good = struct.pack(fmt, 0, 8, 6, 4, 0.125, 0.1, *[-1.0] * 3, *[1.0] * 3, *[-1.0] * 3, 0, 0, 0, 0, 0, 0,
+                       *[0.0] * 16, 8, 6, 4, 0, 0, 0, 8, 6, 4, 0.7, 0.7, 0.7, 0, b"C01\0")
+    bad_res = struct.pack(fmt, 0, 0, 6, 4, *[0.0] * 11, 0, 0, 0, *[0.0] * 19, 8, 6, 4, 0, 0, 0, 8, 6, 4,
+                          0.0, 0.0, 0.0, 0, b"C01\0")
+    files = {"good": gzip.compress(good), "plain": good, "short": gzip.compress(good[:100]),
+             "res": gzip.compress(bad_res)}
+    for name, data in files.items():
+        (tmp_path / f"{name}.uni").write_bytes(data)
+    out = run_python(bpy_script(f"""
+        import json, os
+        from nimbus.export import smoke
+        got = {{}}
+        for name in {sorted(files)!r}:
+            try:
+                c = smoke._read_config(os.path.join({str(tmp_path)!r}, name + ".uni"))
+                got[name] = [c["res"], c["p1"], c["base_res"]]
+            except Exception as e:
+                got[name] = type(e).__name__ + ": " + str(e)
+        print("RESULT", json.dumps(got))
+    """)).stdout
+    got = json.loads(next(ln for ln in out.splitlines() if ln.startswith("RESULT "))[7:])
+    assert got["good"] == [[8, 6, 4], [1.0, 1.0, 1.0], [8, 6, 4]], got
+    assert "Not a gzipped file" in got["plain"] or "BadGzipFile" in got["plain"], got
+    assert "bytes, not the 204 of a Mantaflow cache configuration" in got["short"], got
+    assert "is not a grid's" in got["res"], got
 
 
 def test_every_render_flag_states_its_default():

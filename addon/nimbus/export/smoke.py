@@ -15,6 +15,7 @@ object's scale. Attributes the cache lacks read as 0 (the RNA getters give zeros
 import gzip
 import os
 import struct
+import zlib
 
 import numpy as np
 
@@ -112,7 +113,7 @@ class _Cache:
                 return False
         try:
             self.config = _read_config(self.config_path)
-        except (OSError, EOFError, ValueError, struct.error) as e:
+        except (OSError, EOFError, ValueError, struct.error, zlib.error) as e:
             self.warnings.error(f"smoke domain '{self.name}': cannot read its cache configuration "
                                 f"{self.config_path}: {e}")
             return False
@@ -130,6 +131,9 @@ class _Cache:
         if (kind, name) not in self.grids:
             return None
         got = core.native.read_grid(self.files[kind], name)
+        if got["nonfinite"]:
+            self.warnings.add(f"smoke domain '{self.name}': grid '{name}' of {self.files[kind]} has "
+                              f"{got['nonfinite']} NaN or infinite values, read as 0")
         return got["array"], got["index_min"]
 
 
