@@ -165,6 +165,76 @@ def test_a_smoke_domain_without_its_cache_is_named(tmp_path):
         assert read_exr(out).shape[2] == 3  # the cloud still renders
 
 
+def test_a_smoke_cache_without_colour_grids_reads_the_domain_colour(tmp_path):
+    """A cache without colour grids (one smoke colour): Cycles' colour attribute is the domain's
+    active colour everywhere; the export gives the core a constant colour lattice over the
+    grid, and the scene builds."""
+    cache = tmp_path / "cache"
+    code = bpy_script(f"""
+        import gzip, json, os, struct, sys
+        import numpy as np
+        from nimbus import core
+        from nimbus.export import export_scene
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bpy.ops.mesh.primitive_cube_add(size=2.0)
+        ob = bpy.context.object
+        m = ob.modifiers.new("Fluid", "FLUID")
+        m.fluid_type = "DOMAIN"
+        d = m.domain_settings
+        d.domain_type = "GAS"
+        d.resolution_max = 8
+        d.cache_directory = {str(cache)!r}
+        d.cache_type = "MODULAR"  # (reads the cache; Replay would try to bake frame 1)
+        mat = bpy.data.materials.new("Smoke")
+        pv = mat.node_tree.nodes.new("ShaderNodeVolumePrincipled")
+        out = mat.node_tree.nodes["Material Output"]
+        mat.node_tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+        mat.node_tree.nodes.remove(mat.node_tree.nodes["Principled BSDF"])
+        pv.inputs["Color Attribute"].default_value = "color"
+        ob.data.materials.append(mat)
+        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+        cam.location = (0, -6, 0)
+        cam.rotation_euler = (1.5708, 0, 0)
+        bpy.context.scene.collection.objects.link(cam)
+        bpy.context.scene.camera = cam
+        # The cache, after the settings (Blender deletes a domain's cache when they change).
+        os.makedirs({str(cache / "data")!r}), os.makedirs({str(cache / "config")!r})
+        dens = np.zeros((8, 8, 8), np.float32)
+        dens[2:6, 2:6, 2:6] = 1.0
+        core.native.write_vdb({str(cache / "data" / "fluid_data_0001.vdb")!r}, {{"density": dens}}, np.eye(4))
+        raw = struct.pack("<i3iff3f3f3f3i3f16f3i3i3i3fi4s", 0, 8, 8, 8, 0.125, 0.1, *[-1.0] * 3, *[1.0] * 3,
+                          *[-1.0] * 3, 0, 0, 0, 0.0, 0.0, 0.0, *np.eye(4).ravel().tolist(), 8, 8, 8, 0, 0, 0,
+                          8, 8, 8, 0.2, 0.5, 0.9, 0, b"C01\\0")
+        open({str(cache / "config" / "config_0001.uni")!r}, "wb").write(gzip.compress(raw))
+        desc, msgs = export_scene(bpy.context.evaluated_depsgraph_get(), {{"spp": 1}})
+        if not desc["volumes"]:
+            print("RESULT", json.dumps({{"msgs": msgs}}))
+            sys.stdout.flush()
+            os._exit(0)
+        vol = desc["volumes"][0]
+        col = vol["grids"]["color"]
+        core.native.SceneLoader(desc).scene()  # (raises if the core refuses it)
+        print("RESULT", json.dumps({{"msgs": msgs, "colour": np.asarray(col["array"]).tolist(),
+                                    "to_world": col["index_to_world"], "density_to_world": vol["index_to_world"],
+                                    "index_min": vol["index_min"]}}))
+        sys.stdout.flush()
+        os._exit(0)  # (this bpy's Mantaflow aborts when it is torn down)
+    """)
+    proc = run_python(code, check=False)
+    line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+    assert line, proc.stdout[-2000:] + proc.stderr[-3000:]
+    r = json.loads(line[7:])
+    assert not [m for sev, m in r["msgs"] if sev == "ERROR"] and "colour" in r, r["msgs"]
+    assert np.allclose(r["colour"], np.broadcast_to([0.2, 0.5, 0.9], (2, 2, 2, 3))), r["colour"]
+    # The lattice's corners are the first and the last voxel of the 8^3 grid over [-1, 1]^3
+    # (Cycles' placement: voxel i at -1 + 2 i / 8 + 1 / 8).
+    to_world = np.array(r["to_world"])
+    assert np.allclose(to_world @ [0, 0, 0, 1], [-0.875, -0.875, -0.875, 1])
+    assert np.allclose(to_world @ [1, 1, 1, 1], [0.875, 0.875, 0.875, 1])
+    dens = np.array(r["density_to_world"])
+    assert r["index_min"] == [2, 2, 2] and np.allclose(dens @ [2, 2, 2, 1], [-0.375, -0.375, -0.375, 1])
+
+
 def test_a_bad_smoke_cache_config_is_named(tmp_path):
     """The smoke reader's config parser: a file that is not gzip, one of the wrong size, and
     one whose resolution is not a grid's each raise a message; a good one gives its fields."""

@@ -139,7 +139,8 @@ class _Cache:
 
 def _attribute(cache, attr, d):
     """(array, index_min, resolution) of one smoke attribute as Cycles' loader sees it; an
-    absent grid gives a zero array (the RNA getters' zeros)."""
+    absent grid gives a zero array (the RNA getters' zeros), absent colour grids a constant
+    2^3 lattice (index_min None)."""
     res = np.array(cache.config["res"])
     hi_kind, suffix, hi_res = ("noise", "_noise", res * d.noise_scale) if d.use_noise else ("data", "", res)
     if attr == "heat":  # always the base resolution
@@ -152,7 +153,7 @@ def _attribute(cache, attr, d):
         # No colour grids: the domain's active colour everywhere (alpha 1), on a 2^3 lattice
         # whose voxels sit on the grid's outer voxels, so interpolation keeps it constant.
         col = np.broadcast_to(np.array(cache.config["active_color"], np.float32), (2, 2, 2, 3))
-        return np.ascontiguousarray(col), (0, 0, 0), hi_res
+        return np.ascontiguousarray(col), None, hi_res  # (index_min None: the constant lattice)
     got = cache.read(hi_kind, ("density" if attr == "density" else "flame") + suffix)
     if got is None:
         return np.zeros((1, 1, 1), np.float32), (0, 0, 0), hi_res
@@ -205,7 +206,7 @@ def export_smoke(inst, depsgraph, d, warnings):
     clip = float(d.clipping)
     grids = {}
     for a, (arr, lo, res) in fields.items():
-        if a == "color" and arr.shape[:3] == (2, 2, 2) and lo == (0, 0, 0):
+        if lo is None:
             place = _placement(loc, size, res, to_world)  # the constant lattice spans the first to the last voxel
             m = np.array(place) @ np.diag([float(res[0] - 1), float(res[1] - 1), float(res[2] - 1), 1.0])
             grids[a] = {"array": arr, "index_min": [0, 0, 0], "index_to_world": m.tolist()}
