@@ -147,23 +147,27 @@ def native_module_path():
     return PACKAGE / ("_nimbus_core" + python_build_info()[2])
 
 
-def compile_parallel(jobs, flags, what):
-    """g++ -c for each (source, object) in `jobs`, on all cores; stops at the first failure."""
-    def compile_one(job):
-        src, obj = job
-        local = [] if "openvdb/" in Path(src).read_text() else LOCAL_FLAGS
-        return subprocess.run(["g++", *flags, *local, "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
-
-    def cost(job):  # the slowest first, so that no long compile starts last: OpenVDB's headers, pybind11's
+def run_compiles(commands, what):
+    """Each (source, command) on all cores, the slowest first (OpenVDB's and pybind11's
+    includers), so that no long compile starts last; stops at the first failure."""
+    def cost(job):
         text = Path(job[0]).read_text()
         return ("openvdb/" in text, "pybind11" in text, len(text))
 
-    jobs = sorted(jobs, key=cost, reverse=True)
+    commands = sorted(commands, key=cost, reverse=True)
     with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
-        for (src, _), res in zip(jobs, pool.map(compile_one, jobs)):
+        results = pool.map(lambda job: subprocess.run([str(a) for a in job[1]], capture_output=True, text=True),
+                           commands)
+        for (src, _), res in zip(commands, results):
             if res.returncode != 0:
                 sys.stderr.write(res.stdout + res.stderr)
-                sys.exit(f"[build] compiling {src.name}{what} failed")
+                sys.exit(f"[build] compiling {Path(src).name}{what} failed")
+
+
+def compile_parallel(jobs, flags, what):
+    """g++ -c for each (source, object) in `jobs` (run_compiles)."""
+    run_compiles([(src, ["g++", *flags, *([] if "openvdb/" in Path(src).read_text() else LOCAL_FLAGS), "-c",
+                         src, "-o", obj]) for src, obj in jobs], what)
 
 
 def build_native():
@@ -277,13 +281,8 @@ def build_fuzzer():
     if todo:
         log(f"compiling {', '.join(src.name for src, _, _ in todo)} for the fuzzer "
             "(clang, -fsanitize=fuzzer,address,undefined)")
-        with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
-            results = list(pool.map(lambda t: subprocess.run([str(a) for a in t[1]], capture_output=True,
-                                                             text=True), todo))
-        for (src, cmd, stamp), res in zip(todo, results):
-            if res.returncode != 0:
-                sys.stderr.write(res.stdout + res.stderr)
-                sys.exit(f"[build] compiling {src.name} for the fuzzer failed")
+        run_compiles([(src, cmd) for src, cmd, _ in todo], " for the fuzzer")
+        for _, cmd, stamp in todo:
             stamp.write_text(" ".join(map(str, cmd)))
     if stale(exe, objects):
         run(["clang++", *FUZZ_FLAGS, *objects, "-o", exe, *DEBUG_LIBS])

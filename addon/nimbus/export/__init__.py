@@ -36,13 +36,15 @@ def export_scene(depsgraph, settings, camera=True):
         if ob.type == "VOLUME":
             volume_objects += 1
             desc["volumes"].extend(export_volumes(inst, depsgraph, warnings))
-        elif ob.type in MESH_TYPES and fluid_domain(ob, depsgraph) not in (None, "LIQUID"):
-            # A smoke domain is a volume with the cache's grids, with or without a volume material.
-            volume_objects += 1
-            smoke = export_smoke(inst, depsgraph, fluid_domain(ob, depsgraph), warnings)
-            if smoke:
-                desc["volumes"].append(smoke)
         elif ob.type in MESH_TYPES:
+            smoke_domain = fluid_domain(ob, depsgraph)
+            if smoke_domain is not None:
+                # A smoke domain is a volume with the cache's grids, with or without a volume material.
+                volume_objects += 1
+                smoke = export_smoke(inst, depsgraph, smoke_domain, warnings)
+                if smoke:
+                    desc["volumes"].append(smoke)
+                continue
             mesh_volume = export_mesh_volume(inst, warnings)
             if mesh_volume is not False:
                 volume_objects += 1

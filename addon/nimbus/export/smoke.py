@@ -33,14 +33,13 @@ SCALARS = ("density", "flame", "heat", "temperature")
 
 
 def fluid_domain(ob, depsgraph):
-    """The gas domain settings of the object's fluid modifier that is on for this depsgraph,
-    'LIQUID' for a liquid domain (a surface: a holdout), or None."""
+    """The gas domain settings of the object's fluid modifier that is on for this depsgraph, or
+    None (a liquid domain renders as its surface: a holdout)."""
     render = getattr(depsgraph, "mode", "RENDER") == "RENDER"
     for m in ob.modifiers:
         if m.type != "FLUID" or m.fluid_type != "DOMAIN" or not (m.show_render if render else m.show_viewport):
             continue
-        d = m.domain_settings
-        return d if d.domain_type == "GAS" else "LIQUID"
+        return m.domain_settings if m.domain_settings.domain_type == "GAS" else None
     return None
 
 
@@ -103,6 +102,7 @@ class _Cache:
         self.config_path = os.path.join(self.dir, "config", f"config_{frame:04d}.uni")
         self.frame, self.warnings = frame, warnings
         self.grids = {}
+        self._read = {}  # (kind, name) -> (array, index_min): flame feeds both flame and temperature
 
     def open(self):
         """The config and the grids' listing; False after an error naming the missing or bad file."""
@@ -130,11 +130,14 @@ class _Cache:
         """(array, index_min) of a grid, or None where the cache does not have it."""
         if (kind, name) not in self.grids:
             return None
+        if (kind, name) in self._read:
+            return self._read[(kind, name)]
         got = core.native.read_grid(self.files[kind], name)
         if got["nonfinite"]:
             self.warnings.add(f"smoke domain '{self.name}': grid '{name}' of {self.files[kind]} has "
                               f"{got['nonfinite']} NaN or infinite values, read as 0")
-        return got["array"], got["index_min"]
+        self._read[(kind, name)] = got["array"], got["index_min"]
+        return self._read[(kind, name)]
 
 
 def _attribute(cache, attr, d):

@@ -85,9 +85,13 @@ def merge_layers(ranges):
     counts = [r[COUNT_PASS][0][..., 0].astype(np.float64) for r in ranges]
     total = np.sum(counts, axis=0)
     out = {}
-    for kind in sorted({CRYPTO.match(n).group(1) for n in names if CRYPTO.match(n)}):
-        out.update(crypto_merge(ranges, sorted(n for n in names if CRYPTO.match(n) and CRYPTO.match(n).group(1) == kind),
-                                counts, total))
+    crypto = {}  # kind -> its layer names
+    for n in sorted(names):
+        m = CRYPTO.match(n)
+        if m:
+            crypto.setdefault(m.group(1), []).append(n)
+    for layer_names in crypto.values():
+        out.update(crypto_merge(ranges, layer_names, counts, total))
     for name in names:
         if name in out:
             continue
