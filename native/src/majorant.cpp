@@ -565,15 +565,24 @@ void TreeSource<BuildT>::block_cells(const Acc& acc, int C, const int64_t blo[3]
                 }
         return;
     }
-    const int m = C / 8;  // regions per cell axis
+    // Only the regions that reach into the data box are read: every voxel a region outside
+    // it reads is 0 (outside the support and its border), so such regions add {0, 0}.
+    // (Coarse cells stick far out of the data: a cell of 256 voxels over a 90-voxel grid
+    // would otherwise read 32^3 regions, nearly all of them empty.)
+    const int64_t r_lo[3] = {floordiv(box_lo[0], 8) * 8, floordiv(box_lo[1], 8) * 8, floordiv(box_lo[2], 8) * 8};
     for (int c = 0; c < 512; ++c) {
-        const int64_t x0 = blo[0] + int64_t(c >> 6) * C, y0 = blo[1] + int64_t((c >> 3) & 7) * C,
-                      z0 = blo[2] + int64_t(c & 7) * C;
-        DensityBounds u = kNone;
-        for (int i = 0; i < m; ++i)
-            for (int j = 0; j < m; ++j)
-                for (int k = 0; k < m; ++k) u = unite(u, r8(acc, Coord(int(x0 + 8 * i), int(y0 + 8 * j), int(z0 + 8 * k))));
-        out[c] = u;
+        const int64_t c0[3] = {blo[0] + int64_t(c >> 6) * C, blo[1] + int64_t((c >> 3) & 7) * C, blo[2] + int64_t(c & 7) * C};
+        int64_t a[3], b[3];  // regions a, a + 8, ... < b
+        bool outside = false;
+        for (int k = 0; k < 3; ++k) {
+            a[k] = std::max(c0[k], r_lo[k]), b[k] = std::min(c0[k] + C, box_hi[k]);
+            outside |= a[k] > c0[k] || b[k] < c0[k] + C;
+        }
+        DensityBounds u = outside ? DensityBounds{0, 0} : kNone;
+        for (int64_t x = a[0]; x < b[0]; x += 8)
+            for (int64_t y = a[1]; y < b[1]; y += 8)
+                for (int64_t z = a[2]; z < b[2]; z += 8) u = unite(u, r8(acc, Coord(int(x), int(y), int(z))));
+        out[c] = u.dmin > u.dmax ? DensityBounds{0, 0} : u;
     }
 }
 

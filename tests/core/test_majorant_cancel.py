@@ -14,24 +14,23 @@ DRIVER = textwrap.dedent(r"""
     #include <chrono>
     #include <cstdio>
     #include <thread>
-    #include <openvdb/openvdb.h>
-    #include <nanovdb/util/OpenToNanoVDB.h>
+    #include <nanovdb/util/GridBuilder.h>
     #include "majorant.h"
     using namespace nimbus;
     using clk = std::chrono::steady_clock;
 
     int main() {
         // 384^3 noise: a build of a good fraction of a second on one core.
-        openvdb::initialize();
-        auto g = openvdb::FloatGrid::create(0.0f);
-        auto acc = g->getAccessor();
+        // (NanoVDB's own builder: OpenVDB's headers would triple the compile time.)
+        nanovdb::GridBuilder<float> builder(0.0f);
+        auto acc = builder.getAccessor();
         uint32_t s = 1;
         const int n = 384;
         for (int i = 0; i < n; ++i)
             for (int j = 0; j < n; ++j)
                 for (int k = 0; k < n; ++k)
-                    acc.setValue(openvdb::Coord(i, j, k), float((s = s * 1664525u + 1013904223u) >> 8) / 16777216.0f);
-        auto handle = nanovdb::openToNanoVDB(*g);
+                    acc.setValue(nanovdb::Coord(i, j, k), float((s = s * 1664525u + 1013904223u) >> 8) / 16777216.0f);
+        auto handle = builder.getHandle();
         Grid grid;
         grid.scalar = handle.grid<float>();
         MajorantParams p;
@@ -79,7 +78,7 @@ def test_majorant_build_stops_on_cancel(tmp_path):
     exe = tmp_path / "driver"
     # (-O1: half the compile time of -O2, which is most of this test's time.)
     subprocess.run(["g++", "-std=c++17", "-O1", "-pthread", "-I", str(src), str(tmp_path / "driver.cpp"),
-                    str(src / "majorant.cpp"), "-o", str(exe), "-lopenvdb", "-ltbb", "-lImath"],
+                    str(src / "majorant.cpp"), "-o", str(exe)],
                    check=True, timeout=300)
     # A generous guard against a build that never sees the cancel (no timing assertion).
     proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)

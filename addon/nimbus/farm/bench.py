@@ -35,7 +35,14 @@ def _env(cache):
 def cluster(cpus, cache):
     """A local Ray head of `cpus` CPUs on 127.0.0.1 (its address), stopped on exit. The port is
     a free one picked by binding it, which another process can take before Ray does: a start
-    that fails is tried again on a fresh port, and the last failure's output is raised."""
+    that fails is tried again on a fresh port, and the last failure's output is raised.
+
+    Ray's token authentication is on by default, and `ray start` refuses to start without a
+    token: one is made in Ray's own place (~/.ray/auth_token) if there is none, as
+    `ray get-auth-token --generate` does, so that the drivers and workers here find it."""
+    proc = subprocess.run([RAY, "get-auth-token", "--generate"], capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:
+        raise RuntimeError(f"`ray get-auth-token --generate` failed ({proc.returncode}): {proc.stderr[-3000:]}")
     for _ in range(3):
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
