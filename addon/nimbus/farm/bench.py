@@ -18,9 +18,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[3]
 RAY = Path(sys.executable).with_name("ray")
 PROFILES = {
-    # scene, resolution, ranges per job, samples per range, frames of the shipping job
-    "full": {"scene": "cloud", "res": (160, 90), "ranges": 16, "range_spp": 64, "frames": 10},
-    "quick": {"scene": "cloud", "res": (48, 27), "ranges": 2, "range_spp": 8, "frames": 2},
+    # scene, resolution, ranges per job, samples per range; the shipping job's frames and scene
+    # (another VDB than the throughput job's: it runs on the same cluster, whose node cache
+    # must not hold its files yet)
+    "full": {"scene": "cloud", "res": (160, 90), "ranges": 16, "range_spp": 64, "frames": 10, "frames_scene": "fog"},
+    "quick": {"scene": "cloud", "res": (48, 27), "ranges": 2, "range_spp": 8, "frames": 2, "frames_scene": "fog"},
 }
 THROUGHPUT_TARGET = 1.8  # two workers over one
 
@@ -87,10 +89,16 @@ def farm_section(profile, log=print):
         for workers in (1, 2):
             log(f"farm: {p['ranges']} ranges of {p['range_spp']} spp on {workers} worker(s)")
             # Each run a cluster with a node cache of its own (the cache is the workers', set when the
-            # cluster starts): both ship the same files, and the frames job below starts empty too.
+            # cluster starts): both ship the same files. The frames job shares the second cluster:
+            # its scene's files are not in that cache yet.
             cache = tmp / f"cache{workers}"
             with cluster(workers, cache) as address:
                 wall, st = farm_run(address, cache, tmp / f"out{workers}", job)
+                if workers == 2:
+                    log(f"farm: a {p['frames']}-frame job over one VDB")
+                    _, fst = farm_run(address, cache, tmp / "frames",
+                                      [p["frames_scene"], "--res", "32x18", "--threads", 1, "--chunks", 1, "--spp", 1,
+                                       "--frames", f"1-{p['frames']}"])
             recs = st["records"]
             out["runs"][str(workers)] = {
                 "wall_seconds": wall, "tasks": st["tasks"],
@@ -106,14 +114,8 @@ def farm_section(profile, log=print):
         out["task_overhead_seconds"] = task - render
         out["task_overhead_share"] = (task - render) / task
         out["driver_overhead_seconds"] = one["wall_seconds"] - sum(one["task_seconds"])
-        log(f"farm: a {p['frames']}-frame job over one VDB")
-        cache = tmp / "cache-frames"
-        with cluster(2, cache) as address:
-            _, st = farm_run(address, cache, tmp / "frames",
-                             [p["scene"], "--res", "32x18", "--threads", 1, "--chunks", 1, "--spp", 1,
-                              "--frames", f"1-{p['frames']}"])
-        out["frames_job"] = {"frames": p["frames"], "tasks": st["tasks"], "files_bytes": st["shipped_bytes"],
-                             "fetched_bytes_per_node": st["fetched_bytes_per_node"]}
+        out["frames_job"] = {"scene": p["frames_scene"], "frames": p["frames"], "tasks": fst["tasks"],
+                             "files_bytes": fst["shipped_bytes"], "fetched_bytes_per_node": fst["fetched_bytes_per_node"]}
     return out
 
 
@@ -149,7 +151,8 @@ def farm_report(r, base):
         f"out and back) in a {r['range_spp']}-spp range of {sum(one['task_seconds']) / len(one['task_seconds']):.2f} s, "
         f"{100 * r['task_overhead_share']:.0f} %; the driver's own time outside the tasks: "
         f"{r['driver_overhead_seconds']:.2f} s per job.", "",
-        f"A {f['frames']}-frame job over the one VDB ({f['tasks']} tasks): "
+        f"A {f['frames']}-frame job of `{f.get('scene', r['scene'])}` over its one VDB ({f['tasks']} tasks, on the "
+        "two-CPU cluster after the job above): "
         + ", ".join(f"{b / 1e6:.2f} MB" for b in f["fetched_bytes_per_node"].values())
         + f" fetched per node, for {f['files_bytes'] / 1e6:.2f} MB of files (.blend and VDB): each file once, "
         f"not {f['frames']} times.", ""]
