@@ -68,11 +68,13 @@ PY_REQUIREMENTS = [
     "OpenEXR==3.5.3",
     "pybind11==3.1.0",
     "pytest==9.2.0",
+    "pytest-xdist==3.9.0",  # build.py test runs the suite in TEST_WORKERS processes
     "matplotlib==3.11.2",
     "hypothesis==6.173.2",
     "ray==2.61.0",  # the farm (build.py farm): tasks, retries and the object store
     "auditwheel==6.6.0",  # build.py package: the native wheel with its libraries bundled (6.7+ needs a newer patchelf than Debian 12 has)
 ]
+TEST_WORKERS = 2  # at most (and at most the cores): each test's renders use two threads already
 CXXFLAGS = ["-std=c++17", "-O3", "-fPIC", "-Wall", "-Wno-deprecated-declarations",
             "-fno-math-errno", "-DNDEBUG", "-pthread"]
 # For the module's sources that do not use OpenVDB: calls inside the module bind locally
@@ -479,7 +481,9 @@ def test_sanitized(rest):
         sys.exit("[build] the sanitized module is not the one imported:\n" + found.stdout + found.stderr)
     log(f"running the core tests under ASan and UBSan ({found.stdout.strip()})")
     chosen = any(Path(a.split("::")[0]).exists() for a in rest if not a.startswith("-"))
-    args = [VENV_PY, "-m", "pytest", "-q", "-p", "no:cacheprovider"] + ([] if chosen else ["tests/core"])
+    args = [VENV_PY, "-m", "pytest", "-q", "-p", "no:cacheprovider"]
+    if not chosen:  # (the core tests start no Ray cluster: all in TEST_WORKERS processes)
+        args += ["-n", str(max(1, min(TEST_WORKERS, os.cpu_count() or 1))), "--dist", "loadfile", "tests/core"]
     # A test that bounds wall time, which ASan's slow-down on a shared machine makes meaningless.
     args += [f"--deselect={t}" for t in SANITIZE_DESELECT] + rest
     sys.stdout.flush()
@@ -624,6 +628,27 @@ def write_package(out=None):
 
 # ---------------------------------------------------------------- commands
 
+def test_suite(base, rest):
+    """The whole suite: most tests in TEST_WORKERS processes (pytest-xdist, a file per worker at a
+    time, so a module's fixtures are made once), then the tests marked `ray` in one process: each
+    starts and stops local Ray clusters, and `ray stop` ends every cluster on the machine. A test
+    spends much of its time in one thread (Blender's start, the export, Cycles' sync), so two
+    processes on two cores finish the suite in about 0.7 of the time of one."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ADDON), env.get("PYTHONPATH")]))
+    workers = max(1, min(TEST_WORKERS, os.cpu_count() or 1))
+    runs = [base + ["-n", str(workers), "--dist", "loadfile", "-m", "not ray", "tests"] + rest,
+            base + ["-m", "ray", "tests"] + rest]
+    codes = []
+    for args in runs:
+        sys.stdout.flush()
+        codes.append(subprocess.call([str(VENV_PY)] + [str(a) for a in args], cwd=ROOT, env=env))
+    # (5: no test selected, e.g. by a -k that matches none of the ray tests.)
+    if all(c in (0, 5) for c in codes) and any(c == 0 for c in codes):
+        return 0
+    return next((c for c in codes if c not in (0, 5)), 5)
+
+
 def venv_exec(args, cwd=ROOT):
     """Replace this process with a .venv Python command (keeps exit codes and signals)."""
     env = dict(os.environ)
@@ -660,7 +685,10 @@ def main(argv):
         setup()
         # Chosen test files or node ids replace the default of the whole suite.
         chosen = any(Path(a.split("::")[0]).exists() for a in rest if not a.startswith("-"))
-        venv_exec(["-m", "pytest", "-q", "-p", "no:cacheprovider"] + ([] if chosen else ["tests"]) + rest)
+        base = ["-m", "pytest", "-q", "-p", "no:cacheprovider"]
+        if chosen:
+            venv_exec(base + rest)
+        return test_suite(base, rest)
     if cmd == "farm":
         setup()
         venv_exec(["-m", "nimbus.farm"] + rest)

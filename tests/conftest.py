@@ -16,6 +16,10 @@ if str(ADDON) not in sys.path:
     sys.path.insert(0, str(ADDON))
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "ray: starts local Ray clusters; build.py runs these in one process, apart")
+
+
 def run_python(code_or_args, timeout=300, check=True, cwd=ROOT):
     """Run Python (a code string, or argv after the interpreter) in a fresh
     process: bpy keeps global state, and a crash must fail a test, not the run."""

@@ -3,6 +3,7 @@ charts and JSON, and every number in it is finite (no speed assertions)."""
 import json
 import math
 
+import pytest
 from conftest import run_python
 
 
@@ -25,6 +26,7 @@ SMOKE_SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "farm", "
                   "renders", "stability"]
 
 
+@pytest.mark.ray  # its Farm section starts local Ray clusters (see build.py test_suite)
 def test_quick_benchmark(tmp_path):
     out = tmp_path / "bench"
     run_python(["-m", "nimbus.bench", "--quick", "--scenes", ",".join(SMOKE_SCENES), "--sections",

@@ -19,6 +19,7 @@ from conftest import ADDON, ROOT, SCENES, render_cli
 from nimbus.farm import bench as farm_bench, layers
 
 RES = "40x30"
+pytestmark = pytest.mark.ray  # local Ray clusters: run apart (see build.py test_suite)
 
 
 def env(cache):
