@@ -5,7 +5,8 @@
     python3 build.py render ... render a shipped scene or a .blend (see --help)
     python3 build.py farm ...   render on a Ray cluster: frames x sample ranges, merged (see --help)
     python3 build.py test [PATHS] [PYTEST ARGS]
-                                run the test suite (or the chosen test files)
+                                run the test suite in two processes, then the tests marked
+                                ray in one (or the chosen test files, in one process)
     python3 build.py test --sanitize [PATHS]
                                 build the core with ASan and UBSan (g++) into native/build/asan
                                 and run tests/core (or PATHS) against it; the normal build is
