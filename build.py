@@ -481,10 +481,9 @@ def test_sanitized(rest):
     if found.returncode != 0:
         sys.exit("[build] the sanitized module is not the one imported:\n" + found.stdout + found.stderr)
     log(f"running the core tests under ASan and UBSan ({found.stdout.strip()})")
-    chosen = any(Path(a.split("::")[0]).exists() for a in rest if not a.startswith("-"))
     args = [VENV_PY, "-m", "pytest", "-q", "-p", "no:cacheprovider"]
-    if not chosen:  # (the core tests start no Ray cluster: all in TEST_WORKERS processes)
-        args += ["-n", str(max(1, min(TEST_WORKERS, os.cpu_count() or 1))), "--dist", "loadfile", "tests/core"]
+    if not chosen_tests(rest):  # (the core tests start no Ray cluster: all in test_workers() processes)
+        args += ["-n", str(test_workers()), "--dist", "loadfile", "tests/core"]
     # A test that bounds wall time, which ASan's slow-down on a shared machine makes meaningless.
     args += [f"--deselect={t}" for t in SANITIZE_DESELECT] + rest
     sys.stdout.flush()
@@ -629,21 +628,35 @@ def write_package(out=None):
 
 # ---------------------------------------------------------------- commands
 
+def chosen_tests(rest):
+    """Test files or node ids among pytest's arguments: they replace the default selection."""
+    return any(Path(a.split("::")[0]).exists() for a in rest if not a.startswith("-"))
+
+
+def test_workers():
+    """pytest-xdist processes: TEST_WORKERS, at most the cores."""
+    return max(1, min(TEST_WORKERS, os.cpu_count() or 1))
+
+
+def venv_env():
+    """The environment of .venv commands: the add-on's package importable."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ADDON), env.get("PYTHONPATH")]))
+    return env
+
+
 def test_suite(base, rest):
     """The whole suite: most tests in TEST_WORKERS processes (pytest-xdist, a file per worker at a
     time, so a module's fixtures are made once), then the tests marked `ray` in one process: each
     starts and stops local Ray clusters, and `ray stop` ends every cluster on the machine. A test
     spends much of its time in one thread (Blender's start, the export, Cycles' sync), so two
     processes on two cores finish the suite in about 0.7 of the time of one."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ADDON), env.get("PYTHONPATH")]))
-    workers = max(1, min(TEST_WORKERS, os.cpu_count() or 1))
-    runs = [base + ["-n", str(workers), "--dist", "loadfile", "-m", "not ray", "tests"] + rest,
+    runs = [base + ["-n", str(test_workers()), "--dist", "loadfile", "-m", "not ray", "tests"] + rest,
             base + ["-m", "ray", "tests"] + rest]
     codes = []
     for args in runs:
         sys.stdout.flush()
-        codes.append(subprocess.call([str(VENV_PY)] + [str(a) for a in args], cwd=ROOT, env=env))
+        codes.append(subprocess.call([str(VENV_PY)] + [str(a) for a in args], cwd=ROOT, env=venv_env()))
     # (5: no test selected, e.g. by a -k that matches none of the ray tests.)
     if all(c in (0, 5) for c in codes) and any(c == 0 for c in codes):
         return 0
@@ -652,11 +665,9 @@ def test_suite(base, rest):
 
 def venv_exec(args, cwd=ROOT):
     """Replace this process with a .venv Python command (keeps exit codes and signals)."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ADDON), env.get("PYTHONPATH")]))
     sys.stdout.flush()
     os.chdir(cwd)
-    os.execve(str(VENV_PY), [str(VENV_PY)] + [str(a) for a in args], env)
+    os.execve(str(VENV_PY), [str(VENV_PY)] + [str(a) for a in args], venv_env())
 
 
 def main(argv):
@@ -684,10 +695,8 @@ def main(argv):
         return fuzz(seconds)
     if cmd == "test":
         setup()
-        # Chosen test files or node ids replace the default of the whole suite.
-        chosen = any(Path(a.split("::")[0]).exists() for a in rest if not a.startswith("-"))
         base = ["-m", "pytest", "-q", "-p", "no:cacheprovider"]
-        if chosen:
+        if chosen_tests(rest):
             venv_exec(base + rest)
         return test_suite(base, rest)
     if cmd == "farm":

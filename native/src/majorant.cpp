@@ -582,7 +582,7 @@ void TreeSource<BuildT>::block_cells(const Acc& acc, int C, const int64_t blo[3]
         for (int64_t x = a[0]; x < b[0]; x += 8)
             for (int64_t y = a[1]; y < b[1]; y += 8)
                 for (int64_t z = a[2]; z < b[2]; z += 8) u = unite(u, r8(acc, Coord(int(x), int(y), int(z))));
-        out[c] = u.dmin > u.dmax ? DensityBounds{0, 0} : u;
+        out[c] = u;  // (no region in the box: the cell lies partly outside it, so u is {0, 0})
     }
 }
 

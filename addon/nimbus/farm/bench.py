@@ -151,7 +151,7 @@ def farm_report(r, base):
         f"out and back) in a {r['range_spp']}-spp range of {sum(one['task_seconds']) / len(one['task_seconds']):.2f} s, "
         f"{100 * r['task_overhead_share']:.0f} %; the driver's own time outside the tasks: "
         f"{r['driver_overhead_seconds']:.2f} s per job.", "",
-        f"A {f['frames']}-frame job of `{f.get('scene', r['scene'])}` over its one VDB ({f['tasks']} tasks, on the "
+        f"A {f['frames']}-frame job of `{f['scene']}` over its one VDB ({f['tasks']} tasks, on the "
         "two-CPU cluster after the job above): "
         + ", ".join(f"{b / 1e6:.2f} MB" for b in f["fetched_bytes_per_node"].values())
         + f" fetched per node, for {f['files_bytes'] / 1e6:.2f} MB of files (.blend and VDB): each file once, "
