@@ -21,8 +21,7 @@ SegmentStream::SegmentStream(const std::vector<Volume>& vols, const Ray& ray, fl
         // Volume objects end at the ray's clip; the world volume goes on (to kWorldEnd).
         const float end = v.everywhere ? std::min(tmax, kWorldEnd) : std::min(tmax, ray.clip);
         if (!(end > tmin)) continue;
-        Track* tr = new (&tracks_[n_]) Track{&v, int(i), r, VolumeReader(v), MajorantWalker(v.maj(), r.o, r.d, tmin, end),
-                                             0, 0, {}, true};
+        Track* tr = new (&tracks_[n_]) Track(v, int(i), r, tmin, end);
         bool keep;
         if (v.everywhere) {  // one piece, the whole ray
             tr->c0 = tmin, tr->c1 = end, tr->cb = DensityBounds{1.0f, 1.0f}, tr->cell_used = false;  // density 1

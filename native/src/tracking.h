@@ -41,32 +41,45 @@ struct VolumeRay {
 
 // A vector with room for N elements inline: no heap allocation in the common
 // case, and it grows when more volumes overlap at one point (none is dropped).
+// The inline room is raw storage, constructed only as elements are added: a tracker
+// makes several of these per ray, and constructing all N each time (their RGBs are
+// zeroed) was a measurable part of a render.
 template <class T, int N>
 class SmallVec {
+    static_assert(std::is_trivially_destructible_v<T>, "SmallVec holds plain data");
+
 public:
     SmallVec() = default;
     SmallVec(const SmallVec& o) { *this = o; }
     SmallVec& operator=(const SmallVec& o) {
         if (this != &o) {
-            resize(o.n_);
-            std::copy(o.data_, o.data_ + o.n_, data_);
+            n_ = 0;
+            reserve(o.n_);
+            std::uninitialized_copy(o.data_, o.data_ + o.n_, data_);
+            n_ = o.n_;
         }
         return *this;
     }
     int size() const { return n_; }
     void clear() { n_ = 0; }
+    // New elements are value-initialized, as std::vector's.
     void resize(int n) {
-        if (n > cap_) grow(n);
+        reserve(n);
+        for (int i = n_; i < n; ++i) new (data_ + i) T();
         n_ = n;
     }
     void push_back(const T& v) {
         if (n_ == cap_) grow(n_ + 1);
-        data_[n_++] = v;
+        new (data_ + n_) T(v);
+        ++n_;
     }
     T& operator[](int i) { return data_[i]; }
     const T& operator[](int i) const { return data_[i]; }
 
 private:
+    void reserve(int n) {
+        if (n > cap_) grow(n);
+    }
     void grow(int n) {
         const int cap = std::max(n, 2 * cap_);
         std::vector<T> h(static_cast<size_t>(cap));
@@ -75,9 +88,9 @@ private:
         data_ = heap_.data();
         cap_ = cap;
     }
-    T local_[N];
+    alignas(T) unsigned char local_[N * sizeof(T)];
     std::vector<T> heap_;
-    T* data_ = local_;
+    T* data_ = reinterpret_cast<T*>(local_);
     int n_ = 0, cap_ = N;
 };
 
@@ -149,14 +162,18 @@ public:
 
 private:
     struct Track {
+        // (A constructor, not an aggregate: brace-initializing the aggregate zeroed all of
+        // its kilobyte, readers included, once per ray.)
+        Track(const Volume& v, int i, const VolumeRay& r, float tmin, float end)
+            : vol(&v), index(i), ray(r), reader(v), walker(v.maj(), r.o, r.d, tmin, end) {}
         const Volume* vol;
         int index;
         VolumeRay ray;
         VolumeReader reader;
         MajorantWalker walker;
-        float s0, s1;
+        float s0 = 0, s1 = 0;
         DensityBounds b;
-        bool alive;
+        bool alive = true;
         // A mesh domain's stretches inside the mesh (the walker's cells are cut to them):
         // the current stretch, and the walker's current cell and whether it is used up.
         struct Stretch {
