@@ -26,11 +26,10 @@ inline uint64_t splitmix64(uint64_t x) {
 namespace sobol {
 
 inline uint32_t reverse_bits(uint32_t x) {
+    x = __builtin_bswap32(x);  // the bytes (one instruction), then the bits within each
     x = ((x >> 1) & 0x55555555u) | ((x & 0x55555555u) << 1);
     x = ((x >> 2) & 0x33333333u) | ((x & 0x33333333u) << 2);
-    x = ((x >> 4) & 0x0F0F0F0Fu) | ((x & 0x0F0F0F0Fu) << 4);
-    x = ((x >> 8) & 0x00FF00FFu) | ((x & 0x00FF00FFu) << 8);
-    return (x >> 16) | (x << 16);
+    return ((x >> 4) & 0x0F0F0F0Fu) | ((x & 0x0F0F0F0Fu) << 4);
 }
 // A bijection of 32-bit words in which each bit depends only on itself and the bits below
 // it (an add and products with even constants carry upwards only): applied to bit-reversed
@@ -73,14 +72,16 @@ inline uint32_t dim1(uint32_t i) {
 inline float to_unit(uint32_t x) { return float(x >> 8) * (1.0f / 16777216.0f); }  // [0, 1)
 
 // Sample `index` of pair `pair` of the sequence of a pixel (its key): both in [0, 1); b only
-// if asked for (a 1D decision takes a alone).
-inline void pair_at(uint64_t key, uint32_t pair, uint32_t index, float& a, float* b) {
-    const uint64_t k = splitmix64(key + pair), k2 = splitmix64(k);
+// if asked for (a 1D decision takes a alone). rev_index is reverse_bits(index) (a sample's
+// decisions share it).
+inline void pair_at(uint64_t key, uint32_t pair, uint32_t rev_index, float& a, float* b) {
+    const uint64_t k = splitmix64(key + pair);
     // Shuffling the index by an Owen scramble keeps aligned power-of-two runs of samples
     // together, so every prefix of 2^m samples is still a net.
-    const uint32_t i = owen(index, uint32_t(k));
-    a = to_unit(owen(dim0(i), uint32_t(k >> 32)));
-    if (b) *b = to_unit(owen(dim1(i), uint32_t(k2)));
+    const uint32_t i = reverse_bits(permute_upwards(rev_index, uint32_t(k)));  // owen(index, k)
+    // owen(dim0(i), .): dim0 is the bit reversal, which the scramble's own first reversal undoes.
+    a = to_unit(reverse_bits(permute_upwards(i, uint32_t(k >> 32))));
+    if (b) *b = to_unit(owen(dim1(i), uint32_t(splitmix64(k))));
 }
 
 }  // namespace sobol
@@ -99,7 +100,7 @@ public:
         next();
         sobol_ = sobol;
         key_ = splitmix64(seed ^ splitmix64(pixel + 0x1B873593ull));
-        index_ = uint32_t(sample);
+        rev_index_ = sobol ? sobol::reverse_bits(uint32_t(sample)) : 0u;
     }
     uint32_t next() {
         uint64_t old = state_;
@@ -120,7 +121,7 @@ public:
     // with the sampler on (its first kSobolPairs pairs), else two uniforms.
     void dims2(float& a, float& b) {
         if (sobol_ && pair_ < kSobolPairs) {
-            sobol::pair_at(key_, pair_++, index_, a, &b);
+            sobol::pair_at(key_, pair_++, rev_index_, a, &b);
             return;
         }
         a = uniform(), b = uniform();
@@ -128,7 +129,7 @@ public:
     float dim1() {
         if (sobol_ && pair_ < kSobolPairs) {
             float a;
-            sobol::pair_at(key_, pair_++, index_, a, nullptr);
+            sobol::pair_at(key_, pair_++, rev_index_, a, nullptr);
             return a;
         }
         return uniform();
@@ -152,7 +153,7 @@ public:
 private:
     uint64_t state_, inc_;
     uint64_t key_ = 0;
-    uint32_t index_ = 0, pair_ = 0;
+    uint32_t rev_index_ = 0, pair_ = 0;  // (Sobol) the sample index, bit-reversed
     float prime_ = 0.0f;
     bool primed_ = false, sobol_ = false;
 };
