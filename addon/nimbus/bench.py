@@ -47,7 +47,7 @@ METHODS = [
     ("ray-marching", {"method": "ray-marching", "step": 1.0}),
     ("auto", {"method": "auto"}),
     # The ablation of issue 11's switches: auto with each one on.
-    ("auto-sobol", {"method": "auto", "sampler": "sobol"}),
+    ("auto-random", {"method": "auto", "sampler": "random"}),  # the Sobol sampler off
     ("auto-reservoir", {"method": "auto", "scatter": "reservoir"}),  # auto picks it per scene; forced here
     ("auto-free-path", {"method": "auto", "scatter": "free-path"}),  # and forced off
     ("auto-distance", {"method": "auto", "volume_sampling": "distance"}),  # equiangular MIS off
@@ -56,7 +56,7 @@ METHODS = [
 # Cycles at the fair settings of docs/cycles.md, and the same with its path guiding on (users
 # turn it on; the comparison issue 11 asks for beside the fair one).
 CYCLES_ROWS = ["cycles", "cycles-guided", "cycles-adaptive"]
-ABLATION = ["auto", "auto-sobol", "auto-reservoir", "auto-free-path", "auto-distance"]
+ABLATION = ["auto", "auto-random", "auto-reservoir", "auto-free-path", "auto-distance"]
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6], "ref_spp": 256, "cycles_ref_spp": 128,
               "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000,
@@ -1128,7 +1128,7 @@ def report(out, results, figs, cmd):
               f"{results['equal_time_budget']} s (> 1: Nimbus is ahead). Cycles runs at the fair settings "
               "(same bounces, no clamping, denoising or adaptive sampling, box filter, no guiding); "
               "`cycles-guided` adds its path guiding (OpenPGL, volumes included). `auto` as the defaults are; "
-              "`auto-sobol` turns one switch on; `auto-reservoir` and `auto-free-path` force the scatter "
+              "`auto-random` turns the Sobol sampler off (independent random numbers); `auto-reservoir` and `auto-free-path` force the scatter "
               "sampling that auto picks per scene (here: " +
               ", ".join(f"{s} {_auto_scatter(r)}" for s, r in results["scenes"].items()) +
               "); `auto-distance` turns equiangular sampling of local lights off.", "",

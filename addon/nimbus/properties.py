@@ -98,7 +98,7 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                                   default="multiple-importance",
                                   description="How light from point, spot and area lights scattered in the "
                                   "volume is sampled (no effect without such lights)")
-    sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="random",
+    sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="sobol",
                           description="Numbers for the pixel, lens, light, phase, free-path distance and "
                           "roulette decisions of each path")
     spectral_scheme: EnumProperty(name="Spectral Scheme", items=SCHEME_ITEMS, default="history",

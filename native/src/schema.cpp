@@ -160,7 +160,7 @@ std::vector<KindSpec> make_schema() {
                "single scattering from point, spot and area lights: at the free path's vertices only "
                "(distance), or also at an equiangular point per segment and light, weighted against them "
                "(multiple-importance, as Cycles' default)", "volume sampling"),
-        choice("sampler", "random", {"random", "sobol"},
+        choice("sampler", "sobol", {"random", "sobol"},
                "numbers for the pixel, lens, channel, free-path distance, light, phase and roulette "
                "decisions: independent random, or the pixel's Owen-scrambled Sobol sequence", "sampler"),
         choice("spectral_scheme", "history", {"max", "average", "history"},
