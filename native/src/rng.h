@@ -44,9 +44,9 @@ inline uint32_t permute_upwards(uint32_t x, uint32_t seed) {
 }
 // Owen scramble of a [0, 1) fixed-point number (bit 31 = 1/2).
 inline uint32_t owen(uint32_t x, uint32_t seed) { return reverse_bits(permute_upwards(reverse_bits(x), seed)); }
-// The first two dimensions of the Sobol sequence: the van der Corput sequence, and the
-// dimension whose direction numbers are v_0 = 1/2, v_{k+1} = v_k ^ (v_k >> 1).
-inline uint32_t dim0(uint32_t i) { return reverse_bits(i); }
+// The first two dimensions of the Sobol sequence: the van der Corput sequence (dimension 0:
+// reverse_bits of the index), and the dimension whose direction numbers are v_0 = 1/2,
+// v_{k+1} = v_k ^ (v_k >> 1).
 // dim1 is linear over the index's bits (XOR of the direction numbers of its set bits): four
 // tables of 256, one per byte of the index, make it four lookups.
 struct Dim1Tables {
@@ -79,7 +79,8 @@ inline void pair_at(uint64_t key, uint32_t pair, uint32_t rev_index, float& a, f
     // Shuffling the index by an Owen scramble keeps aligned power-of-two runs of samples
     // together, so every prefix of 2^m samples is still a net.
     const uint32_t i = reverse_bits(permute_upwards(rev_index, uint32_t(k)));  // owen(index, k)
-    // owen(dim0(i), .): dim0 is the bit reversal, which the scramble's own first reversal undoes.
+    // owen(dimension 0 of i, .): dimension 0 is the bit reversal, which the scramble's own first
+    // reversal undoes.
     a = to_unit(reverse_bits(permute_upwards(i, uint32_t(k >> 32))));
     if (b) *b = to_unit(owen(dim1(i), uint32_t(splitmix64(k))));
 }
