@@ -196,8 +196,10 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         if (reservoir) {
             // The segment's scatter vertex by reservoir over its tentative collisions (every
             // segment through a medium has one); what passes through is seen with weight T.
+            rng.prime(rng.dim1());  // the segment's first tentative collision (its distance) is structured
             const SegmentSample ss = sample_segment(scene.volumes, scene.plan.free_path.majorant_scale, ray, tmin,
                                                     tmax, c, w, rng, stats, emission ? &emitted : nullptr);
+            rng.unprime();
             through = ss.through, scatters = ss.scattered, volume = ss.volume, t = ss.t;
         } else {
             rng.prime(rng.dim1());  // the free path's first draw (its distance) is structured

@@ -3,7 +3,8 @@
 // or on the order in which tiles are rendered.
 //
 // With the Sobol sampler on, the path's structured decisions (pixel and lens position,
-// channel, each vertex's first free-path draw, light and phase directions, roulette)
+// channel, each vertex's first free-path draw or reservoir segment's first tentative
+// collision, light and phase directions, roulette)
 // take their numbers from the pixel's own Owen-scrambled Sobol sequence instead, one
 // dimension (or pair) after the other: the samples of a pixel then cover each of those
 // dimensions (and each pair jointly) evenly, rather than at random. Each dimension pair
