@@ -16,7 +16,10 @@ float surface_hit(const Scene& scene, Scene::RayKind kind, const Ray& ray, float
 RGB visibility(const Scene& scene, const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats) {
     if (surface_hit(scene, Scene::ShadowRay, ray, tmin, tmax, stats) < kInf) return RGB(0.0f);  // surfaces block light
     const Settings& st = scene.settings;
-    return transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, tmin, tmax, c, rng, stats);
+    rng.prime(rng.dim1());  // the estimate's first draw (its first tentative collision) is structured
+    const RGB T = transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, tmin, tmax, c, rng, stats);
+    rng.unprime();
+    return T;
 }
 
 namespace {

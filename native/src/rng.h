@@ -4,14 +4,14 @@
 //
 // With the Sobol sampler on, the path's structured decisions (pixel and lens position,
 // channel, each vertex's first free-path draw or reservoir segment's first tentative
-// collision, light and phase directions, roulette)
+// collision, each shadow ray's first tentative collision, light and phase directions, roulette)
 // take their numbers from the pixel's own Owen-scrambled Sobol sequence instead, one
 // dimension (or pair) after the other: the samples of a pixel then cover each of those
 // dimensions (and each pair jointly) evenly, rather than at random. Each dimension pair
 // has its own scramble and its own shuffle of the sample index (hash-based nested
 // uniform scrambling, Burley 2020), so pairs are independent of each other; the first
 // 2^m samples of a pixel are a (0, m, 2)-net in every pair. Everything else (the
-// trackers' draws, transmittance estimates) stays on the PCG stream.
+// trackers' other draws) stays on the PCG stream.
 #pragma once
 #include <cstdint>
 
@@ -91,7 +91,7 @@ inline void pair_at(uint64_t key, uint32_t pair, uint32_t rev_index, float& a, f
 class Rng {
 public:
     // Pairs of structured dimensions per path with the Sobol sampler; later ones are random.
-    static constexpr uint32_t kSobolPairs = 24;
+    static constexpr uint32_t kSobolPairs = 64;
 
     Rng(uint64_t seed, uint64_t pixel, uint64_t sample, bool sobol = false) {
         uint64_t h = splitmix64(seed ^ splitmix64(pixel ^ splitmix64(sample + 0x632BE59BD9B4E019ull)));
