@@ -157,9 +157,9 @@ def build_parser():
                         "vertices only, or also at an equiangular point per segment, weighted against them "
                         "(default: the scene's, multiple-importance in new scenes)")
     p.add_argument("--sampler", choices=("random", "sobol"),
-                   help="Nimbus' numbers for pixel, lens, light, phase, free-path distance and roulette: "
-                        "random, or each pixel's Owen-scrambled Sobol sequence (default: the scene's, sobol in "
-                        "new scenes)")
+                   help="Nimbus' numbers for pixel, lens, light, phase, free-path and shadow-ray distances and "
+                        "roulette: random, or each pixel's Owen-scrambled Sobol sequence (default: the scene's, sobol "
+                        "in new scenes)")
     p.add_argument("--octree-depth", type=int, choices=range(1, 17), metavar="1..16",
                    help="how fine majorant cells may get (default: the scene's, 12 in new scenes)")
     p.add_argument("--octree-visit-cost", type=ranged(float, *LIMITS["octree_visit_cost"], "lookups"),

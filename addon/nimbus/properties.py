@@ -99,8 +99,8 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                                   description="How light from point, spot and area lights scattered in the "
                                   "volume is sampled (no effect without such lights)")
     sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="sobol",
-                          description="Numbers for the pixel, lens, light, phase, free-path distance and "
-                          "roulette decisions of each path")
+                          description="Numbers for the pixel, lens, light, phase, free-path and shadow-ray "
+                          "distances and roulette decisions of each path")
     spectral_scheme: EnumProperty(name="Spectral Scheme", items=SCHEME_ITEMS, default="history",
                                   description="How spectral tracking picks event probabilities")
     shadow: EnumProperty(name="Shadow Rays", items=SHADOW_ITEMS, default="auto",

@@ -91,7 +91,7 @@ inline void pair_at(uint64_t key, uint32_t pair, uint32_t rev_index, float& a, f
 class Rng {
 public:
     // Pairs of structured dimensions per path with the Sobol sampler; later ones are random.
-    static constexpr uint32_t kSobolPairs = 64;
+    static constexpr uint32_t kSobolPairs = 24;
 
     Rng(uint64_t seed, uint64_t pixel, uint64_t sample, bool sobol = false) {
         uint64_t h = splitmix64(seed ^ splitmix64(pixel ^ splitmix64(sample + 0x632BE59BD9B4E019ull)));

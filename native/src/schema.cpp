@@ -161,7 +161,7 @@ std::vector<KindSpec> make_schema() {
                "(distance), or also at an equiangular point per segment and light, weighted against them "
                "(multiple-importance, as Cycles' default)", "volume sampling"),
         choice("sampler", "sobol", {"random", "sobol"},
-               "numbers for the pixel, lens, channel, free-path distance, light, phase and roulette "
+               "numbers for the pixel, lens, channel, free-path and shadow-ray distances, light, phase and roulette "
                "decisions: independent random, or the pixel's Owen-scrambled Sobol sequence", "sampler"),
         choice("spectral_scheme", "history", {"max", "average", "history"},
                "how spectral tracking picks events from the channels", "spectral scheme"),
