@@ -16,10 +16,8 @@ float surface_hit(const Scene& scene, Scene::RayKind kind, const Ray& ray, float
 RGB visibility(const Scene& scene, const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats) {
     if (surface_hit(scene, Scene::ShadowRay, ray, tmin, tmax, stats) < kInf) return RGB(0.0f);  // surfaces block light
     const Settings& st = scene.settings;
-    rng.prime(rng.dim1());  // the estimate's first draw (its first tentative collision) is structured
-    const RGB T = transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, tmin, tmax, c, rng, stats);
-    rng.unprime();
-    return T;
+    const Rng::StructuredDraw first(rng);  // the estimate's first tentative collision
+    return transmittance(scene.volumes, scene.plan.shadow, st.majorant_scale, st.step, ray, tmin, tmax, c, rng, stats);
 }
 
 namespace {
@@ -199,16 +197,14 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         if (reservoir) {
             // The segment's scatter vertex by reservoir over its tentative collisions (every
             // segment through a medium has one); what passes through is seen with weight T.
-            rng.prime(rng.dim1());  // the segment's first tentative collision (its distance) is structured
+            const Rng::StructuredDraw first(rng);  // the segment's first tentative collision (its distance)
             const SegmentSample ss = sample_segment(scene.volumes, scene.plan.free_path.majorant_scale, ray, tmin,
                                                     tmax, c, w, rng, stats, emission ? &emitted : nullptr);
-            rng.unprime();
             through = ss.through, scatters = ss.scattered, volume = ss.volume, t = ss.t;
         } else {
-            rng.prime(rng.dim1());  // the free path's first draw (its distance) is structured
+            const Rng::StructuredDraw first(rng);  // the free path's first draw (its distance)
             const FreePath fp = sample_free_path(scene.volumes, scene.plan.free_path, ray, tmin, tmax, c, w, rng,
                                                  stats, emission ? &emitted : nullptr);
-            rng.unprime();
             if (vertex == 1 && scene.settings.mist_pass && fp.type != FreePath::Escape)
                 out.mist = (1.0f - mist_at(scene.settings, fp.t)) * w.avg();  // (the camera ray: d is a unit vector)
             if (fp.type == FreePath::Escape) through = w;

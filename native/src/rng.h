@@ -147,12 +147,25 @@ public:
         r.sobol_ = false, r.primed_ = false;
         return r;
     }
-    // The next uniform() returns u: a structured number for a draw made deep inside a
-    // tracker (a free path's first exponential) without threading it through every one.
+    // For its lifetime, the next uniform() (a tracker's first draw: its first exponential) is
+    // the path's next structured number, if that draw is made at all.
+    class StructuredDraw {
+    public:
+        explicit StructuredDraw(Rng& rng) : rng_(rng) { rng_.prime(rng_.dim1()); }
+        ~StructuredDraw() { rng_.unprime(); }
+        StructuredDraw(const StructuredDraw&) = delete;
+        StructuredDraw& operator=(const StructuredDraw&) = delete;
+
+    private:
+        Rng& rng_;
+    };
+
+private:
+    // (StructuredDraw's.) The next uniform() returns u: a structured number for a draw made deep
+    // inside a tracker without threading it through every one.
     void prime(float u) { prime_ = u, primed_ = true; }
     void unprime() { primed_ = false; }  // (if the draw was not made)
 
-private:
     uint64_t state_, inc_;
     uint64_t key_ = 0;
     uint32_t rev_index_ = 0, pair_ = 0;  // (Sobol) the sample index, bit-reversed
