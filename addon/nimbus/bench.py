@@ -1128,7 +1128,8 @@ def report(out, results, figs, cmd):
               f"{results['equal_time_budget']} s (> 1: Nimbus is ahead). Cycles runs at the fair settings "
               "(same bounces, no clamping, denoising or adaptive sampling, box filter, no guiding); "
               "`cycles-guided` adds its path guiding (OpenPGL, volumes included). `auto` as the defaults are; "
-              "`auto-random` turns the Sobol sampler off (independent random numbers); `auto-reservoir` and `auto-free-path` force the scatter "
+              "`auto-random` turns the Sobol sampler off (independent random numbers); `auto-reservoir` and "
+              "`auto-free-path` force the scatter "
               "sampling that auto picks per scene (here: " +
               ", ".join(f"{s} {_auto_scatter(r)}" for s, r in results["scenes"].items()) +
               "); `auto-distance` turns equiangular sampling of local lights off.", "",

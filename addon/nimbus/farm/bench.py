@@ -115,7 +115,8 @@ def farm_section(profile, log=print):
         out["task_overhead_share"] = (task - render) / task
         out["driver_overhead_seconds"] = one["wall_seconds"] - sum(one["task_seconds"])
         out["frames_job"] = {"scene": p["frames_scene"], "frames": p["frames"], "tasks": fst["tasks"],
-                             "files_bytes": fst["shipped_bytes"], "fetched_bytes_per_node": fst["fetched_bytes_per_node"]}
+                             "files_bytes": fst["shipped_bytes"],
+                             "fetched_bytes_per_node": fst["fetched_bytes_per_node"]}
     return out
 
 
