@@ -270,11 +270,12 @@ py::dict plan_dict(const Scene& s) {
     d["load_seconds"] = s.load_seconds;
     // Memory of what the volumes hold, each shared grid and structure counted once.
     std::set<const void*> seen;
-    size_t grid_bytes = 0, majorant_bytes = 0, vdb_bytes = 0, grids = 0;
+    size_t grid_bytes = 0, huge_bytes = 0, majorant_bytes = 0, vdb_bytes = 0, grids = 0;
     for (const Volume& v : s.volumes) {
         for (const Grid* g : {v.grid.get(), v.colour.get()})
             if (g && seen.insert(g).second) {
                 grid_bytes += g->bytes();
+                huge_bytes += g->huge_page_bytes();
                 vdb_bytes += g->vdb_bytes;
                 ++grids;
             }
@@ -282,6 +283,7 @@ py::dict plan_dict(const Scene& s) {
     }
     d["grids"] = grids;
     d["grid_bytes"] = grid_bytes;
+    d["grid_huge_page_bytes"] = huge_bytes;  // of grid_bytes, on 2 MB pages (PageBytes)
     d["majorant_bytes"] = majorant_bytes;
     d["volume_bytes"] = grid_bytes + majorant_bytes;
     d["vdb_bytes"] = vdb_bytes;

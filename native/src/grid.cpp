@@ -5,7 +5,10 @@
 #include <climits>
 #include <cmath>
 #include <cstring>
+#include <cstdio>
+#include <new>
 #include <stdexcept>
+#include <sys/mman.h>
 
 namespace nimbus {
 namespace {
@@ -174,6 +177,54 @@ std::vector<float> dense_from_grid(const Grid& g, int n[3]) {
         fill([&](const nanovdb::Coord& c, float* o) { *o = rd.voxel(c); });
     }
     return out;
+}
+
+namespace {
+constexpr size_t kHugePage = size_t(2) << 20;
+}
+
+PageBytes::PageBytes(size_t n) : n_(n) {
+    const size_t page = 4096;
+    mapped_ = std::max(page, (n + page - 1) / page * page);
+    if (mapped_ < kHugePage) {  // no whole huge page in it: no alignment needed
+        p_ = mmap(nullptr, mapped_, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+        if (p_ == MAP_FAILED) throw std::bad_alloc();
+        return;
+    }
+    // Over-map by one huge page, then trim to a 2 MB-aligned start (huge pages need it).
+    void* raw = mmap(nullptr, mapped_ + kHugePage, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (raw == MAP_FAILED) throw std::bad_alloc();
+    const uintptr_t r = uintptr_t(raw), a = (r + kHugePage - 1) & ~(kHugePage - 1);
+    if (a > r) munmap(raw, a - r);
+    if (r + kHugePage > a) munmap(reinterpret_cast<void*>(a + mapped_), r + kHugePage - a);
+    p_ = reinterpret_cast<void*>(a);
+    madvise(p_, mapped_, MADV_HUGEPAGE);  // advice: where refused (THP off), ordinary pages
+}
+
+PageBytes::~PageBytes() {
+    if (p_) munmap(p_, mapped_);
+}
+
+size_t PageBytes::huge_page_bytes() const {
+    // /proc/self/smaps: the AnonHugePages line of the mapping that holds p_ (the kernel may
+    // have merged it with a neighbour: then at most our own size).
+    FILE* f = std::fopen("/proc/self/smaps", "r");
+    if (!f) return 0;
+    char line[512];
+    bool ours = false, found = false;
+    size_t kb = 0;
+    const unsigned long at = uintptr_t(p_);
+    while (!found && std::fgets(line, sizeof line, f)) {
+        unsigned long lo = 0, hi = 0;
+        char dash = 0;
+        if (std::sscanf(line, "%lx%c%lx ", &lo, &dash, &hi) == 3 && dash == '-') {
+            ours = lo <= at && at < hi;
+            continue;
+        }
+        found = ours && std::sscanf(line, "AnonHugePages: %zu kB", &kb) == 1;
+    }
+    std::fclose(f);
+    return found ? std::min(kb * 1024, mapped_) : 0;
 }
 
 }  // namespace nimbus

@@ -26,13 +26,33 @@ using NanoVector = nanovdb::NanoGrid<nanovdb::Vec3f>;
 // [min, max] (half the bytes). Vector grids are always Vec3f (Cycles' too).
 enum class Precision : uint32_t { Full = 0, Half = 1 };
 
-// The bytes of one NanoVDB grid: a heap buffer, or the reader process' memfd mapped
-// here (no copy). Freed with the last Grid that uses it.
+// The bytes of one NanoVDB grid. Freed with the last Grid that uses it.
 class GridBytes {
 public:
     virtual ~GridBytes() = default;
     virtual const void* data() const = 0;
     virtual size_t size() const = 0;
+    virtual size_t huge_page_bytes() const { return 0; }  // of size(), how much is on huge pages
+};
+
+// Grid bytes in anonymous memory, on 2 MB pages where the kernel grants them (transparent
+// huge pages, asked for with madvise). Tracking reads a grid at random along rays: on a grid
+// far beyond the TLB's reach, every lookup in another leaf would otherwise pay a page walk
+// too (under virtualisation, a two-level one). Small grids stay on ordinary pages.
+class PageBytes : public GridBytes {
+public:
+    explicit PageBytes(size_t n);  // throws std::bad_alloc
+    ~PageBytes() override;
+    PageBytes(const PageBytes&) = delete;
+    PageBytes& operator=(const PageBytes&) = delete;
+    const void* data() const override { return p_; }
+    size_t size() const override { return n_; }
+    void* writable() { return p_; }  // for filling, before the grid is shared
+    size_t huge_page_bytes() const override;  // what the kernel granted (reads /proc/self/smaps)
+
+private:
+    void* p_ = nullptr;
+    size_t n_ = 0, mapped_ = 0;
 };
 
 // An inclusive box of index coordinates; lo > hi on any axis: empty.
@@ -54,6 +74,7 @@ struct Grid {
     IndexBox active;                  // bounding box of the active values (voxels and tiles)
 
     size_t bytes() const { return bytes_ ? bytes_->size() : 0; }
+    size_t huge_page_bytes() const { return bytes_ ? bytes_->huge_page_bytes() : 0; }
     bool is_vector() const { return vector != nullptr; }
     bool is_scalar() const { return scalar || half; }
     Precision precision() const { return half ? Precision::Half : Precision::Full; }
@@ -153,7 +174,6 @@ public:
     }
     // Value of cell floor(p).
     T nearest(Vec3 p) const { return acc_.getValue(Cell(p).c); }
-
 private:
     nanovdb::DefaultReadAccessor<BuildT> acc_;
     mutable nanovdb::Coord last_{std::numeric_limits<int>::min()};

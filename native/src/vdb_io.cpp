@@ -41,7 +41,7 @@ std::vector<GridInfo> list_vdb_grids(const std::string& path) {
 
 namespace {
 
-// A NanoVDB buffer in memory the caller provides (the reader's memfd, the fuzzer's heap):
+// A NanoVDB buffer in memory the caller provides (the reader's memfd, PageBytes, the fuzzer's heap):
 // OpenToNanoVDB builds the grid in place, with no copy after it.
 class CallerBuffer {
 public:
@@ -71,17 +71,6 @@ public:
 private:
     uint8_t* data_ = nullptr;
     uint64_t size_ = 0;
-};
-
-// A NanoVDB grid on the heap (grid_from_dense).
-class HeapBytes : public GridBytes {
-public:
-    explicit HeapBytes(nanovdb::GridHandle<nanovdb::HostBuffer>&& h) : handle_(std::move(h)) {}
-    const void* data() const override { return handle_.data(); }
-    size_t size() const override { return size_t(handle_.size()); }
-
-private:
-    nanovdb::GridHandle<nanovdb::HostBuffer> handle_;
 };
 
 // OpenVDB grid -> NanoVDB in a buffer of BufferT (statistics for majorants, no checksum):
@@ -354,9 +343,15 @@ GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3]
         if (progress) progress->check();
         active_box(grid.tree(), h.lo, h.hi);
         h.precision = components == 1 ? uint32_t(precision) : 0;
-        auto handle = to_nano(grid, precision, nanovdb::HostBuffer());
+        std::shared_ptr<PageBytes> page;  // built in place, in memory that lookups read fast
+        const std::function<void*(uint64_t)> alloc = [&](uint64_t n) -> void* {
+            if (page) throw std::logic_error("the converter allocates one NanoVDB buffer");
+            page = std::make_shared<PageBytes>(size_t(n));
+            return page->writable();
+        };
+        auto handle = to_nano(grid, precision, CallerBuffer(&alloc));
         h.nano_bytes = handle.size();
-        bytes = std::make_shared<HeapBytes>(std::move(handle));
+        bytes = std::move(page);
     };
     if (components == 1) {
         auto grid = openvdb::FloatGrid::create(0.0f);

@@ -1,13 +1,17 @@
 // The VDB loader's own code (no OpenVDB): the layout scan, the reader process and its
-// mapped NanoVDB result.
+// NanoVDB result, copied out.
 #include "vdb_loader.h"
+#include <algorithm>
+#include <atomic>
+#include <thread>
+#include <vector>
 #include <cerrno>
 #include <climits>
 #include <cstring>
 #include <fcntl.h>
 #include <signal.h>
 #include <stdexcept>
-#include <sys/mman.h>
+#include <sys/mman.h>  // memfd_create
 #include <sys/prctl.h>
 #include <sys/stat.h>
 #include <dlfcn.h>
@@ -442,22 +446,6 @@ void run_contained_reader(const std::string& what, const std::vector<std::string
 namespace nimbus {
 namespace {
 
-// The NanoVDB grid in the reader's memfd, mapped read-only: no copy. The mapping keeps the
-// memfd's pages alive after its descriptor is closed.
-class MappedBytes : public GridBytes {
-public:
-    MappedBytes(void* p, size_t n) : p_(p), n_(n) {}
-    ~MappedBytes() override { munmap(p_, n_); }
-    MappedBytes(const MappedBytes&) = delete;
-    MappedBytes& operator=(const MappedBytes&) = delete;
-    const void* data() const override { return p_; }
-    size_t size() const override { return n_; }
-
-private:
-    void* p_;
-    size_t n_;
-};
-
 // Offset + count * size within [0, limit), overflow-safe.
 bool within(uint64_t offset, uint64_t count, uint64_t size, uint64_t limit) {
     if (offset > limit) return false;
@@ -524,6 +512,40 @@ GridPtr grid_from_nano(std::shared_ptr<const GridBytes> bytes, const VdbGridHead
     return grid;
 }
 
+namespace {
+// [offset, offset + n) of `fd` into `to`, slice by slice on up to 8 threads, punching each
+// copied slice out of fd (where the filesystem refuses, it is freed with fd instead).
+void copy_out(int fd, uint64_t offset, char* to, uint64_t n, const BuildProgress* progress, const std::string& what) {
+    constexpr uint64_t kSlice = uint64_t(8) << 20;
+    const uint64_t slices = (n + kSlice - 1) / kSlice;
+    std::atomic<uint64_t> next{0};
+    std::atomic<int> error{0};  // errno of the first failed read
+    auto work = [&] {
+        for (uint64_t s; !error && !(progress && progress->cancelled()) && (s = next++) < slices;) {
+            for (uint64_t at = s * kSlice, end = std::min(n, at + kSlice); at < end;) {
+                const ssize_t got = pread(fd, to + at, size_t(end - at), off_t(offset + at));
+                if (got < 0 && errno == EINTR) continue;
+                if (got <= 0) {
+                    int expected = 0;
+                    error.compare_exchange_strong(expected, got < 0 ? errno : EIO);
+                    return;
+                }
+                at += uint64_t(got);
+            }
+            fallocate(fd, FALLOC_FL_PUNCH_HOLE | FALLOC_FL_KEEP_SIZE, off_t(offset + s * kSlice),
+                      off_t(std::min(kSlice, n - s * kSlice)));
+        }
+    };
+    const unsigned threads = unsigned(std::min<uint64_t>({slices, 8, std::max(1u, std::thread::hardware_concurrency())}));
+    std::vector<std::thread> pool;
+    for (unsigned t = 1; t < threads; ++t) pool.emplace_back(work);
+    work();
+    for (auto& t : pool) t.join();
+    if (progress) progress->check();
+    if (error) throw std::runtime_error(what + ": cannot read the result: " + std::strerror(error));
+}
+}  // namespace
+
 GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_name, Precision precision,
                                const BuildProgress* progress) {
     if (progress) progress->check();
@@ -545,9 +567,16 @@ GridPtr load_vdb_grid_uncached(const std::string& path, const std::string& grid_
         throw std::runtime_error(what + ": the reader returned no result");
     if (h.nano_bytes == 0 || res.bytes < kContainedOffset || res.bytes - kContainedOffset < h.nano_bytes)
         throw std::runtime_error(what + ": the reader returned a short result");
-    void* p = mmap(nullptr, size_t(h.nano_bytes), PROT_READ, MAP_SHARED, res.fd, off_t(kContainedOffset));
-    if (p == MAP_FAILED) throw std::runtime_error(what + ": cannot map the result: " + std::strerror(errno));
-    auto bytes = std::make_shared<MappedBytes>(p, size_t(h.nano_bytes));  // unmaps on any throw below
+    // Copied out of the memfd into PageBytes (shared memory gets no huge pages here) in
+    // slices, on several threads (faulting in and zeroing the new pages is most of the
+    // cost), each slice's shared pages freed once copied: only slices in flight are held twice.
+    std::shared_ptr<PageBytes> bytes;
+    try {
+        bytes = std::make_shared<PageBytes>(size_t(h.nano_bytes));
+    } catch (const std::bad_alloc&) {
+        throw std::runtime_error(what + ": out of memory for its " + std::to_string(h.nano_bytes) + " bytes");
+    }
+    copy_out(res.fd, kContainedOffset, static_cast<char*>(bytes->writable()), h.nano_bytes, progress, what);
     return grid_from_nano(std::move(bytes), h, grid_name, what);
 }
 

@@ -169,3 +169,38 @@ def test_precision_keeps_two_grids_and_names_bad_values(core, tmp_path):
     assert any("Variable precision" in w and "Half" in w for w in s.warnings), s.warnings
     with pytest.raises(RuntimeError, match=r"volumes\[0\]\.precision: .*'hlaf'.*did you mean 'half'"):
         core.Session(scene([dict(vdb_volume(p), precision="hlaf")]))
+
+
+def _thp_mode():
+    try:
+        text = open("/sys/kernel/mm/transparent_hugepage/enabled").read()
+    except OSError:
+        return "never"
+    return text.split("[", 1)[1].split("]", 1)[0] if "[" in text else "never"
+
+
+@pytest.mark.parametrize("source", ["file", "array"])
+def test_large_grids_sit_on_huge_pages_where_the_kernel_grants_them(core, tmp_path, source):
+    """A grid of several MB (from a VDB file, through the reader's memfd; from an array) is
+    copied into memory advised for transparent huge pages: the tracker's lookups out of cache
+    then miss the TLB far less. The plan reports how much of the grid the kernel put on 2 MB
+    pages; with huge pages off it must say none, and the grid reads the same either way."""
+    a = np.random.default_rng(11).uniform(0.5, 1.0, (128, 96, 96)).astype(np.float32)  # about 4.9 MB as NanoVDB
+    if source == "file":
+        p = tmp_path / "big.vdb"
+        core.native.write_vdb(str(p), {"density": a}, np.eye(4))
+        desc = scene([vdb_volume(p)])
+    else:
+        desc = scene([grid_volume(a, voxel=1.0, material={"density": 2.0, "color": (1, 1, 1)})])
+    plan = core.Session(desc).plan
+    assert plan["grid_bytes"] >= 4 << 20, plan["grid_bytes"]
+    huge = plan["grid_huge_page_bytes"]
+    assert 0 <= huge <= plan["grid_bytes"] + (2 << 20)
+    if _thp_mode() == "never":
+        assert huge == 0
+    else:
+        # Whole 2 MB pages inside the grid's bytes: at least one (compaction may refuse some).
+        assert huge >= 2 << 20, (huge, plan["grid_bytes"], _thp_mode())
+    ijk = np.array([[5, 7, 9], [100, 50, 60], [127, 95, 95]], np.float32)
+    if source == "file":
+        np.testing.assert_array_equal(core.native.lookup(desc, 0, ijk), a[tuple(ijk.astype(int).T)])

@@ -189,7 +189,7 @@ def contain_check(tmp_path_factory):
     """The forked reader's own check (native/fuzz/contain_check.cpp): no OpenVDB, builds in seconds."""
     exe = tmp_path_factory.mktemp("contain") / "contain_check"
     cmd = ["g++", "-std=c++17", "-O1", "-pthread", "-I", str(NATIVE / "src"), str(CHECK_SRC),
-           str(NATIVE / "src" / "vdb_loader.cpp"), "-o", str(exe)]
+           str(NATIVE / "src" / "vdb_loader.cpp"), str(NATIVE / "src" / "grid.cpp"), "-o", str(exe)]  # (PageBytes)
     subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=300)
     return exe
 
