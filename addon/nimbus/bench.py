@@ -51,12 +51,13 @@ METHODS = [
     ("auto-reservoir", {"method": "auto", "scatter": "reservoir"}),  # auto picks it per scene; forced here
     ("auto-free-path", {"method": "auto", "scatter": "free-path"}),  # and forced off
     ("auto-distance", {"method": "auto", "volume_sampling": "distance"}),  # equiangular MIS off
+    ("auto-adjoint", {"method": "auto", "adjoint_splitting": True}),  # adjoint-driven roulette and splitting on
     ("auto-adaptive", {"method": "auto", "adaptive_threshold": ADAPTIVE_THRESHOLD}),  # issue 14: noise threshold
 ]
 # Cycles at the fair settings of docs/cycles.md, and the same with its path guiding on (users
 # turn it on; the comparison issue 11 asks for beside the fair one).
 CYCLES_ROWS = ["cycles", "cycles-guided", "cycles-adaptive"]
-ABLATION = ["auto", "auto-random", "auto-reservoir", "auto-free-path", "auto-distance"]
+ABLATION = ["auto", "auto-random", "auto-reservoir", "auto-free-path", "auto-distance", "auto-adjoint"]
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6], "ref_spp": 256, "cycles_ref_spp": 128,
               "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000,
@@ -1132,7 +1133,8 @@ def report(out, results, figs, cmd):
               "`auto-free-path` force the scatter "
               "sampling that auto picks per scene (here: " +
               ", ".join(f"{s} {_auto_scatter(r)}" for s, r in results["scenes"].items()) +
-              "); `auto-distance` turns equiangular sampling of local lights off.", "",
+              "); `auto-distance` turns equiangular sampling of local lights off; `auto-adjoint` turns "
+              "adjoint-driven Russian roulette and splitting on.", "",
               "| row | " + " | ".join(f"{s}: vs Cycles / guided" for s in results["scenes"]) + " |",
               "|---|" + "---|" * len(results["scenes"])]
         for name in ABLATION:

@@ -172,6 +172,13 @@ def build_parser():
                    help="multiply majorants (< 1: non-bounding; default: the scene's, 1 in new scenes)")
     p.add_argument("--step", type=ranged(float, *LIMITS["step"], "voxels"),
                    help="ray marching step in voxels (default: the scene's, 1 in new scenes)")
+    p.add_argument("--adjoint-splitting", action=argparse.BooleanOptionalAction,
+                   help="adjoint-driven Russian roulette and splitting: a short pre-pass's guesses of the radiance "
+                        "paths carry back and of the image set a weight window at every path vertex (unbiased; "
+                        "default: the scene's, off in new scenes)")
+    p.add_argument("--adjoint-window", type=ranged(float, *LIMITS["adjoint_window"]),
+                   help="width of that weight window, its upper over its lower bound (default: the scene's, 5 in "
+                        "new scenes; narrower: more splits and roulette)")
     p.add_argument("--frames", type=parse_frames, metavar="A-B",
                    help="render frames A to B (or one frame N) of the animation, one image per frame "
                         "(default: the scene's current frame)")
@@ -328,7 +335,9 @@ def render(args, after_open=None):
         ns.use_denoising = args.denoise
     if args.multilayer:
         ns.denoising_store_passes = True  # every pass: the denoising data too
-    for opt in ("spectral_scheme", "shadow", "sampler", "scatter", "volume_sampling", "octree_depth", "octree_visit_cost", "majorant_thinning", "majorant_scale", "step"):
+    for opt in ("spectral_scheme", "shadow", "sampler", "scatter", "volume_sampling", "octree_depth",
+                "octree_visit_cost", "majorant_thinning", "majorant_scale", "step", "adjoint_splitting",
+                "adjoint_window"):
         if getattr(args, opt) is not None:
             _set(ns, opt, getattr(args, opt), "--" + opt.replace("_", "-"))
 

@@ -19,7 +19,7 @@ _INT_SETTINGS = ("spp", "max_bounces", "tile_size", "octree_depth", "sample_offs
 LIMITS = {e["key"]: tuple(int(v) if e["key"] in _INT_SETTINGS else float(v) for v in e["range"])
           for e in native.schema()
           if e["kind"] == "settings" and e["key"] in _INT_SETTINGS + (
-              "time_limit", "octree_visit_cost", "majorant_scale", "step", "adaptive_threshold")}
+              "time_limit", "octree_visit_cost", "majorant_scale", "step", "adaptive_threshold", "adjoint_window")}
 MAX_SIDE = 65536
 MAX_PIXELS = 400_000_000
 

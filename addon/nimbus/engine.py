@@ -78,6 +78,8 @@ def render_settings(scene):
         "majorant_thinning": s.majorant_thinning,
         "majorant_scale": s.majorant_scale,
         "step": s.step,
+        "adjoint_splitting": s.adjoint_splitting,
+        "adjoint_window": s.adjoint_window,
         "threads": threads,
         "tile_size": s.tile_size,
     }

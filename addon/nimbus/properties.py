@@ -129,6 +129,15 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                                 "'#'s are the frame number")
     step: FloatProperty(name="Step", description="Ray marching step in voxels", default=1.0, min=LIMITS["step"][0],
                          max=LIMITS["step"][1])
+    adjoint_splitting: BoolProperty(name="Adjoint Splitting", default=False,
+                                    description="Adjoint-driven Russian roulette and splitting: a short pre-pass "
+                                    "guesses the light paths carry back and the image, and a weight window at every "
+                                    "path vertex splits paths worth more than their share and ends those worth less "
+                                    "(unbiased)")
+    adjoint_window: FloatProperty(name="Adjoint Window", default=5.0, min=LIMITS["adjoint_window"][0],
+                                  max=LIMITS["adjoint_window"][1],
+                                  description="Width of the adjoint weight window (its upper over its lower bound); "
+                                  "narrower splits and ends more paths")
 
 
 def register():

@@ -53,6 +53,9 @@ class NIMBUS_PT_sampling(bpy.types.Panel):
         col.prop(settings, "octree_visit_cost")
         col.prop(settings, "majorant_thinning")
         col.prop(settings, "majorant_scale")
+        col.prop(settings, "adjoint_splitting")
+        if settings.adjoint_splitting:
+            col.prop(settings, "adjoint_window")
         col.prop(settings, "tile_size")
 
 

@@ -182,6 +182,8 @@ py::dict stats_dict(const Stats& s) {
     d["scatter_events"] = s.scatter_events;
     d["nonfinite"] = s.nonfinite;
     d["diverged"] = s.diverged;
+    d["adjoint_splits"] = s.adjoint_splits;
+    d["adjoint_ended"] = s.adjoint_ended;
     d["empty_pixels"] = s.empty_pixels;
     return d;
 }
@@ -265,6 +267,8 @@ py::dict plan_dict(const Scene& s) {
     d["octree_depth"] = s.settings.octree_depth;
     d["octree_visit_cost"] = s.settings.octree_visit_cost;
     d["majorant_thinning"] = s.settings.majorant_thinning;
+    d["adjoint_splitting"] = s.settings.adjoint_splitting;
+    d["adjoint_window"] = s.settings.adjoint_window;
     d["volumes"] = s.plan.volume_models;
     d["build_seconds"] = s.build_seconds;
     d["load_seconds"] = s.load_seconds;

@@ -103,6 +103,9 @@ float mist_at(const Settings& st, float d) {
     return st.mist_falloff == 1.0f ? m : st.mist_falloff == 2.0f ? m * m : std::sqrt(m);
 }
 
+// What a weight brings a pixel (the mean of its channels), for weights of either sign.
+float mean_abs(const RGB& w) { return (std::abs(w[0]) + std::abs(w[1]) + std::abs(w[2])) * (1.0f / 3.0f); }
+
 RGB escaped_radiance(const Scene& scene, Vec3 d) {
     RGB L = scene.environment ? scene.environment->eval(d) : scene.world;
     for (const SunLight& sun : scene.suns)
@@ -123,7 +126,7 @@ int path_channel(const Scene& scene, Rng& rng, RGB& w) {
 }
 
 PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats,
-                               const std::atomic<bool>* cancel) {
+                               const std::atomic<bool>* cancel, const AdjointCache* adjoint, AdjointPath* record) {
     ++stats.paths;
     float tmin, tmax;
     Ray ray = scene.camera.generate(u, v, tmin, tmax, &rng);
@@ -178,6 +181,28 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         }
     }
     PointMedium at;
+    // Adjoint-driven roulette and splitting: the pixel's value, and the copies still to trace
+    // (each from its own vertex on, with numbers of its own).
+    const bool window = adjoint && adjoint->usable() && !record;
+    const float pixel_value = window ? adjoint->pixel(u, v) : 0.0f;
+    struct Branch {
+        Ray ray;
+        RGB w;
+        int vertex;  // the vertex it left from (the loop's step makes it the next one)
+        Rng rng;
+    };
+    std::vector<Branch> pending;
+    int branches = 1;
+    // The next copy to trace, into the path's state; false when none is left.
+    auto resume = [&](int& vertex) {
+        if (pending.empty()) return false;
+        Branch& b = pending.back();
+        ray = b.ray, w = b.w, vertex = b.vertex, rng = b.rng;
+        pending.pop_back();
+        tmin = 0.0f;
+        tmax = surface_hit(scene, Scene::ScatterRay, ray, 0.0f, kInf, stats);
+        return true;
+    };
     for (int vertex = 1;; ++vertex) {
         if (cancel && vertex > 1 && cancel->load(std::memory_order_relaxed)) break;
         // Equiangular MIS: the local lights' single scattering along this segment, from a point
@@ -230,8 +255,12 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
             if (holdout || scene.settings.film_transparent) out.transparent += through.avg();
             else L[kCombined] += through * escaped_radiance(scene, ray.d);
         }
-        if (!scatters) break;
+        if (!scatters) {
+            if (resume(vertex)) continue;
+            break;
+        }
         ++stats.scatter_events;
+        if (record && vertex == 1) record->seen = L[kCombined].avg();
         const Volume& vol = scene.volumes[volume];
         Vec3 x = ray.o + ray.d * t;
         MisVertex mis{&ray, ea, eb, t, 0.0f};
@@ -242,20 +271,53 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         const RGB direct = w * direct_light(scene, vol, x, ray.d, c, rng, stats, eq ? &mis : nullptr);
         L[vertex == 1 ? kVolumeDirect : kVolumeIndirect] += direct;
         L[kCombined] += direct;
+        if (record) record->vertices.push_back({x, mean_abs(w), L[kCombined].avg()});
         // Cycles: volume_bounces = B allows B + 1 scattering vertices.
-        if (vertex > scene.settings.max_bounces) break;
-        // Russian roulette on the weight (spectral weights vary; delta's stay 1; reservoir
-        // weights fall with the segment's albedo and optical depth, so from the first vertex).
-        if (vertex >= 3 || reservoir) {
+        if (vertex > scene.settings.max_bounces) {
+            if (resume(vertex)) continue;
+            break;
+        }
+        int copies = 1;
+        if (window) {
+            // The window on what this vertex will still bring its pixel, against the pixel.
+            const float r = mean_abs(w) * adjoint->radiance(x) / pixel_value;
+            const int room = std::min(AdjointCache::kMaxSplit, AdjointCache::kMaxBranches - branches + 1);
+            const WindowStep step = weight_window(r, scene.settings.adjoint_window, rng.dim1(), room);
+            if (step.copies == 0) {
+                ++stats.adjoint_ended;
+                if (resume(vertex)) continue;
+                break;
+            }
+            copies = step.copies;
+            w *= step.scale;
+        } else if (vertex >= 3 || reservoir) {
+            // Russian roulette on the weight (spectral weights vary; delta's stay 1; reservoir
+            // weights fall with the segment's albedo and optical depth, so from the first vertex).
             float q = std::min(1.0f, w.max_abs() / w0);
-            if (!(rng.dim1() < q)) break;
+            if (!(rng.dim1() < q)) {
+                if (resume(vertex)) continue;
+                break;
+            }
             w *= 1.0f / q;
         }
+        // Each copy but this one leaves with a direction and numbers of its own.
+        for (int k = 1; k < copies; ++k) {
+            Rng own = rng.fork(0x73706C6974ull + uint64_t(branches) * 0x9E3779B9ull);
+            float u1, u2;
+            own.dims2(u1, u2);
+            pending.push_back({Ray{x, hg_sample(ray.d, vol.coeff.g, u1, u2)}, w, vertex, own});
+            ++branches;
+        }
+        stats.adjoint_splits += uint64_t(copies - 1);
         float u1, u2;
         rng.dims2(u1, u2);
         ray = Ray{x, hg_sample(ray.d, vol.coeff.g, u1, u2)};
         tmin = 0.0f;
         tmax = surface_hit(scene, Scene::ScatterRay, ray, 0.0f, kInf, stats);  // a surface ends the path (black)
+    }
+    if (record) {
+        record->u = u, record->v = v, record->value = L[kCombined].avg();
+        if (record->vertices.empty()) record->seen = record->value;
     }
     return out;
 }

@@ -2,6 +2,7 @@
 // suns and the world at every scattering vertex, phase-function sampling.
 #pragma once
 #include <atomic>
+#include "adjoint.h"
 #include "scene.h"
 
 namespace nimbus {
@@ -44,7 +45,11 @@ RGB visibility(const Scene& scene, const Ray& ray, float tmin, float tmax, int c
 // Radiance estimate of one camera sample through (u, v) on the image plane.
 // If `cancel` is given and becomes true, the path stops at its next vertex (the
 // caller discards the sample): one sample is bounded work at any bounce count.
+// With a usable `adjoint`, Russian roulette and splitting follow its weight window
+// (settings.adjoint_window) at every vertex; with `record` (the pre-pass), the path's
+// vertices are written there and roulette is the plain one.
 PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, Stats& stats,
-                               const std::atomic<bool>* cancel = nullptr);
+                               const std::atomic<bool>* cancel = nullptr, const AdjointCache* adjoint = nullptr,
+                               AdjointPath* record = nullptr);
 
 }  // namespace nimbus

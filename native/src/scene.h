@@ -62,6 +62,8 @@ struct Settings {
     bool sobol = false;           // structured dimensions from Owen-scrambled Sobol (rng.h)
     ScatterChoice scatter = ScatterChoice::Auto;  // scatter vertices: free path, or reservoir per segment
     bool equiangular = true;      // local lights: also equiangular points, MIS with the free path (equiangular.h)
+    bool adjoint_splitting = false;  // adjoint-driven roulette and splitting from a pre-pass (adjoint.h)
+    float adjoint_window = 5.0f;     // its weight window's width (upper / lower bound)
     bool film_transparent = false;  // Cycles' Film > Transparent: the background seen straight through is alpha 0
     // The Mist pass (Blender's World > Mist Pass): mist(d) = clamp((d - start) / depth, 0, 1)^falloff
     // at the camera distance d of the camera ray's first real collision (Session, kMistPass).

@@ -66,6 +66,8 @@ Settings parse_settings(const Obj& d) {
     s.shadow = parse_shadow(d.str("shadow"));
     s.majorant_scale = float(d.number("majorant_scale"));
     s.step = float(d.number("step"));
+    s.adjoint_splitting = d.flag("adjoint_splitting");
+    s.adjoint_window = float(d.number("adjoint_window"));
     return s;
 }
 

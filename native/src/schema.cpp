@@ -171,6 +171,14 @@ std::vector<KindSpec> make_schema() {
         num("majorant_scale", 1, 0.01, 100, "scales every majorant; < 1 is non-bounding on purpose",
             "majorant scale"),
         num("step", 1, 0.01, 1000, "ray-marching step in voxels", "ray marching step"),
+        flag("adjoint_splitting", false,
+             "adjoint-driven Russian roulette and splitting (Vorba and Krivanek 2016): a short pre-pass of fixed "
+             "seed estimates the radiance paths carry back from each region and each part of the image's value; "
+             "at every path vertex a weight window on their ratio splits paths worth more than their share and "
+             "ends, by roulette, those worth less (unbiased)"),
+        num("adjoint_window", 5, 1.01, 1000,
+            "width of the adjoint weight window (its upper bound over its lower): narrower splits and ends more paths",
+            "adjoint window"),
     }});
     s.push_back({"camera", "Blender's camera: its world matrix and Camera.view_frame().", {
         choice("type", "PERSP", {"PERSP", "ORTHO"}, "perspective or orthographic", "camera type"),

@@ -48,6 +48,10 @@ Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) 
     }
     unsigned hw = std::max(1u, std::thread::hardware_concurrency());
     nthreads_ = scene_->settings.threads > 0 ? scene_->settings.threads : int(hw);
+    if (st.adjoint_splitting) {
+        prepass_paths_.resize(size_t(AdjointCache::kPrepassSide) * AdjointCache::kPrepassSide);
+        prepass_left_ = int(prepass_paths_.size()) / kPrepassChunk;
+    }
 }
 
 Session::~Session() {
@@ -69,6 +73,39 @@ void Session::cancel() {
     std::lock_guard<std::mutex> lock(mutex_);
     cv_.notify_all();
     commit_cv_.notify_all();
+    adjoint_cv_.notify_all();
+}
+
+bool Session::prepass(Stats& stats) {
+    // Path i goes through cell (i mod side, i / side) of a grid over the image, on numbers of
+    // its own from the seed alone: the cache is the same for every thread count and sample range.
+    const int side = AdjointCache::kPrepassSide;
+    constexpr int chunks = AdjointCache::kPrepassSide * AdjointCache::kPrepassSide / kPrepassChunk;
+    Stats own;  // its lookups and events count; its paths are not camera samples
+    for (int ch; (ch = prepass_next_++) < chunks;) {
+        for (int i = ch * kPrepassChunk; i < (ch + 1) * kPrepassChunk && !cancelled_; ++i) {
+            Rng rng(scene_->settings.seed ^ 0x41444A4F494E54ull, uint64_t(i), 0, false);
+            float ju, jv;
+            rng.dims2(ju, jv);
+            AdjointPath& p = prepass_paths_[size_t(i)];
+            trace_camera_sample(*scene_, (float(i % side) + ju) / side, (float(i / side) + jv) / side, rng, own,
+                                &cancelled_, nullptr, &p);
+            if (!std::isfinite(p.value)) p.value = 0.0f, p.vertices.clear();  // as the render drops such samples
+        }
+        if (--prepass_left_ == 0) {
+            auto cache = std::make_unique<const AdjointCache>(prepass_paths_);
+            std::vector<AdjointPath>().swap(prepass_paths_);
+            std::lock_guard<std::mutex> lock(mutex_);
+            adjoint_ = std::move(cache);
+            adjoint_ready_ = true;
+            adjoint_cv_.notify_all();
+        }
+    }
+    own.paths = 0;
+    stats.add(own);
+    std::unique_lock<std::mutex> lock(mutex_);
+    adjoint_cv_.wait(lock, [&] { return adjoint_ready_ || cancelled_.load(); });
+    return !cancelled_;
 }
 
 void Session::wait() {
@@ -114,7 +151,7 @@ void Session::render_tile(int tile, int s0, int s1, Stats& stats) {
                 rng.dims2(ju, jv);
                 float u = (x + ju) / cam.width;
                 float v = (y + jv) / cam.height;
-                PathSample ps = trace_camera_sample(*scene_, u, v, rng, stats, &cancelled_);
+                PathSample ps = trace_camera_sample(*scene_, u, v, rng, stats, &cancelled_, adjoint_.get());
                 bool finite = true;
                 for (int p = 0; p < kPassCount; ++p)
                     for (int c = 0; c < 3; ++c) finite = finite && std::isfinite(ps.L[p][c]);
@@ -178,7 +215,8 @@ void Session::worker(int) {
     // Adaptive renders go in passes too: a pixel's convergence is checked between them.
     const int step = progressive ? pass_spp_ : kAdaptiveStep;
     Stats stats;
-    for (;;) {
+    const bool ready = !st.adjoint_splitting || prepass(stats);
+    for (; ready;) {
         if (cancelled_ || out_of_time_) break;
         if (adaptive && unconverged_.load() == 0) break;  // every pixel converged: the render is done
         int64_t item = next_item_++;

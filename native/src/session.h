@@ -77,6 +77,9 @@ private:
     void worker(int id);
     void render_tile(int tile, int s0, int s1, Stats& stats);
     void check_convergence(const Tile& t, int samples);
+    // Adjoint-driven roulette and splitting (settings.adjoint_splitting): every worker traces
+    // pre-pass paths before its first tile, the last one builds the cache; false if cancelled.
+    bool prepass(Stats& stats);
     size_t tile_index(const Tile& t) const;  // the tile starting at t's corner (its lock), or tiles_.size()
     template <class T>
     std::vector<T> per_pixel(const std::vector<T>& values) const;  // a copy, tile by tile under its lock
@@ -104,6 +107,15 @@ private:
     std::unique_ptr<std::atomic<uint8_t>[]> converged_;
     std::atomic<int64_t> unconverged_{0};
     int min_samples_ = 0;
+
+    // The pre-pass (AdjointCache): its paths in order, chunks handed out and left, and the
+    // cache, set once before any tile renders (adjoint_ready_, under mutex_).
+    static constexpr int kPrepassChunk = 64;  // pre-pass paths per work item
+    std::vector<AdjointPath> prepass_paths_;
+    std::atomic<int> prepass_next_{0}, prepass_left_{0};
+    std::unique_ptr<const AdjointCache> adjoint_;
+    bool adjoint_ready_ = false;
+    std::condition_variable adjoint_cv_;
 
     std::vector<std::thread> workers_;
     std::atomic<int64_t> next_item_{0};

@@ -20,6 +20,8 @@ struct Stats {
     uint64_t nonfinite = 0;        // samples dropped because they were NaN/Inf
     uint64_t empty_pixels = 0;     // rendered pixels without one finite sample (they read 0); set by Session::stats
     uint64_t diverged = 0;         // paths / shadow rays ended because a weight exceeded 1e20
+    uint64_t adjoint_splits = 0;   // copies made by adjoint-driven splitting (beyond the path itself)
+    uint64_t adjoint_ended = 0;    // paths ended by adjoint-driven roulette
     double max_weight = 0;         // largest |path weight| seen
 
     void add(const Stats& o) {
@@ -35,6 +37,8 @@ struct Stats {
         nonfinite += o.nonfinite;
         empty_pixels += o.empty_pixels;
         diverged += o.diverged;
+        adjoint_splits += o.adjoint_splits;
+        adjoint_ended += o.adjoint_ended;
         max_weight = std::max(max_weight, o.max_weight);
     }
 };

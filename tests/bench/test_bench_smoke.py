@@ -45,7 +45,8 @@ def test_quick_benchmark(tmp_path):
     assert not bad, bad[:10]
     for scene in results["scenes"].values():
         assert {"cycles", "cycles-guided", "auto", "delta", "spectral-decomposition", "auto-random", "auto-reservoir",
-                "auto-free-path", "auto-distance", "auto-adaptive", "cycles-adaptive"} <= set(scene["equal_time"])
+                "auto-free-path", "auto-distance", "auto-adjoint", "auto-adaptive",
+                "cycles-adaptive"} <= set(scene["equal_time"])
         scatter = {r["method"]: r["scatter"] for r in scene["convergence"] if "scatter" in r}
         assert scatter["auto-reservoir"] == "reservoir" and scatter["auto-free-path"] == "free-path"
     assert "### Ablation: efficiency against Cycles" in report
