@@ -83,3 +83,15 @@ def test_window_width_is_validated(core):
     import pytest
     with pytest.raises(Exception, match="adjoint_window"):
         core.render(lit_blob(spp=1, adjoint_splitting=True, adjoint_window=1.0))
+
+
+def test_time_limited_and_adaptive_renders_take_the_window(core):
+    # Progressive (time-limited, ended by its sample cap) and adaptive renders run the
+    # pre-pass once, then their passes, with the window at work in them.
+    timed, st = core.render(lit_blob(spp=1, time_limit=60.0, sample_cap=8, **NARROW))
+    assert st.stats()["adjoint_splits"] > 0 and np.isfinite(timed).all()
+    assert (st.samples_image() == 8).all()
+    adaptive, sa = core.render(lit_blob(spp=256, adaptive_threshold=0.2, **NARROW))
+    assert np.isfinite(adaptive).all() and sa.stats()["adjoint_splits"] > 0
+    n = sa.samples_image()
+    assert n.min() < 256  # pixels stopped early

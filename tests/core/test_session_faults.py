@@ -23,11 +23,13 @@ CANCEL_SCRIPT = textwrap.dedent("""
                       material={{"density": 30.0, "color": (0.99, 0.99, 0.99), "absorption_color": (0, 0, 0)}})
     cam = camera_looking_along_y(distance=0.0, ortho=False)
     out = {{}}
-    for mode, extra in (("fixed", {{}}), ("progressive", {{"time_limit": 1000.0}})):
+    # (adjoint: cancelled while the workers trace the adjoint pre-pass, before any tile.)
+    for mode, extra, lead in (("fixed", {{}}, 0.5), ("progressive", {{"time_limit": 1000.0}}, 0.5),
+                              ("adjoint", {{"adjoint_splitting": True}}, 0.02)):
         s = core.Session(scene([fog], camera=cam, res=(8, 8), world=(1, 1, 1), spp=1000000, max_bounces=1000,
                                threads=2, tile_size=8, **extra))
         s.start()
-        s.poll(0.5)  # no tile of 1e6 samples finishes in that time: it only lets sampling start
+        s.poll(lead)  # no tile of 1e6 samples finishes in that time: it only lets sampling start
         started = s.seconds > 0
         s.cancel()
         # poll must return at once after cancel (the old one waited its whole
@@ -57,7 +59,8 @@ def test_cancel_returns_within_a_sample_at_a_million_spp():
         assert r["started"] and r["done"] and r["cancelled"], (mode, r)
         assert r["finite"], (mode, r)
     # Non-progressive: every tile was in flight, and no half-rendered tile was committed.
-    assert res["fixed"]["samples"] == 0 and res["fixed"]["max"] == 0.0, res["fixed"]
+    for mode in ("fixed", "adjoint"):
+        assert res[mode]["samples"] == 0 and res[mode]["max"] == 0.0, res[mode]
     # Progressive passes of one sample per tile: whole passes only, so the image is a proper mean.
     assert res["progressive"]["samples"] >= 0
 
