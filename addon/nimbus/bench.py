@@ -12,6 +12,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import resource
 import subprocess
 import sys
@@ -183,16 +184,29 @@ class Bench:
         im = s.render.image_settings
         im.file_format = "OPEN_EXR"
         im.color_depth = "32"
+        # The samples Cycles took (under a time limit its metadata names only the target): the
+        # largest "Sample N/" of its progress text.
+        taken = [0]
+
+        def progress(*a):
+            m = re.search(r"Sample (\d+)/", str(a[0]) if a else "")
+            if m:
+                taken[0] = max(taken[0], int(m.group(1)))
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "c.exr"
             s.render.filepath = str(out)
             s.render.use_file_extension = False
+            bpy.app.handlers.render_stats.append(progress)
             t0 = time.perf_counter()
-            bpy.ops.render.render(write_still=True)
+            try:
+                bpy.ops.render.render(write_still=True)
+            finally:
+                bpy.app.handlers.render_stats.remove(progress)
             wall = time.perf_counter() - t0
             import OpenEXR
             with OpenEXR.File(str(out)) as f:
                 img = np.array(f.parts[0].channels["RGBA"].pixels, np.float64)
+        self.cycles_samples = taken[0] or None  # (None: its progress text named no sample)
         return img, wall
 
 
@@ -255,7 +269,7 @@ def convergence(b, scene, desc, ref, noise=0.0):
         for budget in b.p["budgets"]:
             img, wall = b.cycles(scene, time_limit=budget, guiding=name == "cycles-guided",
                                  adaptive=name == "cycles-adaptive")
-            rows.append({"method": name, "budget": budget, "seconds": wall, "spp": -1,
+            rows.append({"method": name, "budget": budget, "seconds": wall, "spp": b.cycles_samples or -1,
                          "rel_mse": rel_mse(img, ref) - noise, "lookups": -1, "chosen": name})
         log(f"{scene}: {name} done")
     return rows
@@ -268,6 +282,21 @@ def at_budget(rows, method, budget):
 
 def wall_at_budget(rows, method, budget):
     return next(r["seconds"] for r in rows if r["method"] == method and r["budget"] == budget)
+
+
+def samples_at_budget(rows, method, budget):
+    """Samples per pixel a row took at a budget (-1: not known; adaptive rows: the cap)."""
+    return next(r["spp"] for r in rows if r["method"] == method and r["budget"] == budget)
+
+
+def per_sample_variance(scene_result, method, against="cycles"):
+    """relMSE x spp of a row over another's at equal time (issue 11, item 0: the noise of one
+    sample, whatever it costs), or None where a sample count is not known."""
+    e, n = scene_result["equal_time"], scene_result.get("samples_at_equal_time", {})
+    a, c = n.get(method, -1), n.get(against, -1)
+    if not (a and c and a > 0 and c > 0 and e[against] > 0):
+        return None
+    return e[method] * a / (e[against] * c)
 
 
 def settings_keys(b):
@@ -889,6 +918,12 @@ def targets(results):
         eff_g = {s: r["equal_time"]["cycles-guided"] / r["equal_time"]["auto"] for s, r in scenes.items()}
         t.append(("auto's efficiency at least 2x Cycles' with path guiding (measured "
                   + ", ".join(f"{s} {v:.2f}x" for s, v in eff_g.items()) + ")", all(v >= 2 for v in eff_g.values())))
+        # Issue 11, item 0: each of auto's samples no noisier than each of Cycles' (relMSE x spp).
+        psv = {s: per_sample_variance(r, "auto") for s, r in scenes.items()}
+        known = all(v is not None for v in psv.values())
+        t.append(("auto's variance per sample (relMSE x spp) at most Cycles' on every benchmark scene (measured "
+                  + ", ".join(f"{s} {_fmt(v)}x" for s, v in psv.items()) + ")",
+                  all(v <= 1 for v in psv.values()) if known else None))
     if "chromatic_cloud" in scenes:
         e = scenes["chromatic_cloud"]["equal_time"]
         t.append(("Chromatic cloud: spectral-decomposition at most 1/3.5 of delta's equal-time MSE",
@@ -1321,6 +1356,7 @@ def main(argv=None):
             "convergence": conv,
             "equal_time": {n: at_budget(conv, n, p["budgets"][-1]) for n in names},
             "wall_at_equal_time": {n: wall_at_budget(conv, n, p["budgets"][-1]) for n in names},
+            "samples_at_equal_time": {n: samples_at_budget(conv, n, p["budgets"][-1]) for n in names},
         }
     cloud = b.export("cloud")
     if {"throughput", "depth"} & set(sections):

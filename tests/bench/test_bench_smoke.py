@@ -52,6 +52,9 @@ def test_quick_benchmark(tmp_path):
     assert "### Ablation: efficiency against Cycles" in report
     assert "### Adaptive sampling against fixed sampling" in report
     assert "auto's efficiency at least 4x Cycles' on every benchmark scene" in report
+    assert "auto's variance per sample (relMSE x spp) at most Cycles' on every benchmark scene" in report
+    for scene in results["scenes"].values():  # Cycles' samples at equal time, from its progress text
+        assert scene["samples_at_equal_time"]["cycles"] > 0 and scene["samples_at_equal_time"]["auto"] > 0
     assert "met" in report and len(results["depth_table"]) == 8
     # Lookups per collision on the shipped cloud and the mesh-derived fog box
     assert set(results["lookups"]) == {"cloud", "fog_box"}
