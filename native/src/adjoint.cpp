@@ -17,6 +17,7 @@ AdjointCache::AdjointCache(const std::vector<AdjointPath>& paths) {
     // estimate, per unit weight) into its cell.
     double lo[3] = {1e300, 1e300, 1e300}, hi[3] = {-1e300, -1e300, -1e300};
     double total = 0.0, image = 0.0;
+    size_t used = 0;  // vertices with a finite carried-back radiance
     for (const AdjointPath& p : paths) {
         image += std::max(0.0f, p.value - p.seen);
         for (const AdjointPath::Vertex& v : p.vertices)
@@ -45,9 +46,9 @@ AdjointCache::AdjointCache(const std::vector<AdjointPath>& paths) {
             const double carried = std::max(0.0, double(p.value) - double(v.before)) / double(v.w);
             if (!std::isfinite(carried)) continue;
             const size_t i = cell(v.x);
-            sum[i] += carried, count[i] += 1.0, total += carried;
+            sum[i] += carried, count[i] += 1.0, total += carried, ++used;
         }
-    const double mean = vertices_ ? total / double(vertices_) : 0.0;
+    const double mean = used ? total / double(used) : 0.0;
     usable_ = mean > 0.0 && std::isfinite(mean) && image_mean > 0.0 && std::isfinite(image_mean);
     if (!usable_) return;
     cells_.resize(n);

@@ -90,7 +90,8 @@ bool Session::prepass(Stats& stats) {
             AdjointPath& p = prepass_paths_[size_t(i)];
             trace_camera_sample(*scene_, (float(i % side) + ju) / side, (float(i / side) + jv) / side, rng, own,
                                 &cancelled_, nullptr, &p);
-            if (!std::isfinite(p.value)) p.value = 0.0f, p.vertices.clear();  // as the render drops such samples
+            if (!std::isfinite(p.value) || !std::isfinite(p.seen))  // as the render drops such samples
+                p.value = p.seen = 0.0f, p.vertices.clear();
         }
         if (--prepass_left_ == 0) {
             auto cache = std::make_unique<const AdjointCache>(prepass_paths_);
