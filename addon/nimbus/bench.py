@@ -58,13 +58,16 @@ METHODS = [
 # Cycles at the fair settings of docs/cycles.md, and the same with its path guiding on (users
 # turn it on; the comparison issue 11 asks for beside the fair one).
 CYCLES_ROWS = ["cycles", "cycles-guided", "cycles-adaptive"]
+# The rows of the headline targets: at the equal-time budget these also run with seeds 2, 3, ...
+# (the profile's "seeds"), and the targets take the median over the seeds of each seed's ratio.
+SEEDED_ROWS = ["auto", "cycles", "cycles-guided"]
 ABLATION = ["auto", "auto-random", "auto-reservoir", "auto-free-path", "auto-distance", "auto-adjoint"]
 PROFILES = {
-    "quick": {"res": (96, 54), "budgets": [0.3, 0.6], "ref_spp": 256, "cycles_ref_spp": 128,
+    "quick": {"res": (96, 54), "budgets": [0.3, 0.6], "seeds": 2, "ref_spp": 256, "cycles_ref_spp": 128,
               "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000,
               "cancel_after": 0.2, "renders": 6, "engine_renders": 4, "load_grid": 96,
               "lookup_spp": 2, "scale_dims": (64, 32, 64), "scale_res": (96, 54), "unit_cost_n": 500_000},
-    "full": {"res": (160, 90), "budgets": [0.5, 1.0, 2.0, 4.0, 8.0], "ref_spp": 2048, "cycles_ref_spp": 512,
+    "full": {"res": (160, 90), "budgets": [0.5, 1.0, 2.0, 4.0, 8.0], "seeds": 3, "ref_spp": 2048, "cycles_ref_spp": 512,
              "depth_spp": 16, "throughput_spp": 32, "stress_n": 20000,
              "cancel_after": 0.5, "renders": 50, "engine_renders": 50, "load_grid": 320,
              "lookup_spp": 16, "scale_dims": (1024, 512, 1024), "scale_res": (320, 180), "unit_cost_n": 2_000_000},
@@ -165,11 +168,11 @@ class Bench:
         st["render_seconds"] = sess.seconds
         return sess.image(), st, sess.plan, wall, sess.samples
 
-    def cycles(self, scene, spp=None, time_limit=None, guiding=False, adaptive=False):
+    def cycles(self, scene, spp=None, time_limit=None, guiding=False, adaptive=False, seed=0):
         import bpy
         from nimbus.cli import configure_cycles
         s = self.open(scene)
-        configure_cycles(s, spp or 1, time_limit, bounces(scene), self.threads)
+        configure_cycles(s, spp or 1, time_limit, bounces(scene), self.threads, seed)
         if guiding:  # OpenPGL path guiding, volumes included (CPU)
             s.cycles.use_guiding = True
             s.cycles.use_volume_guiding = True
@@ -272,21 +275,48 @@ def convergence(b, scene, desc, ref, noise=0.0):
             rows.append({"method": name, "budget": budget, "seconds": wall, "spp": b.cycles_samples or -1,
                          "rel_mse": rel_mse(img, ref) - noise, "lookups": -1, "chosen": name})
         log(f"{scene}: {name} done")
+    # More seeds at the equal-time budget for the headline rows (the rows above are seed 1).
+    budget = b.p["budgets"][-1]
+    for seed in range(2, b.p.get("seeds", 1) + 1):
+        for name in SEEDED_ROWS:
+            if name in CYCLES_ROWS:
+                img, wall = b.cycles(scene, time_limit=budget, guiding=name == "cycles-guided", seed=seed)
+                spp = b.cycles_samples or -1
+            else:
+                img, _, _, wall, spp = b.nimbus(desc, dict(dict(METHODS)[name], time_limit=budget, spp=1 << 20,
+                                                           max_bounces=bounces(scene), seed=seed))
+            rows.append({"method": name, "budget": budget, "seconds": wall, "spp": spp, "seed": seed,
+                         "rel_mse": rel_mse(img, ref) - noise, "chosen": name})
+        log(f"{scene}: seed {seed} of the headline rows done")
     return rows
 
 
 def at_budget(rows, method, budget):
-    """Relative MSE at a sampling-time budget (both renderers honour the same time limit)."""
-    return next(r["rel_mse"] for r in rows if r["method"] == method and r["budget"] == budget)
+    """Relative MSE at a sampling-time budget (both renderers honour the same time limit), seed 1."""
+    return next(r["rel_mse"] for r in rows if r["method"] == method and r["budget"] == budget and r.get("seed", 1) == 1)
+
+
+def seeded_at_budget(rows, method, budget):
+    """Relative MSE per seed (1, 2, ...) at a budget."""
+    return [r["rel_mse"] for r in sorted((r for r in rows if r["method"] == method and r["budget"] == budget),
+                                         key=lambda r: r.get("seed", 1))]
+
+
+def median_ratio(scene_result, num, den):
+    """The median over seeds of num's relative MSE over den's (seed k against seed k); seed 1
+    alone where a result has no seeded runs."""
+    s = scene_result.get("equal_time_seeds", {})
+    a, b = s.get(num) or [scene_result["equal_time"][num]], s.get(den) or [scene_result["equal_time"][den]]
+    return float(np.median([x / y for x, y in zip(a, b)]))
 
 
 def wall_at_budget(rows, method, budget):
-    return next(r["seconds"] for r in rows if r["method"] == method and r["budget"] == budget)
+    return next(r["seconds"] for r in rows if r["method"] == method and r["budget"] == budget and r.get("seed", 1) == 1)
 
 
 def samples_at_budget(rows, method, budget):
     """Samples per pixel a row took at a budget (-1: not known; adaptive rows: the cap)."""
-    return next(r["spp"] for r in rows if r["method"] == method and r["budget"] == budget)
+    return next(r["spp"] for r in rows if r["method"] == method and r["budget"] == budget and r.get("seed", 1) == 1)
 
 
 def per_sample_variance(scene_result, method, against="cycles"):
@@ -845,7 +875,8 @@ def charts(out, results, cmd):
     for scene, res in results["scenes"].items():
         fig, ax = plt.subplots(figsize=(6.4, 4.2))
         for name in [m for m, _ in METHODS] + CYCLES_ROWS:
-            pts = sorted((r["budget"], r["rel_mse"]) for r in res["convergence"] if r["method"] == name)
+            pts = sorted((r["budget"], r["rel_mse"]) for r in res["convergence"]
+                         if r["method"] == name and r.get("seed", 1) == 1)
             style = {"color": "black", "linewidth": 2.5} if name == "cycles" else \
                 {"color": "grey", "linewidth": 2.5, "linestyle": "--"} if name == "cycles-guided" else {}
             ax.loglog([p[0] for p in pts], [p[1] for p in pts], marker="o", markersize=3, label=name, **style)
@@ -912,11 +943,14 @@ def targets(results):
     scenes = results["scenes"]
     if scenes:
         # Issue 11: efficiency (the MSE ratio at equal time) >= 4x Cycles', >= 2x Cycles guided.
-        eff = {s: r["equal_time"]["cycles"] / r["equal_time"]["auto"] for s, r in scenes.items()}
-        t.append(("auto's efficiency at least 4x Cycles' on every benchmark scene (measured "
+        # Each as the median over the seeded runs of that seed's ratio.
+        seeds = min(len(r.get("equal_time_seeds", {}).get("auto", [0])) for r in scenes.values())
+        med = f"median of {seeds} seeded runs" if seeds > 1 else "one run"
+        eff = {s: median_ratio(r, "cycles", "auto") for s, r in scenes.items()}
+        t.append((f"auto's efficiency at least 4x Cycles' on every benchmark scene ({med}; measured "
                   + ", ".join(f"{s} {v:.2f}x" for s, v in eff.items()) + ")", all(v >= 4 for v in eff.values())))
-        eff_g = {s: r["equal_time"]["cycles-guided"] / r["equal_time"]["auto"] for s, r in scenes.items()}
-        t.append(("auto's efficiency at least 2x Cycles' with path guiding (measured "
+        eff_g = {s: median_ratio(r, "cycles-guided", "auto") for s, r in scenes.items()}
+        t.append((f"auto's efficiency at least 2x Cycles' with path guiding ({med}; measured "
                   + ", ".join(f"{s} {v:.2f}x" for s, v in eff_g.items()) + ")", all(v >= 2 for v in eff_g.values())))
         # Issue 11, item 0: each of auto's samples no noisier than each of Cycles' (relMSE x spp).
         psv = {s: per_sample_variance(r, "auto") for s, r in scenes.items()}
@@ -1147,7 +1181,13 @@ def report(out, results, figs, cmd):
               "Relative MSE against the reference when both renderers sample for the same time limit, less the "
               "reference's own noise (its two independent halves give it; see References); ratios per scene "
               f"in the order {', '.join(results['scenes'])}. Wall time adds scene set-up (Nimbus: VDB load and octree; "
-              "Cycles: scene sync), shown in the last column.", "",
+              "Cycles: scene sync), shown in the last column. The table is seed 1; "
+              + ", ".join(f"`{n}`" for n in SEEDED_ROWS) + " also ran with seeds 2 to "
+              f"{results.get('seeds', 1)} at this budget, and the targets take the median over the seeds of "
+              "each seed's ratio (per scene: " + "; ".join(
+                  f"{s} Cycles / auto " + ", ".join(f"{x / y:.2f}" for x, y in zip(
+                      r.get("equal_time_seeds", {}).get("cycles", []), r.get("equal_time_seeds", {}).get("auto", [])))
+                  for s, r in results["scenes"].items()) + ").", "",
               "| method | " + " | ".join(results["scenes"]) + " | ratio to Cycles | ratio to delta | wall seconds |",
               "|---|" + "---|" * (len(results["scenes"]) + 3)]
         for name in [m for m, _ in METHODS] + CYCLES_ROWS:
@@ -1337,7 +1377,8 @@ def main(argv=None):
     b = Bench(p, args.threads)
     results = {"base_cmd": base_cmd, "profile": profile, "date": date, "code": code_version(), "threads": args.threads or "all",
                "res": p["res"], "ref_spp": p["ref_spp"], "cycles_ref_spp": p["cycles_ref_spp"],
-               "lookup_spp": p["lookup_spp"], "equal_time_budget": p["budgets"][-1], "sections": sections,
+               "lookup_spp": p["lookup_spp"], "equal_time_budget": p["budgets"][-1], "seeds": p.get("seeds", 1),
+               "sections": sections,
                "scenes": {}}
     descs = {}
     for scene in scenes:
@@ -1357,6 +1398,7 @@ def main(argv=None):
             "equal_time": {n: at_budget(conv, n, p["budgets"][-1]) for n in names},
             "wall_at_equal_time": {n: wall_at_budget(conv, n, p["budgets"][-1]) for n in names},
             "samples_at_equal_time": {n: samples_at_budget(conv, n, p["budgets"][-1]) for n in names},
+            "equal_time_seeds": {n: seeded_at_budget(conv, n, p["budgets"][-1]) for n in SEEDED_ROWS},
         }
     cloud = b.export("cloud")
     if {"throughput", "depth"} & set(sections):

@@ -51,7 +51,12 @@ def test_quick_benchmark(tmp_path):
         assert scatter["auto-reservoir"] == "reservoir" and scatter["auto-free-path"] == "free-path"
     assert "### Ablation: efficiency against Cycles" in report
     assert "### Adaptive sampling against fixed sampling" in report
-    assert "auto's efficiency at least 4x Cycles' on every benchmark scene" in report
+    assert "auto's efficiency at least 4x Cycles' on every benchmark scene (median of 2 seeded runs" in report
+    for scene in results["scenes"].values():  # the headline rows ran with a second seed: other images
+        seeds = scene["equal_time_seeds"]
+        assert set(seeds) == {"auto", "cycles", "cycles-guided"} and all(len(v) == 2 for v in seeds.values())
+        assert seeds["auto"][0] == scene["equal_time"]["auto"] and seeds["auto"][1] != seeds["auto"][0]
+        assert seeds["cycles"][1] != seeds["cycles"][0]
     assert "auto's variance per sample (relMSE x spp) at most Cycles' on every benchmark scene" in report
     for scene in results["scenes"].values():  # Cycles' samples at equal time, from its progress text
         assert scene["samples_at_equal_time"]["cycles"] > 0 and scene["samples_at_equal_time"]["auto"] > 0
