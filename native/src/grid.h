@@ -174,6 +174,7 @@ public:
     }
     // Value of cell floor(p).
     T nearest(Vec3 p) const { return acc_.getValue(Cell(p).c); }
+
 private:
     nanovdb::DefaultReadAccessor<BuildT> acc_;
     mutable nanovdb::Coord last_{std::numeric_limits<int>::min()};
