@@ -43,6 +43,7 @@ METHODS = [
     ("spectral-max", {"method": "spectral", "spectral_scheme": "max"}),
     ("spectral-average", {"method": "spectral", "spectral_scheme": "average"}),
     ("spectral-history", {"method": "spectral", "spectral_scheme": "history"}),
+    ("spectral-mis", {"method": "spectral", "spectral_scheme": "mis"}),  # issue 11 item 4, against history
     ("spectral-decomposition", {"method": "spectral-decomposition"}),
     ("weighted-delta", {"method": "weighted-delta"}),
     ("ray-marching", {"method": "ray-marching", "step": 1.0}),

@@ -2,7 +2,7 @@
 
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
         [--sample-offset S0] [--adaptive-threshold T] [--adaptive-min-samples N] [--denoise] [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
-        [--spectral-scheme max|average|history] [--shadow auto|track-length|ratio|residual-ratio|unbiased-ray-marching]
+        [--spectral-scheme max|average|history|mis] [--shadow auto|track-length|ratio|residual-ratio|unbiased-ray-marching]
         [--sampler random|sobol] [--scatter auto|free-path|reservoir] [--volume-sampling distance|multiple-importance] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
         [--frames A-B | --frames N] [--out FILE.exr] [--multilayer] [--stats FILE.json]
 
@@ -144,8 +144,9 @@ def build_parser():
                    help="render threads (0 = all cores; default: the scene's Threads setting)")
     p.add_argument("--method", help="Nimbus free-path method (auto, delta, decomposition, spectral, "
                    "spectral-decomposition, weighted-delta, ray-marching; default: the scene's, auto in new scenes)")
-    p.add_argument("--spectral-scheme", choices=("max", "average", "history"),
-                   help="spectral tracking's probabilities (default: the scene's, history in new scenes)")
+    p.add_argument("--spectral-scheme", choices=("max", "average", "history", "mis"),
+                   help="spectral tracking's probabilities; mis: a hero channel tracked with its own majorant, "
+                   "weighted by spectral MIS (default: the scene's, history in new scenes)")
     p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio", "unbiased-ray-marching"),
                    help="transmittance estimator of shadow rays (default: the scene's, auto in new scenes)")
     p.add_argument("--scatter", choices=("auto", "free-path", "reservoir"),

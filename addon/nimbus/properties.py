@@ -19,6 +19,8 @@ SCHEME_ITEMS = [
     ("history", "History-Aware", "Probabilities from the average of weight x coefficient"),
     ("average", "Average", "Probabilities from the channel average"),
     ("max", "Maximum", "Probabilities from the channel maximum"),
+    ("mis", "Spectral MIS", "A hero channel per free path, tracked with its own majorant; every channel weighted "
+     "by the balance heuristic over the channels (fewer lookups on strongly coloured media; spectral method only)"),
 ]
 SHADOW_ITEMS = [
     ("auto", "Automatic", "Residual ratio tracking with decomposition methods, ratio tracking otherwise"),

@@ -54,13 +54,20 @@ Method parse_method(const std::string& name) {
 }
 
 std::string scheme_name(SpectralScheme s) {
-    return s == SpectralScheme::Max ? "max" : (s == SpectralScheme::Average ? "average" : "history");
+    switch (s) {
+        case SpectralScheme::Max: return "max";
+        case SpectralScheme::Average: return "average";
+        case SpectralScheme::History: return "history";
+        case SpectralScheme::Mis: return "mis";
+    }
+    return "history";
 }
 
 SpectralScheme parse_scheme(const std::string& name) {
     if (name == "max") return SpectralScheme::Max;
     if (name == "average") return SpectralScheme::Average;
     if (name == "history") return SpectralScheme::History;
+    if (name == "mis") return SpectralScheme::Mis;
     throw std::runtime_error("unknown spectral scheme '" + name + "' (available: max, average, history)");
 }
 
@@ -106,16 +113,22 @@ void plan_scene(Scene& scene) {
 
     Method m = st.method;
     if (m == Method::Auto) {
-        if (scene.chromatic) m = Method::SpectralDecomposition;
+        // Spectral MIS has no control (it is spectral tracking with per-channel majorants): it
+        // replaces spectral decomposition where free paths give the scatter vertices. Under
+        // the reservoir (auto's choice on chromatic media) free paths serve only the mist and
+        // Cryptomatte passes, and the control keeps the shadow rays' residual ratio tracking.
+        const bool mis_paths = st.scheme == SpectralScheme::Mis && st.scatter == ScatterChoice::FreePath;
+        if (scene.chromatic) m = mis_paths ? Method::Spectral : Method::SpectralDecomposition;
         else m = control_pays ? Method::Decomposition : Method::Delta;
     }
     plan.method = m;
     FreePathConfig& fp = plan.free_path;
     fp.majorant_scale = st.majorant_scale;
     fp.step = st.step;
-    const EventRule spectral_rule = st.scheme == SpectralScheme::Max
-                                        ? EventRule::Max
-                                        : (st.scheme == SpectralScheme::Average ? EventRule::Average : EventRule::History);
+    const EventRule spectral_rule = st.scheme == SpectralScheme::Max       ? EventRule::Max
+                                    : st.scheme == SpectralScheme::Average ? EventRule::Average
+                                    : st.scheme == SpectralScheme::Mis     ? EventRule::Mis
+                                                                           : EventRule::History;
     switch (m) {
         case Method::Delta: fp.rule = EventRule::Analog; break;
         case Method::Decomposition:

@@ -58,6 +58,10 @@ Settings parse_settings(const Obj& d) {
     s.majorant_thinning = d.flag("majorant_thinning");
     s.method = parse_method(d.str("method"));
     s.scheme = parse_scheme(d.str("spectral_scheme"));
+    if (s.scheme == SpectralScheme::Mis && (s.method == Method::SpectralDecomposition))
+        throw SchemaError(d.at("spectral_scheme") +
+                          ": spectral MIS tracks each channel with its own majorant and has no control; "
+                          "use it with method 'spectral' (or 'auto'), not 'spectral-decomposition'");
     s.sobol = d.str("sampler") == "sobol";
     const std::string scatter = d.str("scatter");
     s.scatter = scatter == "reservoir" ? ScatterChoice::Reservoir

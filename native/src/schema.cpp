@@ -163,8 +163,10 @@ std::vector<KindSpec> make_schema() {
         choice("sampler", "sobol", {"random", "sobol"},
                "numbers for the pixel, lens, channel, free-path and shadow-ray distances, light, phase and roulette "
                "decisions: independent random, or the pixel's Owen-scrambled Sobol sequence", "sampler"),
-        choice("spectral_scheme", "history", {"max", "average", "history"},
-               "how spectral tracking picks events from the channels", "spectral scheme"),
+        choice("spectral_scheme", "history", {"max", "average", "history", "mis"},
+               "how spectral tracking picks events from the channels; 'mis': each free path tracks a hero "
+               "channel with its own majorant, weighted by the balance heuristic over the channels (spectral MIS)",
+               "spectral scheme"),
         choice("shadow", "auto", {"auto", "track-length", "ratio", "residual-ratio", "unbiased-ray-marching"},
                "shadow-ray estimator",
                "shadow estimator"),

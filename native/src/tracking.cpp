@@ -110,6 +110,7 @@ inline float event_measure(EventRule rule, const RGB& mu, const RGB& w, int c) {
         case EventRule::Max: return c >= 0 ? std::abs(mu[c]) : std::max(std::abs(mu[0]), std::max(std::abs(mu[1]), std::abs(mu[2])));
         case EventRule::Average: return c >= 0 ? std::abs(mu[c]) : (std::abs(mu[0]) + std::abs(mu[1]) + std::abs(mu[2])) / 3.0f;
         case EventRule::History:
+        case EventRule::Mis:
             return (std::abs(w[0] * mu[0]) + std::abs(w[1] * mu[1]) + std::abs(w[2] * mu[2])) / 3.0f;
     }
     return 0.0f;
@@ -294,6 +295,7 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
         return false;
     };
     // A homogeneous stretch of length len (below float resolution, see track), in closed form.
+    RGB* cell_emitted = emitted;  // (spectral MIS weighs what a stretch emits: see below)
     auto cell = [&](float t, const CellMedium& m, double len) {
         const RGB mu_t = m.mu_t(), mu_s = m.mu_s();
         const int n = m.size();
@@ -301,7 +303,7 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
             // Channel c stands for all (grey media, or the only channel with weight):
             // analog free-flight sampling, weights untouched.
             const double rate = std::max(mu_t[c], 0.0f);
-            if (emitted) *emitted += w * m.emission() * float(expected_length(rate, len));
+            if (cell_emitted) *cell_emitted += w * m.emission() * float(expected_length(rate, len));
             const double x = sample_exp_d(rng, rate);
             if (!(x < len)) return true;
             ++stats.real_collisions;
@@ -335,9 +337,9 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
             mt[k] = std::max(double(mu_t[k]), 0.0);
         }
         if (!(wsum > 0.0)) return true;  // no weight left: nothing to estimate
-        if (emitted) {
+        if (cell_emitted) {
             const RGB E = m.emission();
-            for (int k = 0; k < 3; ++k) (*emitted)[k] += float(we[k] * E[k] * expected_length(mt[k], len));
+            for (int k = 0; k < 3; ++k) (*cell_emitted)[k] += float(we[k] * E[k] * expected_length(mt[k], len));
         }
         for (int k = 0; k < 3; ++k) q[k] /= wsum;
         const double uc = double(rng.uniform());
@@ -410,6 +412,70 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
         note_weight(w, stats);
         return false;
     };
+    if (rule == EventRule::Mis && c < 0 && cfg.control == ControlMode::None) {
+        // Spectral MIS (spectral_mis.h): track with the hero's majorant and events; every
+        // channel's weight is the balance heuristic over the channels' techniques, applied
+        // when the free path ends. A stretch in closed form (dense media) is sampled as the
+        // weighted trackers do, its weights and emission times the path's factor so far.
+        SpectralMis mis;
+        ChannelDepth chan;
+        if (!mis.start(w, rng)) return out;  // no weight: nothing to estimate
+        const int j = mis.hero();
+        auto collide_mis = [&](float t, const Mix& mix, float) {
+            flush();
+            const RGB d = chan.depth, rate = chan.rate;
+            chan.depth = RGB(0.0f);
+            if (emitted) *emitted += w * mis.emission_weight(d, rate) * mix.emission();
+            const RGB mt = mix.mu_t(), ms = mix.mu_s();
+            const SpectralMis::Measures m = SpectralMis::measures(rate, mt, ms);
+            if (!(m.total[j] > 0.0f)) {  // nothing can happen here for the hero (no extinction, no majorant)
+                ++stats.null_collisions;
+                return true;
+            }
+            const float u = rng.uniform() * m.total[j];
+            if (u < m.n[j]) {
+                ++stats.null_collisions;
+                mis.event(d, rate, rate - mt, m.total);
+                return true;
+            }
+            ++stats.real_collisions;
+            out.t = t;
+            if (u < m.n[j] + m.a[j]) {
+                out.type = FreePath::Absorb;
+                mis.event(d, rate, mt - ms, m.total);
+                return false;
+            }
+            out.type = FreePath::Scatter;
+            int pick = mix.size() - 1;  // the scattering volume, by its share of the hero's mu_s
+            float v = rng.uniform() * ms[j];
+            for (int i = 0; i < mix.size(); ++i) {
+                const float si = mix.mu_s_of(i)[j];
+                if (v < si) {
+                    pick = i;
+                    break;
+                }
+                v -= si;
+            }
+            out.volume = mix.e[pick].index;
+            mis.event(d, rate, mix.mu_s_of(pick), m.total);  // P(volume i) = |mu_s,i| / total, per technique
+            return false;
+        };
+        auto cell_mis = [&](float t, const CellMedium& m, double len) {
+            RGB e(0.0f);
+            cell_emitted = emitted ? &e : nullptr;
+            const bool go_on = cell(t, m, len);
+            cell_emitted = emitted;
+            if (emitted) *emitted += e * mis.factor();
+            return go_on;
+        };
+        track<true>(vols, ray, tmin, tmax, j, ControlMode::None, cfg.majorant_scale, rng, stats, collide_mis,
+                    [](const RGB&) { return true; }, cell_mis, emitted != nullptr, 0.0f, &chan);
+        flush();
+        if (out.type == FreePath::Escape) mis.pass(chan.depth);
+        w = w * mis.factor();
+        if (!note_weight(w, stats) && out.type == FreePath::Scatter) out.type = FreePath::Absorb;
+        return out;
+    }
     track(vols, ray, tmin, tmax, c, cfg.control, cfg.majorant_scale, rng, stats, collide,
           [](const RGB&) { return true; }, cell, emitted != nullptr);
     flush();

@@ -12,6 +12,7 @@
 #include <vector>
 #include "majorant.h"
 #include "rng.h"
+#include "spectral_mis.h"
 #include "stats.h"
 #include "volume.h"
 
@@ -328,10 +329,15 @@ inline double expected_length(double rate, double len) { return rate > 0.0 ? -st
 // volume (Volume::mean_chord) where the residual is not zero (a reservoir's candidates: so
 // many per ray through the volume, at any grid resolution). Returns false if a callback
 // stopped it.
-template <class Collide, class OnSegment, class Cell>
+//
+// kChannels (spectral MIS; no control, no chord floor): `chan` keeps every channel's own
+// majorant (the one channel c's is tracked with) and its optical depth since the previous
+// tentative collision; collide reads and clears it, and what is left at the end is the
+// depth passed after the last one. A stretch passed in closed form (`cell`) is skipped.
+template <bool kChannels = false, class Collide, class OnSegment, class Cell>
 bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c, ControlMode cm,
            float majorant_scale, Rng& rng, Stats& stats, Collide&& collide, OnSegment&& on_segment, Cell&& cell,
-           bool emitters = false, float chord_floor = 0.0f) {
+           bool emitters = false, float chord_floor = 0.0f, ChannelDepth* chan = nullptr) {
     SegmentStream stream(vols, ray, tmin, tmax, emitters);
     Segment seg;
     Mix control, residual, fine_ctl;
@@ -382,6 +388,12 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         }
         if (mu_r > 0.0f) depth_r -= tr;
         depth_c -= tc;
+        if constexpr (kChannels) {
+            RGB rate;
+            for (int k = 0; k < 3; ++k)
+                rate[k] = std::min(majorant_scale * std::min(sv->coeff.sigma_t[k] * b.dmax, kMaxRate), kMaxRate);
+            chan->depth += rate * float(len);
+        }
         if (cm == ControlMode::ClosedForm && base > 0.0f) {
             if constexpr (kPieces) {
                 const ControlPart part{sv_index, clamp_rate(sv->coeff.sigma_s * base)};
@@ -460,7 +472,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         const Majorants* fine = nullptr;
         float fine_base = 0.0f, fine_width = 0.0f;  // the cell's control and residual bound
         bool fine_control = false;                  // collisions under the finer control: no lookup
-        if (n == 1 && !residual.clamp && majorant_scale == 1.0f && chord_floor == 0.0f && mu_r > 0.0f &&
+        if (!kChannels && n == 1 && !residual.clamp && majorant_scale == 1.0f && chord_floor == 0.0f && mu_r > 0.0f &&
             !seg.part[0].vol->emits() && !seg.part[0].vol->nearest()) {
             const Segment::Part& p = seg.part[0];
             fine = p.vol->maj().fine();
@@ -526,6 +538,12 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         if (!(res < t1 - t0)) res = 0.0;  // an unbounded or tiny segment: no stretches
         double last_s = -double(kInf);
         float mix_t = NAN;  // where `residual` was read
+        // (kChannels) every channel's majorant along the segment, as mu_r is the tracked one's
+        RGB chan_rate(0.0f);
+        double chan_prev = t0;
+        if constexpr (kChannels)
+            for (int k = 0; k < 3; ++k)
+                chan_rate[k] = std::min(std::max(majorant_scale * bound[k], emit_rate), kMaxRate);
         // Below the lookups' resolution: the rest of the stretch [last_s, last_s + res) is
         // homogeneous (it reads one medium), passed in closed form. Out of line and cold:
         // dense media only, kept out of the hot loop. Returns the stretch's end in `end`, or
@@ -545,6 +563,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             const double s = is_residual ? sr : sc;
             if (!(s < t1)) {
                 if (!to_piece(t1)) return false;
+                if constexpr (kChannels) chan->depth += chan_rate * float(double(t1) - chan_prev);
                 // The optical depth left to each next event carries into the next segment.
                 if (mu_r > 0.0f) depth_r = (sr - t1) * double(mu_r);
                 if (mu_c > 0.0f) depth_c = (sc - t1) * double(mu_c);
@@ -556,6 +575,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                 if (!to_piece(s)) return false;
                 if (!stalled(t, s, end)) return false;
                 if (!to_piece(end)) return false;
+                if constexpr (kChannels) chan->depth = RGB(0.0f), chan_prev = end;  // (see track's comment)
                 sr = mu_r > 0.0f ? end + double(sample_exp(rng, mu_r)) : double(kInf);
                 sc = mu_c > 0.0f ? end + double(sample_exp(rng, mu_c)) : double(kInf);
                 last_s = -double(kInf);
@@ -586,6 +606,11 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             } else if (is_residual) {
                 eval_residual(t);
                 mix_t = t;
+                if constexpr (kChannels) {
+                    chan->depth += chan_rate * float(s - chan_prev);
+                    chan->rate = chan_rate;
+                    chan_prev = s;
+                }
                 if (!to_piece(s)) return false;
                 if (!collide(t, residual, mu_r)) return false;
                 sr += double(sample_exp(rng, mu_r));
@@ -605,6 +630,8 @@ enum class EventRule {
     Max,      // spectral tracking, P ~ max over channels |mu|
     Average,  // spectral tracking, P ~ average |mu|
     History,  // spectral tracking, P ~ average |w mu| (also weighted delta tracking)
+    Mis,      // spectral MIS: a hero channel's own majorant and events, balance heuristic over channels
+              // (spectral_mis.h; all channels at once and no control, else as History)
 };
 
 struct FreePathConfig {

@@ -32,6 +32,8 @@ def blob(n=24):
 def scene(volumes, camera=None, res=(16, 16), world=(0, 0, 0), suns=(), **settings):
     s = {"spp": 4, "max_bounces": 8, "seed": 1, "threads": 2, "tile_size": 8}
     s.update(settings)
+    if s.get("method") == "spectral-mis":  # (a test's shorthand: spectral tracking with the MIS scheme)
+        s.update(method="spectral", spectral_scheme="mis")
     return {"resolution": res, "camera": camera or camera_looking_along_y(), "volumes": list(volumes),
             "world": {"color": world}, "suns": list(suns), "settings": s}
 

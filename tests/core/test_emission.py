@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scenes import camera_looking_along_y, grid_volume, scene
 
-METHODS = ["delta", "decomposition", "spectral", "spectral-decomposition", "weighted-delta"]
+METHODS = ["delta", "decomposition", "spectral", "spectral-mis", "spectral-decomposition", "weighted-delta"]
 
 
 def box(n=10, voxel=0.1, shader=(), **extra):

@@ -18,6 +18,8 @@ METHODS = [
     ("spectral", {"spectral_scheme": "max"}),
     ("spectral", {"spectral_scheme": "average"}),
     ("spectral", {"spectral_scheme": "history"}),
+    ("spectral", {"spectral_scheme": "mis"}),
+    ("spectral", {"spectral_scheme": "mis", "majorant_scale": 0.5}),  # non-bounding: still unbiased
     ("spectral-decomposition", {}),
     ("weighted-delta", {}),
     ("weighted-delta", {"majorant_scale": 0.5}),  # non-bounding majorants: still unbiased
@@ -62,7 +64,7 @@ def test_chromatic_media(core, tmp_path, method, extra):
         check_medium(core, med, CHROMATIC, method, extra, seed=100 + k)
 
 
-@pytest.mark.parametrize("method, extra", METHODS[:2] + METHODS[6:],
+@pytest.mark.parametrize("method, extra", METHODS[:2] + METHODS[8:],
                          ids=["delta", "decomposition", "weighted-delta", "weighted-delta-0.5", "auto"])
 def test_grey_media(core, tmp_path, method, extra):
     for k, med in enumerate([layers(GREY), vdb_grid(core, tmp_path, GREY)]):

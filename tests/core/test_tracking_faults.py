@@ -11,7 +11,8 @@ import pytest
 from conftest import run_python
 from scenes import camera_looking_along_y, grid_volume, homogeneous, layers, scene, trilinear
 
-FREE_PATH = ["delta", "decomposition", "spectral", "spectral-decomposition", "weighted-delta", "ray-marching"]
+FREE_PATH = ["delta", "decomposition", "spectral", "spectral-mis", "spectral-decomposition", "weighted-delta",
+             "ray-marching"]
 SHADOW = ["track-length", "ratio", "residual-ratio", "ray-marching"]
 
 
@@ -100,7 +101,7 @@ def test_slab_of_optical_depth_30(core):
         assert np.isfinite(v).all()
         for ch in range(3):
             check_mean(v[:, ch], exact, f"depth 30 {e} ch{ch}", floor=1e-12)
-    for m in ("delta", "spectral", "weighted-delta"):
+    for m in ("delta", "spectral", "spectral-mis", "weighted-delta"):
         r = core.native.sample_free_paths(scene([med.volume], method=m), med.origin, med.direction, 0, med.length,
                                           20000, 4)
         for ch in range(3):
@@ -149,7 +150,7 @@ STALLED_SCRIPT = textwrap.dedent("""
     for e in ("track-length", "ratio", "residual-ratio"):
         out[e] = core.native.estimate(sc, origin, d, t0, t1, e, -1, n, 11).tolist()
     out["track-length channel 1"] = core.native.estimate(sc, origin, d, t0, t1, "track-length", 1, n, 12).tolist()
-    for m in ("delta", "decomposition", "spectral", "spectral-decomposition", "weighted-delta"):
+    for m in ("delta", "decomposition", "spectral", "spectral-mis", "spectral-decomposition", "weighted-delta"):
         r = core.native.sample_free_paths(scene([vol], method=m, octree_depth=1), origin, d, t0, t1, n, 21)
         out[m] = (r["weight"] * (r["event"] == 0)[:, None]).tolist()
     print("RESULT " + json.dumps(out), flush=True)
@@ -177,7 +178,7 @@ def test_stalled_tracking_is_unbiased(core):
             check_mean(v[:, ch], exact[ch], f"stalled {e} all-channel ch{ch}", floor[ch])
     v = np.array(res["track-length channel 1"])  # one channel tracked
     check_mean(v[:, 1], exact[1], "stalled track-length channel 1", floor[1])
-    for m in ("delta", "decomposition", "spectral", "spectral-decomposition", "weighted-delta"):
+    for m in ("delta", "decomposition", "spectral", "spectral-mis", "spectral-decomposition", "weighted-delta"):
         est = np.array(res[m])  # E[w 1(escape)] = T per channel
         assert np.isfinite(est).all()
         for ch in range(3):
@@ -198,7 +199,7 @@ def test_twenty_coincident_volumes_act_as_one_twenty_times_denser(core):
     for e in ("track-length", "ratio", "residual-ratio"):
         v = core.native.estimate(scene(copies), med.origin, med.direction, 0, med.length, e, -1, 20000, 8)
         check_mean(v[:, 0], exact, f"{k} copies {e}")
-    for m in ("delta", "spectral", "weighted-delta"):
+    for m in ("delta", "spectral", "spectral-mis", "weighted-delta"):
         r = core.native.sample_free_paths(scene(copies, method=m), med.origin, med.direction, 0, med.length, 20000, 9)
         check_mean(r["weight"][:, 0] * (r["event"] == 0), exact, f"{k} copies {m}")
 

@@ -30,8 +30,8 @@ def renders(tmp_path_factory):
 
 
 # Every unbiased method must converge to Cycles' image.
-METHODS = ["delta", "decomposition", "spectral", "spectral:max", "spectral:average", "spectral-decomposition",
-           "weighted-delta", "auto"]
+METHODS = ["delta", "decomposition", "spectral", "spectral:max", "spectral:average", "spectral:mis",
+           "spectral-decomposition", "weighted-delta", "auto"]
 
 
 @pytest.mark.parametrize("method", METHODS)
