@@ -13,6 +13,7 @@
 // 2^m samples of a pixel are a (0, m, 2)-net in every pair. Everything else (the
 // trackers' other draws) stays on the PCG stream.
 #pragma once
+#include <algorithm>
 #include <cstdint>
 
 namespace nimbus {
@@ -146,6 +147,13 @@ public:
         r.next();
         r.sobol_ = false, r.primed_ = false;
         return r;
+    }
+    // A discrete choice made with u = uniform() (u in [lo, lo + width) picked its option) hands
+    // the rest of that number on: the next uniform() returns (u - lo) / width, uniform and as
+    // well stratified as u was (a structured number then serves both decisions).
+    void hand_on(float u, float lo, float width) {
+        const float v = width > 0.0f ? (u - lo) / width : 0.0f;
+        prime(std::min(std::max(v, 0.0f), 0x1.fffffep-1f));
     }
     // For its lifetime, the next uniform() (a tracker's first draw: its first exponential) is
     // the path's next structured number, if that draw is made at all.

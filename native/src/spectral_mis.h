@@ -37,8 +37,11 @@ public:
         for (int k = 0; k < 3; ++k) s += (q_[k] = std::abs(double(w[k])));
         if (!(s > 0.0) || !std::isfinite(s)) return false;
         for (int k = 0; k < 3; ++k) q_[k] /= s, P_[k] = F_[k] = 1.0;
-        const double u = double(rng.uniform());
+        const float u = rng.uniform();
         hero_ = u < q_[0] ? 0 : (u < q_[0] + q_[1] || q_[2] == 0.0 ? 1 : 2);
+        // The free path's first distance takes the rest of u (a structured number under Sobol).
+        const double lo = hero_ == 0 ? 0.0 : (hero_ == 1 ? q_[0] : q_[0] + q_[1]);
+        rng.hand_on(u, float(lo), float(q_[hero_]));
         return true;
     }
     int hero() const { return hero_; }
