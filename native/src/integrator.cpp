@@ -28,8 +28,10 @@ RGB shadow(const Scene& scene, const Ray& ray, int c, Rng& rng, Stats& stats) {
 
 // Light arriving at x from the suns, the local lights and the world, seen through the medium,
 // weighted by the phase function (next-event estimation). A constant world is
-// sampled with the phase function itself (its weight is just L * T); an
-// environment map by one-sample MIS of its own importance sampling and the phase.
+// sampled with the phase function itself (its weight is just L * T). An environment map:
+// where the path goes on from x (`continues`), by two-sample MIS, the map's own importance
+// sample here and the phase function's by the path's next ray, counted where that ray leaves
+// the media (`escaped_env`); at the path's last vertex by one-sample MIS of the two.
 // With equiangular sampling (mis), the local lights' part carries the free-path vertex's MIS weight.
 struct MisVertex {
     const Ray* ray;  // the segment the vertex lies on, its scattering range [a, b], and t
@@ -38,7 +40,7 @@ struct MisVertex {
 };
 
 RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, Rng& rng, Stats& stats,
-                 const MisVertex* mis) {
+                 const MisVertex* mis, bool continues) {
     RGB L(0.0f);
     const float g = vol.coeff.g;
     for (const SunLight& sun : scene.suns) {
@@ -72,7 +74,19 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
         L += weight * visibility(scene, Ray{x, wl}, 0.0f, dist, c, rng, stats) *
              (hg_eval(dot(wi, wl), g) * light.volume_factor * f);
     }
-    if (const EnvironmentMap* env = scene.environment.get()) {
+    const EnvironmentMap* env = scene.environment.get();
+    if (env && continues) {
+        // The map's sample, with the balance heuristic against the phase function's.
+        float u1, u2;
+        rng.dims2(u1, u2);
+        Vec3 wl;
+        float p_map;
+        if (env->sample(u1, u2, wl, p_map)) {
+            const float phase = hg_eval(dot(wi, wl), g);
+            const RGB Le = env->eval(wl);
+            if (!Le.is_zero()) L += Le * shadow(scene, Ray{x, wl}, c, rng, stats) * (phase / (p_map + phase));
+        }
+    } else if (env) {
         // One-sample MIS of the map's importance sampling and the phase function.
         const bool use_map = rng.dim1() < 0.5f;
         float u1, u2;
@@ -95,6 +109,14 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
         L += scene.world * shadow(scene, Ray{x, wl}, c, rng, stats);
     }
     return L;
+}
+
+// The phase function's part of an environment map's two-sample MIS (see direct_light): the
+// map seen by a scattered ray with phase pdf p that left the media with weight `through`.
+RGB escaped_env(const EnvironmentMap& env, Vec3 d, float p, const RGB& through) {
+    const RGB Le = env.eval(d);
+    if (Le.is_zero()) return RGB(0.0f);
+    return through * Le * (p / (env.pdf(d) + p));
 }
 
 // Blender's mist at distance d from the camera (World > Mist Pass).
@@ -190,14 +212,16 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
         RGB w;
         int vertex;  // the vertex it left from (the loop's step makes it the next one)
         Rng rng;
+        float phase_pdf;  // its direction's
     };
+    float phase_pdf = 0.0f;  // the phase pdf of the current ray's direction (0: the camera ray)
     std::vector<Branch> pending;
     int branches = 1;
     // The next copy to trace, into the path's state; false when none is left.
     auto resume = [&](int& vertex) {
         if (pending.empty()) return false;
         Branch& b = pending.back();
-        ray = b.ray, w = b.w, vertex = b.vertex, rng = b.rng;
+        ray = b.ray, w = b.w, vertex = b.vertex, rng = b.rng, phase_pdf = b.phase_pdf;
         pending.pop_back();
         tmin = 0.0f;
         tmax = surface_hit(scene, Scene::ScatterRay, ray, 0.0f, kInf, stats);
@@ -249,11 +273,16 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
             L[kDenoisingAlbedo] = albedo;
             L[kDenoisingNormal] = RGB(0.0f, 0.0f, -1.0f);  // camera space, towards the viewer
         }
-        // Rays leaving a scattering vertex were already counted by NEE.
+        // Rays leaving a scattering vertex were counted by NEE, but for an environment map's
+        // share sampled by the phase function (a surface in the way ends them black).
         if (vertex == 1 && !through.is_zero()) {
             // A holdout surface, or with Film Transparent the background: transparency, no colour.
             if (holdout || scene.settings.film_transparent) out.transparent += through.avg();
             else L[kCombined] += through * escaped_radiance(scene, ray.d);
+        } else if (vertex > 1 && scene.environment && phase_pdf > 0.0f && tmax == kInf && !through.is_zero()) {
+            const RGB seen = escaped_env(*scene.environment, ray.d, phase_pdf, through);
+            L[vertex == 2 ? kVolumeDirect : kVolumeIndirect] += seen;
+            L[kCombined] += seen;
         }
         if (!scatters) {
             if (resume(vertex)) continue;
@@ -268,7 +297,10 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
             medium_at(scene.volumes, x, at, stats);
             mis.q = reduce_max(at.mu_t, c);
         }
-        const RGB direct = w * direct_light(scene, vol, x, ray.d, c, rng, stats, eq ? &mis : nullptr);
+        // (The path goes on from here unless this is its last vertex; roulette and the weight
+        // window end paths only in a way that keeps the expectation of what follows.)
+        const bool continues = vertex <= scene.settings.max_bounces;
+        const RGB direct = w * direct_light(scene, vol, x, ray.d, c, rng, stats, eq ? &mis : nullptr, continues);
         L[vertex == 1 ? kVolumeDirect : kVolumeIndirect] += direct;
         L[kCombined] += direct;
         if (record) record->vertices.push_back({x, mean_abs(w), L[kCombined].avg()});
@@ -305,13 +337,16 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
             Rng own = rng.fork(0x73706C6974ull + uint64_t(branches) * 0x9E3779B9ull);
             float u1, u2;
             own.dims2(u1, u2);
-            pending.push_back({Ray{x, hg_sample(ray.d, vol.coeff.g, u1, u2)}, w, vertex, own});
+            const Vec3 d = hg_sample(ray.d, vol.coeff.g, u1, u2);
+            pending.push_back({Ray{x, d}, w, vertex, own, hg_eval(dot(ray.d, d), vol.coeff.g)});
             ++branches;
         }
         stats.adjoint_splits += uint64_t(copies - 1);
         float u1, u2;
         rng.dims2(u1, u2);
-        ray = Ray{x, hg_sample(ray.d, vol.coeff.g, u1, u2)};
+        const Vec3 d = hg_sample(ray.d, vol.coeff.g, u1, u2);
+        phase_pdf = hg_eval(dot(ray.d, d), vol.coeff.g);
+        ray = Ray{x, d};
         tmin = 0.0f;
         tmax = surface_hit(scene, Scene::ScatterRay, ray, 0.0f, kInf, stats);  // a surface ends the path (black)
     }
