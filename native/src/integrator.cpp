@@ -27,8 +27,10 @@ RGB shadow(const Scene& scene, const Ray& ray, int c, Rng& rng, Stats& stats) {
 }
 
 // Light arriving at x from the suns, the local lights and the world, seen through the medium,
-// weighted by the phase function (next-event estimation). A constant world is
-// sampled with the phase function itself (its weight is just L * T). An environment map:
+// weighted by the phase function (next-event estimation). A constant world is sampled with
+// the phase function itself (its weight is just L * T); where the path goes on from x
+// (`continues`), its next ray, phase-sampled too, is a second such sample where it leaves
+// the media, and each counts half. An environment map:
 // where the path goes on from x (`continues`), by two-sample MIS, the map's own importance
 // sample here and the phase function's by the path's next ray, counted where that ray leaves
 // the media (`escaped_env`); at the path's last vertex by one-sample MIS of the two.
@@ -106,7 +108,7 @@ RGB direct_light(const Scene& scene, const Volume& vol, Vec3 x, Vec3 wi, int c, 
         float u1, u2;
         rng.dims2(u1, u2);
         Vec3 wl = hg_sample(wi, g, u1, u2);
-        L += scene.world * shadow(scene, Ray{x, wl}, c, rng, stats);
+        L += scene.world * shadow(scene, Ray{x, wl}, c, rng, stats) * (continues ? 0.5f : 1.0f);
     }
     return L;
 }
@@ -273,14 +275,15 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
             L[kDenoisingAlbedo] = albedo;
             L[kDenoisingNormal] = RGB(0.0f, 0.0f, -1.0f);  // camera space, towards the viewer
         }
-        // Rays leaving a scattering vertex were counted by NEE, but for an environment map's
-        // share sampled by the phase function (a surface in the way ends them black).
+        // Rays leaving a scattering vertex were counted by NEE, but for the world's share that
+        // the path's own phase-sampled ray carries (a surface in the way ends them black).
         if (vertex == 1 && !through.is_zero()) {
             // A holdout surface, or with Film Transparent the background: transparency, no colour.
             if (holdout || scene.settings.film_transparent) out.transparent += through.avg();
             else L[kCombined] += through * escaped_radiance(scene, ray.d);
-        } else if (vertex > 1 && scene.environment && phase_pdf > 0.0f && tmax == kInf && !through.is_zero()) {
-            const RGB seen = escaped_env(*scene.environment, ray.d, phase_pdf, through);
+        } else if (vertex > 1 && phase_pdf > 0.0f && tmax == kInf && !through.is_zero()) {
+            const RGB seen = scene.environment ? escaped_env(*scene.environment, ray.d, phase_pdf, through)
+                                               : through * scene.world * 0.5f;
             L[vertex == 2 ? kVolumeDirect : kVolumeIndirect] += seen;
             L[kCombined] += seen;
         }
