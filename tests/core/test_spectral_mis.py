@@ -9,19 +9,10 @@ import pytest
 from scenes import (CHROMATIC, assert_same_means, camera_looking_along_y, homogeneous, layers, scene, seed_means,
                     vdb_grid)
 
+from test_free_paths import check, coefficients
+
 N = 20000
 BLUE = {"density": 1.2, "color": (0.2, 0.5, 0.9), "absorption_color": (0.9, 0.5, 0.1)}
-
-
-def coefficients(core, material):
-    c = core.native.principled_coefficients(material["density"], material["color"], material["absorption_color"])
-    return np.array(c["sigma_t"]), np.array(c["sigma_s"])
-
-
-def check(values, expected, what):
-    mean = float(np.mean(values))
-    se = float(np.std(values, ddof=1)) / np.sqrt(len(values))
-    assert abs(mean - expected) <= 4 * se + 1e-7, f"{what}: {mean:.5f} vs exact {expected:.5f} (se {se:.2e})"
 
 
 def closed_forms(r, sig_t, sig_s, tau, what):
