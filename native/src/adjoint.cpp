@@ -32,20 +32,12 @@ AdjointCache::AdjointCache(const std::vector<AdjointPath>& paths) {
         lo_[a] = float(lo[a] - 1e-3 * ext);
         scale_[a] = float(double(kCells) / (ext * (1.0 + 2e-3)));
     }
-    auto cell = [&](Vec3 x) {
-        size_t i = 0;
-        for (int a = 0; a < 3; ++a) {
-            const int c = std::min(std::max(int((x[a] - lo_[a]) * scale_[a]), 0), kCells - 1);
-            i = i * kCells + size_t(c);
-        }
-        return i;
-    };
     for (const AdjointPath& p : paths)
         for (const AdjointPath::Vertex& v : p.vertices) {
             if (!(v.w > 0.0f)) continue;
             const double carried = std::max(0.0, double(p.value) - double(v.before)) / double(v.w);
             if (!std::isfinite(carried)) continue;
-            const size_t i = cell(v.x);
+            const size_t i = cell_of(v.x);
             sum[i] += carried, count[i] += 1.0, total += carried, ++used;
         }
     const double mean = used ? total / double(used) : 0.0;
@@ -58,30 +50,33 @@ AdjointCache::AdjointCache(const std::vector<AdjointPath>& paths) {
     const size_t nb = size_t(kScreen) * kScreen;
     std::vector<double> bsum(nb, 0.0), bcount(nb, 0.0);
     for (const AdjointPath& p : paths) {
-        const int bx = std::min(std::max(int(p.u * kScreen), 0), kScreen - 1);
-        const int by = std::min(std::max(int(p.v * kScreen), 0), kScreen - 1);
-        bsum[size_t(by) * kScreen + size_t(bx)] += std::max(0.0f, p.value - p.seen);
-        bcount[size_t(by) * kScreen + size_t(bx)] += 1.0;
+        const size_t b = block_of(p.u, p.v);
+        bsum[b] += std::max(0.0f, p.value - p.seen);
+        bcount[b] += 1.0;
     }
     blocks_.resize(nb);
     for (size_t i = 0; i < nb; ++i)
         blocks_[i] = float(std::max((bsum[i] + kShrink * image_mean) / (bcount[i] + kShrink), kFloor * image_mean));
 }
 
-float AdjointCache::radiance(Vec3 x) const {
+size_t AdjointCache::cell_of(Vec3 x) const {
     size_t i = 0;
     for (int a = 0; a < 3; ++a) {
         const float q = (x[a] - lo_[a]) * scale_[a];
         const int c = q >= 0.0f ? std::min(int(q), kCells - 1) : 0;  // (NaN: cell 0)
         i = i * kCells + size_t(c);
     }
-    return cells_[i];
+    return i;
 }
 
-float AdjointCache::pixel(float u, float v) const {
+size_t AdjointCache::block_of(float u, float v) const {
     const int bx = u >= 0.0f ? std::min(int(u * kScreen), kScreen - 1) : 0;
     const int by = v >= 0.0f ? std::min(int(v * kScreen), kScreen - 1) : 0;
-    return blocks_[size_t(by) * kScreen + size_t(bx)];
+    return size_t(by) * kScreen + size_t(bx);
 }
+
+float AdjointCache::radiance(Vec3 x) const { return cells_[cell_of(x)]; }
+
+float AdjointCache::pixel(float u, float v) const { return blocks_[block_of(u, v)]; }
 
 }  // namespace nimbus

@@ -54,6 +54,8 @@ public:
     size_t vertices() const { return vertices_; }
 
 private:
+    size_t cell_of(Vec3 x) const;            // x's radiance cell (outside the box: the nearest)
+    size_t block_of(float u, float v) const;  // (u, v)'s image block
     float lo_[3] = {0, 0, 0}, scale_[3] = {0, 0, 0};
     std::vector<float> cells_, blocks_;
     bool usable_ = false;
