@@ -50,12 +50,9 @@ public:
     // event), per channel: f_k / sum_h q_h p_h of the path ending there, so that
     // sum w_k weight_k L_e,k over the tentative collisions estimates the emitted radiance.
     RGB emission_weight(const RGB& d, const RGB& rate) const {
-        const double dm = std::min(double(d[0]), std::min(double(d[1]), double(d[2])));
         double den = 0.0, e[3];
-        for (int h = 0; h < 3; ++h) {
-            e[h] = std::exp(-(double(d[h]) - dm));
-            den += q_[h] * P_[h] * double(rate[h]) * e[h];
-        }
+        decay(d, e);
+        for (int h = 0; h < 3; ++h) den += q_[h] * P_[h] * double(rate[h]) * e[h];
         RGB r(0.0f);
         if (!(den > 0.0)) return r;
         for (int k = 0; k < 3; ++k) r[k] = float(F_[k] * e[k] / den);
@@ -85,23 +82,20 @@ public:
     // under each technique (for a scattering volume among several: its share of mu_s times
     // the scatter probability, which is |mu_s,i| / total again).
     void event(const RGB& d, const RGB& rate, const RGB& v, const RGB& total) {
-        const double dm = std::min(double(d[0]), std::min(double(d[1]), double(d[2])));
+        double e[3];
+        decay(d, e);
         for (int h = 0; h < 3; ++h) {
-            const double e = std::exp(-(double(d[h]) - dm));
             const double tot = double(total[h]);
-            P_[h] *= tot > 0.0 ? double(rate[h]) * e * std::abs(double(v[h])) / tot : 0.0;
-            F_[h] *= e * double(v[h]);
+            P_[h] *= tot > 0.0 ? double(rate[h]) * e[h] * std::abs(double(v[h])) / tot : 0.0;
+            F_[h] *= e[h] * double(v[h]);
         }
         rescale();
     }
     // The free path left the ray's media: the depth since the last tentative collision, passed.
     void pass(const RGB& d) {
-        const double dm = std::min(double(d[0]), std::min(double(d[1]), double(d[2])));
-        for (int h = 0; h < 3; ++h) {
-            const double e = std::exp(-(double(d[h]) - dm));
-            P_[h] *= e;
-            F_[h] *= e;
-        }
+        double e[3];
+        decay(d, e);
+        for (int h = 0; h < 3; ++h) P_[h] *= e[h], F_[h] *= e[h];
         rescale();
     }
     // The free path's weight factor per channel, f_k / sum_h q_h p_h.
@@ -115,6 +109,12 @@ public:
     }
 
 private:
+    // e^-d per channel, times the same e^min(d) for all (only ratios matter, and the largest
+    // factor is then 1: no underflow for the channel with least depth).
+    static void decay(const RGB& d, double e[3]) {
+        const double dm = std::min(double(d[0]), std::min(double(d[1]), double(d[2])));
+        for (int h = 0; h < 3; ++h) e[h] = std::exp(-(double(d[h]) - dm));
+    }
     // Only ratios of the products matter: keep the largest pdf product at 1.
     void rescale() {
         const double m = std::max(P_[0], std::max(P_[1], P_[2]));
