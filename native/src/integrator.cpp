@@ -5,6 +5,13 @@
 namespace nimbus {
 namespace {
 
+// Russian roulette on a path's weight starts below this fraction of its first weight: there
+// a path goes on with probability w / (floor w0) and then carries floor w0. (Rouletting by
+// w / w0 itself, an analog walk's rule, ends reservoir paths at their weakest segments, often
+// those at the lit edge of a medium: at equal samples it left fog, fire and the fog cube
+// 2.5-5x noisier for 1.3-2x less time.)
+constexpr float kRouletteFloor = 0.1f;
+
 // The nearest holdout surface visible to this kind of ray along it in [tmin, tmax], or kInf.
 float surface_hit(const Scene& scene, Scene::RayKind kind, const Ray& ray, float tmin, float tmax, Stats& stats) {
     const auto& o = scene.occluders[kind];
@@ -325,10 +332,11 @@ PathSample trace_camera_sample(const Scene& scene, float u, float v, Rng& rng, S
             }
             copies = step.copies;
             w *= step.scale;
-        } else if (vertex >= 3 || reservoir) {
-            // Russian roulette on the weight (spectral weights vary; delta's stay 1; reservoir
-            // weights fall with the segment's albedo and optical depth, so from the first vertex).
-            float q = std::min(1.0f, w.max_abs() / w0);
+        } else {
+            // Russian roulette on the weight, below a floor (spectral weights vary; delta's
+            // stay 1; reservoir weights fall with each segment's albedo and optical depth).
+            // (Drawn at every vertex, so that each decision keeps its Sobol dimensions.)
+            const float q = std::min(1.0f, w.max_abs() / (kRouletteFloor * w0));
             if (!(rng.dim1() < q)) {
                 if (resume(vertex)) continue;
                 break;
