@@ -171,13 +171,13 @@ void plan_scene(Scene& scene) {
     // Scatter vertices. The reservoir gives every segment through a medium a vertex (and its
     // direct light) and collects emission along the whole segment, at the price of walking
     // the segment to its end: it pays where the free path's vertices are few or noisy, not
-    // in a dense grey medium, where a free path collides early. Measured on the benchmark
-    // (efficiency against the free path): the emissive fire 1.4x, the chromatic cloud 1.2x,
-    // the thin sun-lit fog (optical depth ~1.8 across) 1.2x; the dense cloud (~5.6) 0.84x,
-    // its HDRI-lit twin 0.7x, and a thin fog lit by a point light 0.7x (equiangular points
-    // already give its segments their direct light). Homogeneous media (mesh domains, the world
-    // volume) cost the reservoir no walk (one exact piece per segment): the dense fog cube
-    // 1.4x (fog_cube's own run, bench/results/2026-12-21-fog-cube).
+    // in a dense grey medium, where a free path collides early. Measured at equal samples
+    // (efficiency against the free path, 32 spp, 4-12 seeds, 2026-12-22): the emissive fire
+    // 5.0x, the fog cube (homogeneous: the reservoir walks nothing there, one exact piece per
+    // segment) 3.8x, the thin sun-lit fog (optical depth ~1.8 across) 2.8x, the chromatic
+    // cloud 1.5x, a thin fog lit by a point light (~0.6) 1.24x; the dense cloud (~5.8) 0.66x
+    // and its HDRI-lit twin (~9.7) 0.57x. (The procedural noise cloud, ~8.4 by its majorants,
+    // is the exception left: 1.3x, but it stays with the free path.)
     bool all_homogeneous = scatters;
     for (const Volume& v : scene.volumes)
         if (!v.emits() && !v.coeff.sigma_s.is_zero()) all_homogeneous &= v.homogeneous();
@@ -186,7 +186,7 @@ void plan_scene(Scene& scene) {
         case ScatterChoice::Reservoir: plan.reservoir = true; break;
         case ScatterChoice::Auto:
             plan.reservoir = st.method == Method::Auto && (scene.emissive || scene.chromatic || all_homogeneous ||
-                                                           (scatters && depth < kThinDepth && !plan.equiangular));
+                                                           (scatters && depth < kThinDepth));
             break;
     }
 

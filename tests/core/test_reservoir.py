@@ -95,8 +95,8 @@ def test_thin_fog_has_lower_per_sample_variance(core):
 
 def test_auto_picks_the_reservoir_where_it_pays(core):
     # scatter "auto" (the default) uses the reservoir under method auto for emitters, chromatic
-    # media and optically thin media that no local light reaches; the free path elsewhere, and
-    # always under an explicitly chosen method.
+    # media, homogeneous media and optically thin media (lit by the sun or a local light); the
+    # free path in dense grey media, and always under an explicitly chosen method.
     sun = {"to_light": (0.3, -0.5, 0.8), "irradiance": (3.0, 3.0, 3.0), "angle": 0.1}
     point = {"type": "POINT", "position": (0.2, -0.3, 0.3), "power": (40.0, 30.0, 20.0), "radius": 0.05}
 
@@ -108,7 +108,8 @@ def test_auto_picks_the_reservoir_where_it_pays(core):
     grey = {"color": (0.9, 0.9, 0.9), "absorption_color": (0, 0, 0)}
     assert scatter(dict(grey, density=40.0)) == "free-path"        # dense, grey
     assert scatter(dict(grey, density=1.0)) == "reservoir"         # thin, grey, sun-lit
-    assert scatter(dict(grey, density=1.0), [point]) == "free-path"  # thin, a point light inside
+    assert scatter(dict(grey, density=1.0), [point]) == "reservoir"  # thin, a point light inside
+    assert scatter(dict(grey, density=40.0), [point]) == "free-path"  # dense, a point light inside
     assert scatter(dict(grey, density=1.0), method="delta") == "free-path"
     assert scatter(dict(grey, density=1.0), scatter="free-path") == "free-path"
     assert scatter(dict(grey, density=40.0), scatter="reservoir") == "reservoir"
