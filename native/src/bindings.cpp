@@ -545,6 +545,19 @@ PYBIND11_MODULE(_nimbus_core, m) {
             return out;
         },
         py::arg("seed"), py::arg("pixel"), py::arg("n"), py::arg("pairs"));
+    m.def(
+        "sample_environment",
+        [](py::handle scene_dict, int n, uint64_t seed) {
+            auto scene = build(scene_dict);
+            if (n < 0) fail("n must be >= 0");
+            py::array_t<float> dir({n, 3}), rad({n, 3}), pdf(n);
+            {
+                py::gil_scoped_release nogil;
+                nimbus::sample_environment(*scene, n, seed, dir.mutable_data(), rad.mutable_data(), pdf.mutable_data());
+            }
+            return py::make_tuple(dir, rad, pdf);
+        },
+        py::arg("scene"), py::arg("n") = 100000, py::arg("seed") = 0);
     m.def("unit_costs", &py_unit_costs, py::arg("scene"), py::arg("n") = 2000000, py::arg("seed") = 0);
     m.def("sample_free_paths", &py_sample_free_paths, py::arg("scene"), py::arg("origin"), py::arg("direction"),
           py::arg("tmin"), py::arg("tmax"), py::arg("n") = 10000, py::arg("seed") = 0);

@@ -40,6 +40,20 @@ void sample_free_paths(const Scene& scene, const Ray& ray, float tmin, float tma
     }
 }
 
+void sample_environment(const Scene& scene, int n, uint64_t seed, float* dir, float* radiance, float* pdf) {
+    if (!scene.environment) throw std::runtime_error("sample_environment needs an environment map");
+    for (int i = 0; i < n; ++i) {
+        Rng rng(seed, 0, uint64_t(i));
+        float u1, u2, p = 0.0f;
+        rng.dims2(u1, u2);
+        Vec3 d(0.0f, 0.0f, 0.0f);
+        if (!scene.environment->sample(u1, u2, d, p)) p = 0.0f;
+        const RGB L = scene.environment->eval(d);
+        for (int k = 0; k < 3; ++k) dir[i * 3 + k] = d[k], radiance[i * 3 + k] = L[k];
+        pdf[i] = p;
+    }
+}
+
 UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed) {
     if (scene.volumes.empty()) throw std::runtime_error("unit_costs needs a volume");
     if (n < 1) throw std::runtime_error("unit_costs needs n >= 1");

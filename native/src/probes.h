@@ -21,6 +21,10 @@ void estimate_transmittance(const Scene& scene, const Ray& ray, float tmin, floa
 void sample_free_paths(const Scene& scene, const Ray& ray, float tmin, float tmax, int n, uint64_t seed, int* event,
                        float* t, float* weight, Stats& stats);
 
+// n directions drawn by the environment map's importance sampling (stream (seed, 0, i)):
+// direction (n x 3), the map's radiance there (n x 3) and the pdf (n; solid angle).
+void sample_environment(const Scene& scene, int n, uint64_t seed, float* dir, float* radiance, float* pdf);
+
 struct UnitCosts {
     double lookup_ns = 0, visit_ns = 0;
     double lookup_ray_ns = 0;    // lookups along random rays at steps of about one voxel

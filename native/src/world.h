@@ -1,7 +1,7 @@
 // The world: a constant colour, or an equirectangular environment map (Cycles'
 // Environment Texture: u = (pi - atan2(d.y, d.x)) / 2pi, v = 1 - acos(d.z) / pi,
 // bilinear with repeat, rows bottom-up as Blender stores them), importance-
-// sampled by pixel luminance x sin(theta).
+// sampled by luminance x sin(theta) on cells finer than the pixels.
 #pragma once
 #include <algorithm>
 #include <vector>
@@ -14,22 +14,59 @@ public:
     EnvironmentMap() = default;
     // rgb: height x width x 3, row 0 at the bottom (v = 0), already times the strength.
     EnvironmentMap(int width, int height, std::vector<float> rgb) : w_(width), h_(height), rgb_(std::move(rgb)) {
-        // Luminance x sin(theta) per pixel. Black pixels get no samples although
-        // the bilinear filter may reach into them: the integrator mixes this with
-        // phase sampling (one-sample MIS), whose pdf is never zero.
-        cdf_cond_.assign(size_t(w_) * h_, 0.0f);
-        cdf_marg_.assign(size_t(h_), 0.0f);
-        row_sum_.assign(size_t(h_), 0.0f);
+        // Importance is tabulated on cells finer than the pixels, about 1024 across (Cycles'
+        // default sampling-map resolution): the bilinear filter spreads a bright pixel (a
+        // sun) into its neighbours, and a table of the pixels themselves would sample that
+        // spill by the neighbours' dark weights (noise). With k >= 2 cells per pixel and axis
+        // (a power of two), each cell lies inside one bilinear patch, whose mean over the
+        // cell is its value at the cell's centre; with k = 1 (maps about 1024 wide and more)
+        // a pixel's cell takes the filter's exact mean over the pixel (1/8, 3/4, 1/8 per
+        // axis). Cells get luminance x sin(theta). Black cells get no samples although the
+        // filter may reach into them: the integrator mixes this with phase sampling (MIS),
+        // whose pdf is never zero.
+        int k = 1;
+        while (double(k) * w_ < 1024.0 && 4.0 * double(k) * k * w_ * h_ <= double(kMaxCells)) k *= 2;
+        mw_ = k * w_, mh_ = k * h_;
+        cdf_cond_.assign(size_t(mw_) * mh_, 0.0f);
+        cdf_marg_.assign(size_t(mh_), 0.0f);
+        row_sum_.assign(size_t(mh_), 0.0f);
+        std::vector<float> lum(static_cast<size_t>(w_) * h_);  // per pixel (linear: filters commute with it)
+        for (size_t i = 0; i < lum.size(); ++i) {
+            const float* p = &rgb_[i * 3];
+            lum[i] = std::max(0.0f, 0.2126f * p[0] + 0.7152f * p[1] + 0.0722f * p[2]);
+        }
+        auto at = [&](int x, int y) {  // repeat, as texel()
+            x %= w_, y %= h_;
+            return lum[size_t(y < 0 ? y + h_ : y) * w_ + size_t(x < 0 ? x + w_ : x)];
+        };
+        std::vector<float> row(static_cast<size_t>(mw_));
         double total = 0.0;
-        for (int y = 0; y < h_; ++y) {
-            const float theta = kPi * (1.0f - (y + 0.5f) / h_);
-            const float s = std::sin(theta);
+        for (int y = 0; y < mh_; ++y) {
+            const float v = (y + 0.5f) / mh_;
+            if (k == 1) {
+                for (int x = 0; x < mw_; ++x) {
+                    float acc = 0.0f;
+                    for (int j = -1; j <= 1; ++j)
+                        for (int i = -1; i <= 1; ++i) acc += kTap[i + 1] * kTap[j + 1] * at(x + i, y + j);
+                    row[x] = acc;
+                }
+            } else {
+                const float fy = v * h_ - 0.5f;
+                const int y0 = int(std::floor(fy));
+                const float ty = fy - y0;
+                for (int x = 0; x < mw_; ++x) {
+                    const float fx = (x + 0.5f) / mw_ * w_ - 0.5f;
+                    const int x0 = int(std::floor(fx));
+                    const float tx = fx - x0;
+                    row[x] = (1.0f - ty) * ((1.0f - tx) * at(x0, y0) + tx * at(x0 + 1, y0)) +
+                             ty * ((1.0f - tx) * at(x0, y0 + 1) + tx * at(x0 + 1, y0 + 1));
+                }
+            }
+            const float s = std::sin(kPi * (1.0f - v));
             double acc = 0.0;
-            for (int x = 0; x < w_; ++x) {
-                const float* p = &rgb_[(size_t(y) * w_ + x) * 3];
-                const float lum = std::max(0.0f, 0.2126f * p[0] + 0.7152f * p[1] + 0.0722f * p[2]);
-                acc += double(lum) * s;
-                cdf_cond_[size_t(y) * w_ + x] = float(acc);
+            for (int x = 0; x < mw_; ++x) {
+                acc += double(row[x]) * s;
+                cdf_cond_[size_t(y) * mw_ + x] = float(acc);
             }
             row_sum_[y] = float(acc);
             total += acc;
@@ -42,6 +79,48 @@ public:
     RGB eval(Vec3 d) const {
         float u, v;
         to_uv(d, u, v);
+        return eval_uv(u, v);
+    }
+
+    // Direction with probability proportional to the cells' weights; false if the map is black.
+    bool sample(float u1, float u2, Vec3& d, float& pdf) const {
+        if (!(total_ > 0.0f)) return false;
+        const float* mb = cdf_marg_.data();
+        int y = int(std::upper_bound(mb, mb + mh_, u1 * total_) - mb);
+        y = std::min(y, mh_ - 1);
+        const float* cb = &cdf_cond_[size_t(y) * mw_];
+        int x = int(std::upper_bound(cb, cb + mw_, u2 * row_sum_[y]) - cb);
+        x = std::min(x, mw_ - 1);
+        // Reuse the leftover of u2 within the cell for position; u1's for the row.
+        const float lo_y = y > 0 ? mb[y - 1] : 0.0f, lo_x = x > 0 ? cb[x - 1] : 0.0f;
+        const float py = mb[y] - lo_y, px = cb[x] - lo_x;
+        const float jy = py > 0 ? std::min(std::max((u1 * total_ - lo_y) / py, 0.0f), 1.0f) : 0.5f;
+        const float jx = px > 0 ? std::min(std::max((u2 * row_sum_[y] - lo_x) / px, 0.0f), 1.0f) : 0.5f;
+        const float u = (x + jx) / mw_, v = (y + jy) / mh_;
+        d = from_uv(u, v);
+        pdf = this->pdf(d);
+        return pdf > 0.0f;
+    }
+
+    float pdf(Vec3 d) const {
+        if (!(total_ > 0.0f)) return 0.0f;
+        float u, v;
+        to_uv(d, u, v);
+        const int x = std::min(std::max(int(u * mw_), 0), mw_ - 1), y = std::min(std::max(int(v * mh_), 0), mh_ - 1);
+        const float* cb = &cdf_cond_[size_t(y) * mw_];
+        const float p = cb[x] - (x > 0 ? cb[x - 1] : 0.0f);  // luminance x sin(theta) of the cell
+        const float sin_theta = std::sqrt(std::max(0.0f, 1.0f - d.z * d.z));
+        if (!(sin_theta > 0.0f)) return 0.0f;
+        return p / total_ * float(mw_) * float(mh_) / (2.0f * kPi * kPi * sin_theta);
+    }
+
+    size_t bytes() const { return (rgb_.size() + cdf_cond_.size() + cdf_marg_.size() + row_sum_.size()) * 4; }
+
+private:
+    static constexpr double kMaxCells = double(1 << 22);  // importance cells at most (16 MB of tables)
+    static constexpr float kTap[3] = {0.125f, 0.75f, 0.125f};
+
+    RGB eval_uv(float u, float v) const {
         const float fx = u * w_ - 0.5f, fy = v * h_ - 0.5f;
         const int x0 = int(std::floor(fx)), y0 = int(std::floor(fy));
         const float tx = fx - x0, ty = fy - y0;
@@ -54,42 +133,6 @@ public:
             }
         return r;
     }
-
-    // Direction with probability proportional to the pixel weights; false if the map is black.
-    bool sample(float u1, float u2, Vec3& d, float& pdf) const {
-        if (!(total_ > 0.0f)) return false;
-        const float* mb = cdf_marg_.data();
-        int y = int(std::upper_bound(mb, mb + h_, u1 * total_) - mb);
-        y = std::min(y, h_ - 1);
-        const float* cb = &cdf_cond_[size_t(y) * w_];
-        int x = int(std::upper_bound(cb, cb + w_, u2 * row_sum_[y]) - cb);
-        x = std::min(x, w_ - 1);
-        // Reuse the leftover of u2 within the pixel for position; u1's for the row.
-        const float lo_y = y > 0 ? mb[y - 1] : 0.0f, lo_x = x > 0 ? cb[x - 1] : 0.0f;
-        const float py = mb[y] - lo_y, px = cb[x] - lo_x;
-        const float jy = py > 0 ? std::min(std::max((u1 * total_ - lo_y) / py, 0.0f), 1.0f) : 0.5f;
-        const float jx = px > 0 ? std::min(std::max((u2 * row_sum_[y] - lo_x) / px, 0.0f), 1.0f) : 0.5f;
-        const float u = (x + jx) / w_, v = (y + jy) / h_;
-        d = from_uv(u, v);
-        pdf = this->pdf(d);
-        return pdf > 0.0f;
-    }
-
-    float pdf(Vec3 d) const {
-        if (!(total_ > 0.0f)) return 0.0f;
-        float u, v;
-        to_uv(d, u, v);
-        const int x = std::min(std::max(int(u * w_), 0), w_ - 1), y = std::min(std::max(int(v * h_), 0), h_ - 1);
-        const float* cb = &cdf_cond_[size_t(y) * w_];
-        const float p = cb[x] - (x > 0 ? cb[x - 1] : 0.0f);  // luminance x sin(theta) of the pixel
-        const float sin_theta = std::sqrt(std::max(0.0f, 1.0f - d.z * d.z));
-        if (!(sin_theta > 0.0f)) return 0.0f;
-        return p / total_ * float(w_) * float(h_) / (2.0f * kPi * kPi * sin_theta);
-    }
-
-    size_t bytes() const { return (rgb_.size() + cdf_cond_.size() + cdf_marg_.size() + row_sum_.size()) * 4; }
-
-private:
     static void to_uv(Vec3 d, float& u, float& v) {
         u = (kPi - std::atan2(d.y, d.x)) / (2.0f * kPi);
         v = 1.0f - std::acos(std::min(std::max(d.z, -1.0f), 1.0f)) / kPi;
@@ -107,7 +150,8 @@ private:
         return &rgb_[(size_t(y) * w_ + x) * 3];
     }
 
-    int w_ = 0, h_ = 0;
+    int w_ = 0, h_ = 0;    // the image
+    int mw_ = 0, mh_ = 0;  // the importance cells
     std::vector<float> rgb_, cdf_cond_, cdf_marg_, row_sum_;
     float total_ = 0.0f;
 };
