@@ -175,7 +175,7 @@ void plan_scene(Scene& scene) {
     // (efficiency against the free path, 32 spp, 4-12 seeds, 2026-12-22): the emissive fire
     // 5.0x, the fog cube (homogeneous: the reservoir walks nothing there, one exact piece per
     // segment) 3.8x, the thin sun-lit fog (optical depth ~1.8 across) 2.8x, the chromatic
-    // cloud 1.5x, a thin fog lit by a point light (~0.6) 1.24x; the dense cloud (~5.8) 0.66x
+    // cloud 1.5x, a thin fog lit by a point light (~0.6) 1.24x; the dense cloud (~5.8) 0.96x
     // and its HDRI-lit twin (~9.7) 0.57x. (The procedural noise cloud, ~8.4 by its majorants,
     // is the exception left: 1.3x, but it stays with the free path.)
     bool all_homogeneous = scatters;
