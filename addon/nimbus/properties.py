@@ -33,8 +33,8 @@ SHADOW_ITEMS = [
 
 
 SCATTER_ITEMS = [
-    ("auto", "Auto", "Reservoir under method Auto where it pays (emitters, chromatic media, optically thin "
-     "media without local lights), else Free Path"),
+    ("auto", "Auto", "Reservoir under method Auto where it pays (emitters, chromatic media, homogeneous "
+     "media, optically thin media), else Free Path"),
     ("free-path", "Free Path", "Scatter where the sampled free path collides"),
     ("reservoir", "Reservoir", "One scatter vertex per segment, picked from its ratio-tracked tentative collisions"),
 ]

@@ -154,8 +154,8 @@ std::vector<KindSpec> make_schema() {
         choice("scatter", "auto", {"auto", "free-path", "reservoir"},
                "scatter vertices: where the free path collides, or chosen per segment from its ratio-tracked "
                "tentative collisions (reservoir; direct light on every segment); auto: the reservoir under "
-               "method auto where it pays (emitters, chromatic media, optically thin media without local "
-               "lights), else the free path", "scatter sampling"),
+               "method auto where it pays (emitters, chromatic media, homogeneous media, optically thin "
+               "media), else the free path", "scatter sampling"),
         choice("volume_sampling", "multiple-importance", {"distance", "multiple-importance"},
                "single scattering from point, spot and area lights: at the free path's vertices only "
                "(distance), or also at an equiangular point per segment and light, weighted against them "
