@@ -35,10 +35,7 @@ public:
             const float* p = &rgb_[i * 3];
             lum[i] = std::max(0.0f, 0.2126f * p[0] + 0.7152f * p[1] + 0.0722f * p[2]);
         }
-        auto at = [&](int x, int y) {  // repeat, as texel()
-            x %= w_, y %= h_;
-            return lum[size_t(y < 0 ? y + h_ : y) * w_ + size_t(x < 0 ? x + w_ : x)];
-        };
+        auto lum_at = [&](size_t i) { return lum[i]; };
         std::vector<float> row(static_cast<size_t>(mw_));
         double total = 0.0;
         for (int y = 0; y < mh_; ++y) {
@@ -47,20 +44,11 @@ public:
                 for (int x = 0; x < mw_; ++x) {
                     float acc = 0.0f;
                     for (int j = -1; j <= 1; ++j)
-                        for (int i = -1; i <= 1; ++i) acc += kTap[i + 1] * kTap[j + 1] * at(x + i, y + j);
+                        for (int i = -1; i <= 1; ++i) acc += kTap[i + 1] * kTap[j + 1] * lum[wrap(x + i, y + j)];
                     row[x] = acc;
                 }
             } else {
-                const float fy = v * h_ - 0.5f;
-                const int y0 = int(std::floor(fy));
-                const float ty = fy - y0;
-                for (int x = 0; x < mw_; ++x) {
-                    const float fx = (x + 0.5f) / mw_ * w_ - 0.5f;
-                    const int x0 = int(std::floor(fx));
-                    const float tx = fx - x0;
-                    row[x] = (1.0f - ty) * ((1.0f - tx) * at(x0, y0) + tx * at(x0 + 1, y0)) +
-                             ty * ((1.0f - tx) * at(x0, y0 + 1) + tx * at(x0 + 1, y0 + 1));
-                }
+                for (int x = 0; x < mw_; ++x) row[x] = bilinear<float>((x + 0.5f) / mw_, v, lum_at);
             }
             const float s = std::sin(kPi * (1.0f - v));
             double acc = 0.0;
@@ -121,16 +109,17 @@ private:
     static constexpr float kTap[3] = {0.125f, 0.75f, 0.125f};
 
     RGB eval_uv(float u, float v) const {
+        return bilinear<RGB>(u, v, [&](size_t i) { return RGB(rgb_[i * 3], rgb_[i * 3 + 1], rgb_[i * 3 + 2]); });
+    }
+    // The bilinear filter at (u, v) of per-pixel values, value(pixel index).
+    template <class T, class F>
+    T bilinear(float u, float v, const F& value) const {
         const float fx = u * w_ - 0.5f, fy = v * h_ - 0.5f;
         const int x0 = int(std::floor(fx)), y0 = int(std::floor(fy));
         const float tx = fx - x0, ty = fy - y0;
-        RGB r(0.0f);
+        T r(0.0f);
         for (int j = 0; j < 2; ++j)
-            for (int i = 0; i < 2; ++i) {
-                const float wgt = (i ? tx : 1.0f - tx) * (j ? ty : 1.0f - ty);
-                const float* p = texel(x0 + i, y0 + j);
-                r += RGB(p[0], p[1], p[2]) * wgt;
-            }
+            for (int i = 0; i < 2; ++i) r += value(wrap(x0 + i, y0 + j)) * ((i ? tx : 1.0f - tx) * (j ? ty : 1.0f - ty));
         return r;
     }
     static void to_uv(Vec3 d, float& u, float& v) {
@@ -142,12 +131,12 @@ private:
         const float s = std::sin(theta);
         return Vec3{s * std::cos(phi), s * std::sin(phi), std::cos(theta)};
     }
-    const float* texel(int x, int y) const {  // repeat in both directions
+    size_t wrap(int x, int y) const {  // pixel (x, y)'s index, repeating in both directions
         x %= w_;
         if (x < 0) x += w_;
         y %= h_;
         if (y < 0) y += h_;
-        return &rgb_[(size_t(y) * w_ + x) * 3];
+        return size_t(y) * w_ + size_t(x);
     }
 
     int w_ = 0, h_ = 0;    // the image
