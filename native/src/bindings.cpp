@@ -15,6 +15,7 @@
 #include "scene_desc.h"
 #include "schema.h"
 #include "session.h"
+#include "vdb_loader.h"
 
 namespace py = pybind11;
 using namespace nimbus;
@@ -464,6 +465,27 @@ PYBIND11_MODULE(_nimbus_core, m) {
         }
         return out;
     });
+
+    m.def(
+        "vdb_to_nano_check",
+        [](const std::string& path, const std::string& name, const std::string& precision) {
+            // (Tests.) Nimbus' OpenVDB -> NanoVDB converter against NanoVDB's own on one grid
+            // of a trusted file, read in this process: sizes and differing bytes.
+            if (precision != "full" && precision != "half")
+                throw std::invalid_argument("precision must be 'full' or 'half'");
+            NanoConversionCheck c;
+            {
+                py::gil_scoped_release nogil;
+                c = check_vdb_to_nano(path, name, precision == "full" ? Precision::Full : Precision::Half);
+            }
+            py::dict d;
+            d["bytes"] = c.bytes;
+            d["reference_bytes"] = c.reference_bytes;
+            d["differing_bytes"] = c.differing_bytes;
+            d["first_difference"] = c.first_difference;
+            return d;
+        },
+        py::arg("path"), py::arg("name"), py::arg("precision"));
 
     m.def(
         "read_grid",

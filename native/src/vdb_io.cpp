@@ -9,7 +9,9 @@
 #include <tbb/parallel_for.h>
 #include <atomic>
 #include <cerrno>
+#include <cstdlib>
 #include <cstring>
+#include <memory>
 #include <mutex>
 #include <stdexcept>
 #include <sys/mman.h>
@@ -17,6 +19,7 @@
 #include "grid.h"
 #include "progress.h"
 #include "vdb_loader.h"
+#include "vdb_to_nano.h"
 
 namespace nimbus {
 namespace {
@@ -41,58 +44,34 @@ std::vector<GridInfo> list_vdb_grids(const std::string& path) {
 
 namespace {
 
-// A NanoVDB buffer in memory the caller provides (the reader's memfd, PageBytes, the fuzzer's heap):
-// OpenToNanoVDB builds the grid in place, with no copy after it.
-class CallerBuffer {
-public:
-    const std::function<void*(uint64_t)>* alloc = nullptr;
-    CallerBuffer() = default;
-    explicit CallerBuffer(const std::function<void*(uint64_t)>* a) : alloc(a) {}
-    CallerBuffer(CallerBuffer&& o) noexcept { *this = std::move(o); }
-    CallerBuffer& operator=(CallerBuffer&& o) noexcept {
-        alloc = o.alloc, data_ = o.data_, size_ = o.size_;
-        o.data_ = nullptr, o.size_ = 0;
-        return *this;
-    }
-    static CallerBuffer create(uint64_t size, const CallerBuffer* context) {
-        if (!context || !context->alloc) throw std::logic_error("CallerBuffer without an allocator");
-        CallerBuffer b(context->alloc);
-        b.data_ = static_cast<uint8_t*>((*context->alloc)(size));
-        if (!b.data_) throw std::bad_alloc();
-        if (uintptr_t(b.data_) % NANOVDB_DATA_ALIGNMENT != 0) throw std::logic_error("misaligned NanoVDB buffer");
-        b.size_ = size;
-        return b;
-    }
-    uint8_t* data() const { return data_; }
-    uint64_t size() const { return size_; }
-    bool isEmpty() const { return !data_; }
-    void clear() { data_ = nullptr, size_ = 0; }  // the memory is the caller's
-
-private:
-    uint8_t* data_ = nullptr;
-    uint64_t size_ = 0;
-};
-
-// OpenVDB grid -> NanoVDB in a buffer of BufferT (statistics for majorants, no checksum):
-// NanoBuildT float or Fp16 for a float grid (as Cycles converts at Full and Half
-// precision), Vec3f for a vector grid.
-template <class NanoBuildT, class BufferT, class GridT>
-nanovdb::GridHandle<BufferT> to_nano(const GridT& grid, const BufferT& allocator) {
+// NanoVDB's own converter (OpenToNanoVDB), kept as the reference that vdb_to_nano is checked
+// against (check_vdb_to_nano): statistics for majorants, no checksum. NanoBuildT float or Fp16
+// for a float grid, Vec3f for a vector grid.
+template <class NanoBuildT, class GridT>
+nanovdb::GridHandle<nanovdb::HostBuffer> reference_nano(const GridT& grid) {
     using OpenBuildT = typename GridT::ValueType;
-    nanovdb::OpenToNanoVDB<OpenBuildT, NanoBuildT, nanovdb::AbsDiff, BufferT> convert;
-    // An empty tree has no statistics (and NanoVDB warns on stderr about one).
+    nanovdb::OpenToNanoVDB<OpenBuildT, NanoBuildT, nanovdb::AbsDiff, nanovdb::HostBuffer> convert;
     const nanovdb::StatsMode stats = grid.tree().hasActiveTiles() || grid.tree().activeLeafVoxelCount() > 0
                                          ? nanovdb::StatsMode::All
                                          : nanovdb::StatsMode::Disable;
-    return convert(grid, stats, nanovdb::ChecksumMode::Disable, 0, allocator);
+    return convert(grid, stats, nanovdb::ChecksumMode::Disable, 0);
 }
-template <class BufferT>
-nanovdb::GridHandle<BufferT> to_nano(const openvdb::FloatGrid& grid, Precision precision, const BufferT& allocator) {
-    return precision == Precision::Half ? to_nano<nanovdb::Fp16>(grid, allocator) : to_nano<float>(grid, allocator);
+nanovdb::GridHandle<nanovdb::HostBuffer> reference_nano(const openvdb::FloatGrid& grid, Precision precision) {
+    return precision == Precision::Half ? reference_nano<nanovdb::Fp16>(grid) : reference_nano<float>(grid);
 }
-template <class BufferT>
-nanovdb::GridHandle<BufferT> to_nano(const openvdb::Vec3SGrid& grid, Precision, const BufferT& allocator) {
-    return to_nano<nanovdb::Vec3f>(grid, allocator);
+nanovdb::GridHandle<nanovdb::HostBuffer> reference_nano(const openvdb::Vec3SGrid& grid, Precision) {
+    return reference_nano<nanovdb::Vec3f>(grid);
+}
+
+// The grid in NanoVDB form, in alloc's memory (vdb_to_nano.h); its size.
+uint64_t to_nano(openvdb::FloatGrid& grid, Precision precision, const std::function<void*(uint64_t)>& alloc,
+                 bool release_leaves) {
+    return precision == Precision::Half ? vdb_to_nano<nanovdb::Fp16>(grid, alloc, release_leaves)
+                                        : vdb_to_nano<float>(grid, alloc, release_leaves);
+}
+uint64_t to_nano(openvdb::Vec3SGrid& grid, Precision, const std::function<void*(uint64_t)>& alloc,
+                 bool release_leaves) {
+    return vdb_to_nano<nanovdb::Vec3f>(grid, alloc, release_leaves);
 }
 
 bool finite_value(float v) { return std::isfinite(v); }
@@ -192,8 +171,16 @@ void active_box(const TreeT& tree, int32_t lo[3], int32_t hi[3]) {
 
 }  // namespace
 
-VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::string& grid_name, Precision precision,
-                                       const std::function<void*(uint64_t bytes)>& alloc) {
+namespace {
+// One grid read and made ready for NanoVDB: a float or a Vec3s grid, cleaned (Nimbus' value
+// rules), with the header's fields but nano_bytes filled in.
+struct PreparedGrid {
+    VdbGridHeader h;
+    openvdb::FloatGrid::Ptr scalar;
+    openvdb::Vec3SGrid::Ptr vector;
+};
+
+PreparedGrid prepare_vdb_grid(const std::string& path, const std::string& grid_name, Precision precision) {
     init_openvdb();
     const std::string what = "grid '" + grid_name + "' in '" + path + "'";
     openvdb::GridBase::Ptr base;
@@ -254,7 +241,6 @@ VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::strin
     }
     const openvdb::math::Transform::Ptr xf = base->transform().copy();
     base.reset();  // a converted copy is all that is needed from here on
-    const std::function<void*(uint64_t)>* a = &alloc;
     // The same steps for a scalar and a vector grid.
     auto finish = [&](auto& grid, int components) {
         grid.setTransform(xf);
@@ -263,15 +249,48 @@ VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::strin
         active_box(grid.tree(), h.lo, h.hi);
         h.components = components;
         h.precision = components == 1 ? uint32_t(precision) : 0;
-        // NanoVDB's Fp16 encoder divides by a leaf's value range: a leaf of one value
-        // (uniform activity) becomes the tile it stands for first (the same lookups).
+        // A leaf of one value (uniform activity) becomes the tile it stands for (the same
+        // lookups): Fp16 has no range to quantise it over.
         if (components == 1 && precision == Precision::Half) openvdb::tools::prune(grid.tree());
-        auto handle = to_nano(grid, precision, CallerBuffer(a));
-        h.nano_bytes = handle.size();
     };
     if (scalar) finish(*scalar, 1);
     else finish(*vector, 3);
-    return h;
+    return PreparedGrid{h, scalar, vector};
+}
+}  // namespace
+
+VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::string& grid_name, Precision precision,
+                                       const std::function<void*(uint64_t bytes)>& alloc) {
+    PreparedGrid g = prepare_vdb_grid(path, grid_name, precision);
+    // The OpenVDB leaves are released as the NanoVDB grid is written: the reader never holds both whole.
+    g.h.nano_bytes = g.scalar ? to_nano(*g.scalar, precision, alloc, true) : to_nano(*g.vector, precision, alloc, true);
+    return g.h;
+}
+
+NanoConversionCheck check_vdb_to_nano(const std::string& path, const std::string& grid_name, Precision precision) {
+    PreparedGrid g = prepare_vdb_grid(path, grid_name, precision);
+    const auto ref = g.scalar ? reference_nano(*g.scalar, precision) : reference_nano(*g.vector, precision);
+    std::unique_ptr<void, void (*)(void*)> ours(nullptr, std::free);
+    const std::function<void*(uint64_t)> alloc = [&](uint64_t n) -> void* {
+        ours.reset(std::aligned_alloc(NANOVDB_DATA_ALIGNMENT, (n + NANOVDB_DATA_ALIGNMENT - 1) & ~uint64_t(NANOVDB_DATA_ALIGNMENT - 1)));
+        if (!ours) throw std::bad_alloc();
+        std::memset(ours.get(), 0xA5, n);  // not zero: bytes the converter leaves unwritten show
+        return ours.get();
+    };
+    NanoConversionCheck out;
+    out.reference_bytes = ref.size();
+    out.bytes = g.scalar ? to_nano(*g.scalar, precision, alloc, true) : to_nano(*g.vector, precision, alloc, true);
+    const auto* a = static_cast<const uint8_t*>(ours.get());
+    const auto* b = ref.data();
+    const uint64_t n = std::min(out.bytes, out.reference_bytes);
+    out.differing_bytes = std::max(out.bytes, out.reference_bytes) - n;
+    for (uint64_t i = 0; i < n; ++i)
+        if (a[i] != b[i]) {
+            if (out.first_difference < 0) out.first_difference = int64_t(i);
+            ++out.differing_bytes;
+        }
+    if (out.first_difference < 0 && out.bytes != out.reference_bytes) out.first_difference = int64_t(n);
+    return out;
 }
 
 void read_grid_into(int fd, const std::string& path, const std::string& grid_name, Precision precision) {
@@ -349,8 +368,7 @@ GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3]
             page = std::make_shared<PageBytes>(size_t(n));
             return page->writable();
         };
-        auto handle = to_nano(grid, precision, CallerBuffer(&alloc));
-        h.nano_bytes = handle.size();
+        h.nano_bytes = to_nano(grid, precision, alloc, true);
         bytes = std::move(page);
     };
     if (components == 1) {

@@ -70,6 +70,15 @@ constexpr uint32_t kVdbHeaderMagic = 0x4e564748;  // "NVGH"
 VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::string& grid_name, Precision precision,
                                        const std::function<void*(uint64_t bytes)>& alloc);
 
+// Nimbus' converter (vdb_to_nano.h) against NanoVDB's own (OpenToNanoVDB) on one grid of a
+// trusted file, read in this process: the two grids' sizes and how many bytes differ
+// (first_difference -1: none).
+struct NanoConversionCheck {
+    uint64_t bytes = 0, reference_bytes = 0, differing_bytes = 0;
+    int64_t first_difference = -1;
+};
+NanoConversionCheck check_vdb_to_nano(const std::string& path, const std::string& grid_name, Precision precision);
+
 // The Grid over a NanoVDB buffer a reader produced (vdb_loader.cpp): checks the buffer
 // (magic, version, float, Fp16 or Vec3f as `header` says, sizes within `bytes`) and throws
 // std::runtime_error("<what>: ...") if it is not a grid the header describes.

@@ -1,5 +1,6 @@
 """Reading VDB files with OpenVDB: round trips, active tiles, bad files."""
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -204,3 +205,44 @@ def test_large_grids_sit_on_huge_pages_where_the_kernel_grants_them(core, tmp_pa
     ijk = np.array([[5, 7, 9], [100, 50, 60], [127, 95, 95]], np.float32)
     if source == "file":
         np.testing.assert_array_equal(core.native.lookup(desc, 0, ijk), a[tuple(ijk.astype(int).T)])
+
+
+def _converter_cases(core, tmp_path):
+    """(file, grid) pairs covering what the OpenVDB -> NanoVDB conversion meets: leaves of
+    varied values, active tiles in lower and upper internal nodes (a 160^3 constant block holds
+    a whole 128^3 upper-node entry), a leaf of one value with mixed activity (NaN voxels set
+    to 0 beside inactive zeros), a vector grid with tiles, an int32 grid, an empty grid, and
+    the shipped scenes' grids."""
+    rng = np.random.default_rng(5)
+    a = np.zeros((200, 170, 180), np.float32)
+    a[:160, :160, :160] = 0.75
+    a[170:190, 3:40, 100:171] = rng.random((20, 37, 71)).astype(np.float32) + 0.01
+    a[192:196, 160:168, 0:8] = np.nan
+    v = np.zeros((40, 40, 40, 3), np.float32)
+    v[:16, :16, :16] = (0.25, 0.5, 1.0)
+    v[20:30, 5:9, 30:39] = rng.random((10, 4, 9, 3))
+    p = tmp_path / "conv.vdb"
+    core.native.write_vdb(str(p), {"density": a, "empty": np.zeros_like(a)}, np.diag([0.01, 0.02, 0.01, 1.0]))
+    pv = tmp_path / "vec.vdb"
+    core.native.write_vdb(str(pv), {"color": v}, np.eye(4))
+    ints = np.zeros((24, 8, 8), np.int32)
+    ints[2:20, 2:6, 2:6] = 3
+    pi = tmp_path / "int.vdb"
+    core.native.write_vdb(str(pi), {"density": ints.view(np.float32)}, np.eye(4))
+    pi.write_bytes(pi.read_bytes().replace(b"Tree_float_5_4_3", b"Tree_int32_5_4_3"))
+    cases = [(p, "density"), (p, "empty"), (pv, "color"), (pi, "density")]
+    shipped = Path(__file__).resolve().parents[2] / "blender_scenes" / "generated"
+    cases += [(f, g["name"]) for f in sorted(shipped.glob("*.vdb")) for g in core.native.list_grids(str(f))]
+    return cases
+
+
+@pytest.mark.parametrize("precision", ["full", "half"])
+def test_nanovdb_conversion_is_nanovdbs_own_byte_for_byte(core, tmp_path, precision):
+    # Nimbus writes NanoVDB leaf by leaf, freeing the OpenVDB leaves as it goes (the reader's
+    # peak memory); the result must be the grid NanoVDB's own converter makes, every byte.
+    cases = _converter_cases(core, tmp_path)
+    assert len(cases) >= 8
+    for path, grid in cases:
+        r = core.native.vdb_to_nano_check(str(path), grid, precision)
+        assert r["bytes"] == r["reference_bytes"] > 0, (path.name, grid, r)
+        assert r["differing_bytes"] == 0 and r["first_difference"] == -1, (path.name, grid, r)
