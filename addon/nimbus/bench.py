@@ -1010,9 +1010,12 @@ def targets(results):
                   f"{_fmt(setup)} s against {c['render_call_seconds']:.2f} s)",
                   None if setup is None else setup <= c["render_call_seconds"]))
         uc = sc["probe"]["unit_costs"]
-        v = uc.get("lookup_track_ns")
-        t.append((f"Production cloud: a lookup inside a render (at a tracker's tentative collisions along its rays) "
-                  f"<= {RAY_LOOKUP_NS_TARGET:g} ns (measured {_fmt(v, '.1f')} ns; at random points "
+        # Inside a render: the tracker's own lookups from the camera in the render's pixel order
+        # (an older core has only the walks from random points).
+        v = uc.get("lookup_render_ns") or uc.get("lookup_track_ns")
+        t.append((f"Production cloud: a lookup inside a render (at a tracker's tentative collisions along its rays, "
+                  f"paths from the camera in render order) <= {RAY_LOOKUP_NS_TARGET:g} ns (measured {_fmt(v, '.1f')} "
+                  f"ns; walks from random points {_fmt(uc.get('lookup_track_ns'), '.1f')} ns; at random points "
                   f"{uc['lookup_ns']:.1f} ns; along rays at one-voxel steps {_fmt(uc.get('lookup_ray_ns'), '.1f')} ns)",
                   None if v is None else v <= RAY_LOOKUP_NS_TARGET))
     if results.get("cancel"):
@@ -1124,7 +1127,9 @@ def scale_report(sc, base):
          "| | Nimbus (auto) | Cycles |", "|---|---|---|",
          f"| peak RSS, the process tree (the largest of the rows below) | {gb(n['peak_rss'])} | {gb(c['peak_rss'])} |",
          f"| peak RSS, the renderer's own process | {gb(n['self_max_rss'])} | {gb(c['self_max_rss'])} |",
-         f"| peak RSS, the largest of its child processes (Nimbus: the VDB reader among them) | {gb(n['children_max_rss'])} | "
+         f"| peak RSS, the largest of its child processes (getrusage; Nimbus: the VDB reader among them, which "
+         f"posix_spawn starts inside the parent's memory, so this counts the parent's size at the spawn too) | "
+         f"{gb(n['children_max_rss'])} | "
          f"{gb(c['children_max_rss'])} |",
          f"| peak of the tree's summed RSS, sampled every 20 ms | {gb(n['tree_peak_rss_sampled'])} | "
          f"{gb(c['tree_peak_rss_sampled'])} |",
@@ -1148,8 +1153,10 @@ def scale_report(sc, base):
          f"{_fmt(d['lookups_per_real_collision'])}. Loading took {pr['load_seconds']:.2f} s, rendering "
          f"{pr['render_seconds']:.2f} s.", "",
          f"Unit costs on this grid (`unit_costs`, one thread): a lookup at random points (out of cache, the worst "
-         f"case) {uc['lookup_ns']:.1f} ns; at the tentative collisions of delta-tracked random walks, read in "
-         f"their order with one reader per ray (as the tracker meets them) {_fmt(uc.get('lookup_track_ns'), '.1f')} "
+         f"case) {uc['lookup_ns']:.1f} ns; at the tentative collisions of delta-tracked walks with their sun "
+         f"shadow rays, read in their order with one reader per ray (as the tracker meets them): from the "
+         f"camera, a path per pixel in the render's tile order, {_fmt(uc.get('lookup_render_ns'), '.1f')} ns "
+         f"({uc.get('render_lookups', 0):,} lookups), from random points {_fmt(uc.get('lookup_track_ns'), '.1f')} "
          f"ns; along random rays at one-voxel steps {_fmt(uc.get('lookup_ray_ns'), '.1f')} ns; a cell step "
          f"{_fmt(uc.get('visit_ns'), '.1f')} ns (the marginal cost of a cell without an event; setting up a walker "
          f"for a ray adds {_fmt(uc.get('ray_setup_ns'), '.1f')} ns per ray).", ""]

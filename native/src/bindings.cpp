@@ -308,6 +308,8 @@ py::dict py_unit_costs(py::handle scene_dict, int n, uint64_t seed) {
     d["lookup_ray_ns"] = c.lookup_ray_ns;
     d["lookup_track_ns"] = c.lookup_track_ns;
     d["track_lookups"] = c.track_lookups;
+    d["lookup_render_ns"] = c.lookup_render_ns;
+    d["render_lookups"] = c.render_lookups;
     d["ray_setup_ns"] = c.ray_setup_ns;
     d["visits_measured"] = c.visits;
     return d;

@@ -1,5 +1,6 @@
 #include "probes.h"
 #include "integrator.h"
+#include "phase.h"
 #include <algorithm>
 #include <chrono>
 #include <stdexcept>
@@ -103,55 +104,94 @@ UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed) {
         }
         out.lookup_ray_ns = ns / double(std::max<uint64_t>(1, count));
     }
-    {
-        // As the tracker meets them: the tentative collisions of delta-tracked random walks
-        // (from random points, up to 8 real collisions each, the majorant walker's bounds),
-        // recorded untimed, then read again in order with one reader per ray, timed.
+    // As the tracker meets them: the tentative collisions of delta-tracked walks (up to 8 real
+    // collisions each, the majorant walker's bounds; HG scattering with the volume's g), and
+    // with a sun, the tentative collisions of each real collision's ratio-tracked shadow ray,
+    // recorded untimed, then read again in order with one reader per ray, timed.
+    const float sig = v.coeff.sigma_t.max();
+    const bool shadows = !scene.suns.empty();
+    const Vec3 to_sun = shadows ? v.world_to_index.vector(scene.suns[0].to_light) : Vec3(0.0f, 0.0f, 0.0f);
+    struct Recorded {
         std::vector<Vec3> pts;
         std::vector<uint32_t> ray_end;  // end of each ray's points in pts
-        pts.reserve(size_t(n));
+    };
+    // p in the volume's index space, dw a unit world direction (t in world units).
+    auto track = [&](Recorded& rec, size_t cap, Vec3 p, Vec3 dw, float tmin, float tmax, Stats& st) {
         VolumeReader rd(v);
-        const float sig = v.coeff.sigma_t.max();
-        Stats st;
-        for (int tries = 0; int(pts.size()) < n && tries < 64 * n; ++tries) {
-            Vec3 p = random_point();
-            for (int bounce = 0; bounce < 8 && int(pts.size()) < n; ++bounce) {
-                const Vec3 dw = normalize(Vec3(rng.uniform() - 0.5f, rng.uniform() - 0.5f, rng.uniform() - 0.5f));
-                const Vec3 d = v.world_to_index.vector(dw);
-                MajorantWalker w(v.maj(), p, d, 0.0f, 1e30f);
-                float t0, t1;
-                DensityBounds b;
-                double depth = -std::log(1.0 - double(rng.uniform()));
-                bool real = false;
-                const size_t first = pts.size();
-                while (!real && w.next(t0, t1, b, st)) {
-                    const double mu = double(sig) * b.dmax;
-                    if (!(mu > 0)) continue;
-                    double t = t0 + depth / mu;
-                    for (; t < t1 && int(pts.size()) < n; t += -std::log(1.0 - double(rng.uniform())) / mu) {
-                        const Vec3 q = p + d * float(t);
-                        pts.push_back(q);
-                        if (rng.uniform() * b.dmax < rd.density(q)) {
-                            real = true, p = q;
-                            break;
-                        }
+        // Tentative collisions of p + t d on [t0, t1) until the first real one (ratio: none is
+        // real; all are recorded); true and p at the real collision if one was found.
+        auto walk = [&](Vec3& q0, Vec3 d, float a, float b, bool ratio) {
+            MajorantWalker w(v.maj(), q0, d, a, b);
+            float t0, t1;
+            DensityBounds bd;
+            double depth = -std::log(1.0 - double(rng.uniform()));
+            const size_t first = rec.pts.size();
+            bool real = false;
+            while (!real && rec.pts.size() < cap && w.next(t0, t1, bd, st)) {
+                const double mu = double(sig) * bd.dmax;
+                if (!(mu > 0)) continue;
+                double t = t0 + depth / mu;
+                for (; t < t1 && rec.pts.size() < cap; t += -std::log(1.0 - double(rng.uniform())) / mu) {
+                    const Vec3 q = q0 + d * float(t);
+                    rec.pts.push_back(q);
+                    if (!ratio && rng.uniform() * bd.dmax < rd.density(q)) {
+                        real = true, q0 = q;
+                        break;
                     }
-                    depth = (t - t1) * mu;
                 }
-                if (pts.size() > first) ray_end.push_back(uint32_t(pts.size()));
-                if (!real) break;
+                depth = (t - t1) * mu;
             }
-        }
-        if (!pts.empty()) {
-            auto t0 = clock::now();
-            size_t k = 0;
-            for (uint32_t e : ray_end) {
-                VolumeReader r(v);
-                for (; k < e; ++k) acc += r.density(pts[k]);
+            if (rec.pts.size() > first) rec.ray_end.push_back(uint32_t(rec.pts.size()));
+            return real;
+        };
+        Vec3 d = v.world_to_index.vector(dw);
+        for (int bounce = 0; bounce < 8 && rec.pts.size() < cap; ++bounce) {
+            if (!walk(p, d, bounce ? 0.0f : tmin, bounce ? 1e30f : tmax, false)) break;
+            if (shadows) {
+                Vec3 q = p;
+                walk(q, to_sun, 0.0f, 1e30f, true);
             }
-            out.lookup_track_ns = std::chrono::duration<double, std::nano>(clock::now() - t0).count() / double(pts.size());
-            out.track_lookups = pts.size();
+            dw = hg_sample(dw, v.coeff.g, rng.uniform(), rng.uniform());
+            d = v.world_to_index.vector(dw);
         }
+    };
+    auto replay = [&](const Recorded& rec) {
+        auto t0 = clock::now();
+        size_t k = 0;
+        for (uint32_t e : rec.ray_end) {
+            VolumeReader r(v);
+            for (; k < e; ++k) acc += r.density(rec.pts[k]);
+        }
+        return std::chrono::duration<double, std::nano>(clock::now() - t0).count() / double(std::max<size_t>(1, rec.pts.size()));
+    };
+    {
+        // From uniformly random points in the box: no two walks near each other (the worst case).
+        Recorded rec;
+        rec.pts.reserve(size_t(n));
+        Stats st;
+        for (int tries = 0; int(rec.pts.size()) < n && tries < 64 * n; ++tries) {
+            const Vec3 dw = normalize(Vec3(rng.uniform() - 0.5f, rng.uniform() - 0.5f, rng.uniform() - 0.5f));
+            track(rec, size_t(n), random_point(), dw, 0.0f, 1e30f, st);
+        }
+        if (!rec.pts.empty()) out.lookup_track_ns = replay(rec), out.track_lookups = rec.pts.size();
+    }
+    if (scene.camera.width > 0 && scene.camera.height > 0 && !scene.camera.degenerate_frame()) {
+        // From the camera, one path per pixel at the pixel's centre, pixels in the render's
+        // order (tiles of tile_size, rows within a tile): neighbouring paths meet the same
+        // leaves, as in a render.
+        const Camera& cam = scene.camera;
+        const int ts = std::max(8, scene.settings.tile_size);
+        Recorded rec;
+        Stats st;
+        for (int ty = 0; ty < cam.height && int(rec.pts.size()) < n; ty += ts)
+            for (int tx = 0; tx < cam.width && int(rec.pts.size()) < n; tx += ts)
+                for (int y = ty; y < std::min(cam.height, ty + ts); ++y)
+                    for (int x = tx; x < std::min(cam.width, tx + ts); ++x) {
+                        float tmin, tmax;
+                        const Ray r = cam.generate((x + 0.5f) / cam.width, (y + 0.5f) / cam.height, tmin, tmax);
+                        track(rec, size_t(n), v.world_to_index.point(r.o), r.d, tmin, tmax, st);
+                    }
+        if (!rec.pts.empty()) out.lookup_render_ns = replay(rec), out.render_lookups = rec.pts.size();
     }
     sink = acc;
     (void)sink;

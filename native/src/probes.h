@@ -28,12 +28,14 @@ void sample_environment(const Scene& scene, int n, uint64_t seed, float* dir, fl
 struct UnitCosts {
     double lookup_ns = 0, visit_ns = 0;
     double lookup_ray_ns = 0;    // lookups along random rays at steps of about one voxel
-    double lookup_track_ns = 0;  // lookups at the tentative collisions of delta-tracked walks
+    double lookup_track_ns = 0;  // lookups at the tentative collisions of delta-tracked walks from random points
+    double lookup_render_ns = 0; // the same from the camera, a path per pixel in the render's order (0: no camera)
     double ray_setup_ns = 0;     // setting up a majorant walker for a ray
-    uint64_t visits = 0, track_lookups = 0;
+    uint64_t visits = 0, track_lookups = 0, render_lookups = 0;
 };
 // Nanoseconds per density lookup at uniformly random points in volume 0's active box,
-// along random rays through it and at a tracker's tentative collisions, per majorant
+// along random rays through it and at a tracker's tentative collisions (from random points,
+// and from the scene's camera in the render's pixel order), per majorant
 // cell step along random lines (the marginal cost: walker set-up is measured apart),
 // and per walker set-up (single thread).
 UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed);

@@ -78,7 +78,9 @@ def test_quick_benchmark(tmp_path):
         assert 0 < e["setup_seconds"] <= e["render_call_seconds"] <= e["process_wall_seconds"]
         assert 0 < e["first_tile_seconds"] <= e["render_call_seconds"]
     assert sc["nimbus"]["stats"]["lookups"] > 0 and sc["delta"]["real_collisions"] > 0
-    assert sc["probe"]["unit_costs"]["lookup_ns"] > 0 and sc["probe"]["unit_costs"]["lookup_track_ns"] > 0
+    uc = sc["probe"]["unit_costs"]
+    assert uc["lookup_ns"] > 0 and uc["lookup_track_ns"] > 0
+    assert uc["lookup_render_ns"] > 0 and uc["render_lookups"] > 0  # the camera's paths meet the cloud
     assert "## Scale: a production-size cloud" in report
     # The Farm section (issue 13): both runs rendered every range; a multi-frame job ships each file once
     fm = results["farm"]
@@ -92,7 +94,8 @@ def test_quick_benchmark(tmp_path):
     assert "## First render" in report and "First render: `python3 build.py render`" in report
     for text in ("Production cloud: Nimbus peak RSS <= Cycles'", "Production cloud: set-up (load + build)",
                  "Production cloud: native volume memory", "Delta, production cloud: lookups per shadow ray",
-                 "a lookup inside a render (at a tracker's tentative collisions along its rays) <= 40 ns"):
+                 "a lookup inside a render (at a tracker's tentative collisions along its rays, paths from the "
+                 "camera in render order) <= 40 ns"):
         assert text in report, text
 
 
