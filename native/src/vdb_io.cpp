@@ -173,7 +173,7 @@ void active_box(const TreeT& tree, int32_t lo[3], int32_t hi[3]) {
 
 namespace {
 // One grid read and made ready for NanoVDB: a float or a Vec3s grid, cleaned (Nimbus' value
-// rules), with the header's fields but nano_bytes filled in.
+// rules), with every header field but nano_bytes filled in.
 struct PreparedGrid {
     VdbGridHeader h;
     openvdb::FloatGrid::Ptr scalar;
