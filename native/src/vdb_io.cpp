@@ -63,15 +63,12 @@ nanovdb::GridHandle<nanovdb::HostBuffer> reference_nano(const openvdb::Vec3SGrid
     return reference_nano<nanovdb::Vec3f>(grid);
 }
 
-// The grid in NanoVDB form, in alloc's memory (vdb_to_nano.h); its size.
-uint64_t to_nano(openvdb::FloatGrid& grid, Precision precision, const std::function<void*(uint64_t)>& alloc,
-                 bool release_leaves) {
-    return precision == Precision::Half ? vdb_to_nano<nanovdb::Fp16>(grid, alloc, release_leaves)
-                                        : vdb_to_nano<float>(grid, alloc, release_leaves);
+// The grid in NanoVDB form, in alloc's memory (vdb_to_nano.h: the grid's leaves are spent); its size.
+uint64_t to_nano(openvdb::FloatGrid& grid, Precision precision, const std::function<void*(uint64_t)>& alloc) {
+    return precision == Precision::Half ? vdb_to_nano<nanovdb::Fp16>(grid, alloc) : vdb_to_nano<float>(grid, alloc);
 }
-uint64_t to_nano(openvdb::Vec3SGrid& grid, Precision, const std::function<void*(uint64_t)>& alloc,
-                 bool release_leaves) {
-    return vdb_to_nano<nanovdb::Vec3f>(grid, alloc, release_leaves);
+uint64_t to_nano(openvdb::Vec3SGrid& grid, Precision, const std::function<void*(uint64_t)>& alloc) {
+    return vdb_to_nano<nanovdb::Vec3f>(grid, alloc);
 }
 
 bool finite_value(float v) { return std::isfinite(v); }
@@ -263,7 +260,7 @@ VdbGridHeader read_vdb_grid_in_process(const std::string& path, const std::strin
                                        const std::function<void*(uint64_t bytes)>& alloc) {
     PreparedGrid g = prepare_vdb_grid(path, grid_name, precision);
     // The OpenVDB leaves are released as the NanoVDB grid is written: the reader never holds both whole.
-    g.h.nano_bytes = g.scalar ? to_nano(*g.scalar, precision, alloc, true) : to_nano(*g.vector, precision, alloc, true);
+    g.h.nano_bytes = g.scalar ? to_nano(*g.scalar, precision, alloc) : to_nano(*g.vector, precision, alloc);
     return g.h;
 }
 
@@ -279,7 +276,7 @@ NanoConversionCheck check_vdb_to_nano(const std::string& path, const std::string
     };
     NanoConversionCheck out;
     out.reference_bytes = ref.size();
-    out.bytes = g.scalar ? to_nano(*g.scalar, precision, alloc, true) : to_nano(*g.vector, precision, alloc, true);
+    out.bytes = g.scalar ? to_nano(*g.scalar, precision, alloc) : to_nano(*g.vector, precision, alloc);
     const auto* a = static_cast<const uint8_t*>(ours.get());
     const auto* b = ref.data();
     const uint64_t n = std::min(out.bytes, out.reference_bytes);
@@ -368,7 +365,7 @@ GridPtr grid_from_dense(const std::string& name, const int lo[3], const int n[3]
             page = std::make_shared<PageBytes>(size_t(n));
             return page->writable();
         };
-        h.nano_bytes = to_nano(grid, precision, alloc, true);
+        h.nano_bytes = to_nano(grid, precision, alloc);
         bytes = std::move(page);
     };
     if (components == 1) {

@@ -29,11 +29,11 @@ namespace nimbus {
 
 // Writes grid's NanoVDB form (NanoBuildT: float or nanovdb::Fp16 from a float grid, nanovdb::Vec3f
 // from a Vec3s grid) into alloc(bytes) (32-byte aligned, at least bytes; it may throw) and returns
-// its size. With release_leaves, every leaf of `grid` has no values afterwards (its topology
-// stays): the grid is spent. Fp16 leaves quantise each leaf over its [min, max] with 16 bits,
+// its size. Every leaf of `grid` has no values afterwards (its topology stays): the grid is
+// spent. Fp16 leaves quantise each leaf over its [min, max] with 16 bits,
 // rounded to nearest; a leaf of one value stores it exactly.
 template <class NanoBuildT, class OpenGridT>
-uint64_t vdb_to_nano(OpenGridT& grid, const std::function<void*(uint64_t)>& alloc, bool release_leaves) {
+uint64_t vdb_to_nano(OpenGridT& grid, const std::function<void*(uint64_t)>& alloc) {
     using OpenTreeT = typename OpenGridT::TreeType;
     using OpenRootT = typename OpenTreeT::RootNodeType;
     using OpenUpperT = typename OpenRootT::ChildNodeType;
@@ -134,13 +134,12 @@ uint64_t vdb_to_nano(OpenGridT& grid, const std::function<void*(uint64_t)>& allo
         tbb::parallel_for(tbb::blocked_range<size_t>(s, e, 64), [&](const tbb::blocked_range<size_t>& r) {
             for (size_t i = r.begin(); i != r.end(); ++i) {
                 write_leaf(i);
-                if (release_leaves) {  // the leaf keeps its masks and origin; its values go with `gone`
-                    typename OpenLeafT::Buffer gone(openvdb::PartialCreate(), OpenValueT{});
-                    leaves[i]->swap(gone);
-                }
+                // The leaf keeps its masks and origin; its values go with `gone`.
+                typename OpenLeafT::Buffer gone(openvdb::PartialCreate(), OpenValueT{});
+                leaves[i]->swap(gone);
             }
         });
-        if (release_leaves) malloc_trim(0);
+        malloc_trim(0);
     }
 
     // The root: every entry of the table, children in order.
