@@ -1,6 +1,7 @@
 #include "probes.h"
 #include "integrator.h"
 #include "phase.h"
+#include "session.h"
 #include <algorithm>
 #include <chrono>
 #include <stdexcept>
@@ -177,20 +178,20 @@ UnitCosts unit_costs(const Scene& scene, int n, uint64_t seed) {
     }
     if (scene.camera.width > 0 && scene.camera.height > 0 && !scene.camera.degenerate_frame()) {
         // From the camera, one path per pixel at the pixel's centre, pixels in the render's
-        // order (tiles of tile_size, rows within a tile): neighbouring paths meet the same
-        // leaves, as in a render.
+        // order (its tiles, rows within a tile): neighbouring paths meet the same leaves, as
+        // in a render.
         const Camera& cam = scene.camera;
-        const int ts = std::max(8, scene.settings.tile_size);
         Recorded rec;
         Stats st;
-        for (int ty = 0; ty < cam.height && int(rec.pts.size()) < n; ty += ts)
-            for (int tx = 0; tx < cam.width && int(rec.pts.size()) < n; tx += ts)
-                for (int y = ty; y < std::min(cam.height, ty + ts); ++y)
-                    for (int x = tx; x < std::min(cam.width, tx + ts); ++x) {
-                        float tmin, tmax;
-                        const Ray r = cam.generate((x + 0.5f) / cam.width, (y + 0.5f) / cam.height, tmin, tmax);
-                        track(rec, size_t(n), v.world_to_index.point(r.o), r.d, tmin, tmax, st);
-                    }
+        for (const Tile& tl : render_tiles(cam, scene.settings.tile_size)) {
+            if (int(rec.pts.size()) >= n) break;
+            for (int y = tl.y; y < tl.y + tl.h; ++y)
+                for (int x = tl.x; x < tl.x + tl.w; ++x) {
+                    float tmin, tmax;
+                    const Ray r = cam.generate((x + 0.5f) / cam.width, (y + 0.5f) / cam.height, tmin, tmax);
+                    track(rec, size_t(n), v.world_to_index.point(r.o), r.d, tmin, tmax, st);
+                }
+        }
         if (!rec.pts.empty()) out.lookup_render_ns = replay(rec), out.render_lookups = rec.pts.size();
     }
     sink = acc;

@@ -19,12 +19,17 @@ void add_coverage(CryptoSlot* slots, int32_t object, float weight) {
     if (weight > slots[smallest].weight) slots[smallest] = {object, weight};
 }
 
+std::vector<Tile> render_tiles(const Camera& cam, int tile_size) {
+    const int ts = std::max(8, tile_size);
+    std::vector<Tile> tiles;
+    for (int y = 0; y < cam.height; y += ts)
+        for (int x = 0; x < cam.width; x += ts) tiles.push_back({x, y, std::min(ts, cam.width - x), std::min(ts, cam.height - y)});
+    return tiles;
+}
+
 Session::Session(std::shared_ptr<const Scene> scene) : scene_(std::move(scene)) {
     const Camera& cam = scene_->camera;
-    int ts = std::max(8, scene_->settings.tile_size);
-    for (int y = 0; y < cam.height; y += ts)
-        for (int x = 0; x < cam.width; x += ts)
-            tiles_.push_back({x, y, std::min(ts, cam.width - x), std::min(ts, cam.height - y)});
+    tiles_ = render_tiles(cam, scene_->settings.tile_size);
     passes_ = scene_->settings.denoising_passes ? kPassCount : scene_->settings.light_passes ? kLightPassCount : 1;
     accum_.assign(size_t(cam.width) * cam.height * 3 * passes_, 0.0f);
     lookups_.assign(size_t(cam.width) * cam.height, 0.0f);

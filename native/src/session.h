@@ -17,6 +17,9 @@ namespace nimbus {
 struct Tile {
     int x, y, w, h;  // pixel rectangle; y counts from the top row
 };
+// The tiles of a render, in the order its workers take them (rows of tiles from the top;
+// edges no smaller than 8 pixels).
+std::vector<Tile> render_tiles(const Camera& cam, int tile_size);
 
 // Cryptomatte's coverage of one pixel: the weight summed per volume description, in a few
 // slots (Cryptomatte keeps the top ranks only; past kCryptoSlots objects in one pixel, a new
