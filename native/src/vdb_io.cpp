@@ -431,7 +431,10 @@ void write_vdb(const std::string& path, const std::vector<std::string>& names,
         // Arrays arrive C-ordered as [x][y][z]: z fastest, which OpenVDB calls LayoutZYX.
         openvdb::tools::Dense<const float, openvdb::tools::LayoutZYX> dense(box, arrays[g]);
         auto grid = openvdb::FloatGrid::create(0.0f);
-        openvdb::tools::copyFromDense(dense, *grid, tolerance);
+        // Serial: on the caller's thread, in its floating-point mode. TBB's workers may carry
+        // flush-to-zero / denormals-are-zero from an Embree BVH build (mesh domains) earlier in
+        // the process, which would turn denormal voxels into background.
+        openvdb::tools::copyFromDense(dense, *grid, tolerance, /*serial=*/true);
         // copyFromDense drops NaN (it compares unequal to everything); keep the file faithful.
         auto acc = grid->getAccessor();
         const size_t count = size_t(dims[0]) * dims[1] * dims[2];

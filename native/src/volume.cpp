@@ -123,9 +123,21 @@ std::atomic<uint64_t> g_structure_builds{0};
 // Structures alive anywhere in the process (weakly held), so that a scene built again after
 // an edit (a material, a light, another frame) finds those its grids already have. The key
 // fully determines the structure, so a structure found here is the one a build would make.
+// The key names its grid by address: each entry also holds the grid weakly and is alive
+// only while both are, so that a new grid at a freed grid's address can never find a
+// structure that outlived the grid it was built for.
 struct SharedStructures {
+    struct Entry {
+        std::weak_ptr<const Majorants> structure;
+        std::weak_ptr<const Grid> grid;  // (empty for a box)
+        bool boxed = false;
+        std::shared_ptr<const Majorants> lock() const {
+            return boxed || !grid.expired() ? structure.lock() : nullptr;
+        }
+        bool dead() const { return structure.expired() || (!boxed && grid.expired()); }
+    };
     std::mutex mutex;
-    std::map<MajorantCache::Key, std::weak_ptr<const Majorants>> alive;
+    std::map<MajorantCache::Key, Entry> alive;
 };
 SharedStructures& shared_structures() {
     static SharedStructures* s = new SharedStructures;  // never destroyed: scenes may outlive statics
@@ -193,8 +205,8 @@ void finalize_volume(Volume& v, const Affine& index_to_world, int max_depth, flo
             g_structure_builds.fetch_add(1, std::memory_order_relaxed);
             std::lock_guard<std::mutex> lock(shared.mutex);
             for (auto e = shared.alive.begin(); e != shared.alive.end();)  // forget the dead
-                e = e->second.expired() ? shared.alive.erase(e) : std::next(e);
-            shared.alive[key] = v.majorants;
+                e = e->second.dead() ? shared.alive.erase(e) : std::next(e);
+            shared.alive[key] = SharedStructures::Entry{v.majorants, v.grid, !v.grid};
         }
         cache.built[key] = v.majorants;
     }

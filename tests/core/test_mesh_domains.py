@@ -248,3 +248,15 @@ def test_flat_mesh_is_an_error_of_its_volume(core):
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
     sess = core.Session(scene([{"name": "sheet", "mesh": {"vertices": v, "triangles": [[0, 1, 2]]}}]))
     assert any("sheet" in e and "flat" in e for e in sess.errors), sess.errors
+
+
+def test_vdb_writes_keep_denormal_voxels_after_a_mesh_domain(core, tmp_path):
+    # Embree's BVH builds leave flush-to-zero / denormals-are-zero on TBB's workers: a VDB
+    # written afterwards in the same process must still hold its denormal voxels.
+    cube = box_mesh((-1, -1, -1), (1, 1, 1))
+    core.Session(scene([{"name": "cube", "mesh": {"vertices": cube[0], "triangles": cube[1]}}]))
+    a = np.zeros((8, 8, 8), np.float32)
+    a[2:6, 2:6, 2:6] = np.float32(1e-44)  # denormal
+    p = tmp_path / "d.vdb"
+    core.native.write_vdb(str(p), {"density": a}, np.eye(4))
+    assert core.native.list_grids(str(p))[0]["active_voxels"] == 64
