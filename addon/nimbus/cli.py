@@ -167,8 +167,8 @@ def build_parser():
                    help="cost of a majorant cell step in lookups, for the choice of cell size (default: the "
                         "scene's, 0.25 in new scenes; smaller: finer cells)")
     p.add_argument("--majorant-thinning", action=argparse.BooleanOptionalAction,
-                   help="also keep finer majorant cells where they pay, thinning the walked cells' tentative "
-                        "collisions by their bounds (default: the scene's, off in new scenes)")
+                   help="also keep finer majorant cells where they pay, thinning free paths' tentative "
+                        "collisions by their bounds (default: the scene's, on in new scenes)")
     p.add_argument("--majorant-scale", type=ranged(float, *LIMITS["majorant_scale"]),
                    help="multiply majorants (< 1: non-bounding; default: the scene's, 1 in new scenes)")
     p.add_argument("--step", type=ranged(float, *LIMITS["step"], "voxels"),

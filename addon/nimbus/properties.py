@@ -114,9 +114,9 @@ class NimbusRenderSettings(bpy.types.PropertyGroup):
                                      "grid lookups, for the choice of cell size (smaller: finer cells)",
                                      default=0.25, min=LIMITS["octree_visit_cost"][0],
                                      max=LIMITS["octree_visit_cost"][1])
-    majorant_thinning: BoolProperty(name="Majorant Thinning", default=False,
-                                    description="Also keep finer majorant cells where they pay: tentative collisions "
-                                    "of the walked cells are thinned by the finer bounds at their points (fewer grid "
+    majorant_thinning: BoolProperty(name="Majorant Thinning", default=True,
+                                    description="Also keep finer majorant cells where they pay: free paths' tentative "
+                                    "collisions drawn with the walked cells are thinned by the finer bounds at their points (fewer grid "
                                     "lookups, the same estimators)")
     majorant_scale: FloatProperty(name="Majorant Scale", description="Multiplies every majorant; below 1 they "
                                   "no longer bound the medium (for stability studies)", default=1.0,

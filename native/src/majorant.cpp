@@ -175,6 +175,7 @@ struct Candidate {
     // cell's volume inside the data box. Tile interiors are left out: the same for every
     // candidate.
     double s_max = 0, s_ctl = 0;
+    double s_inexact = 0;  // V max over the cells that are not of one value (dmin < dmax)
     double stored_blocks = 0, stored_supers = 0, supers = 0, volume = 0;
     double v_blocks = 0, v_supers = 0;  // volume of the stored blocks / supers inside the data box
     double cost_max = 0, cost_ctl = 0, bytes = 0;  // modelled cost without and with a control
@@ -343,10 +344,10 @@ void TreeSource<BuildT>::analyze(int g, std::vector<Candidate>& cands, const Bui
     std::vector<DensityBounds> r8_extra(extra_.size());
     const int nlev = ilog2(8 / g) + 1;  // levels g, 2g, ..., 8
     std::mutex mutex;
-    std::vector<double> s_max(nlev, 0.0), s_ctl(nlev, 0.0);
+    std::vector<double> s_max(nlev, 0.0), s_ctl(nlev, 0.0), s_inx(nlev, 0.0);
     parallel_for(nreg, 256, progress, [&](size_t b, size_t e) {
         Acc acc = accessor();
-        std::vector<double> lmax(nlev, 0.0), lctl(nlev, 0.0);
+        std::vector<double> lmax(nlev, 0.0), lctl(nlev, 0.0), linx(nlev, 0.0);
         float v[9][9][9];
         DensityBounds c0[512], c1[512];
         for (size_t i = b; i < e; ++i) {
@@ -361,6 +362,7 @@ void TreeSource<BuildT>::analyze(int g, std::vector<Candidate>& cands, const Bui
                 for (int k = 0; k < n * n * n; ++k) {
                     const double vol = ov[0][k / (n * n)] * ov[1][(k / n) % n] * ov[2][k % n];
                     lmax[l] += vol * c0[k].dmax, lctl[l] += vol * (c0[k].dmax - c0[k].dmin);
+                    if (c0[k].dmin < c0[k].dmax) linx[l] += vol * c0[k].dmax;
                 }
                 if (n == 1) break;
                 const int m = n / 2;  // 2x2x2 reduction to cells of 2C
@@ -378,14 +380,14 @@ void TreeSource<BuildT>::analyze(int g, std::vector<Candidate>& cands, const Bui
             (i < nleaves_ ? r8_leaf_[i] : r8_extra[i - nleaves_]) = c0[0];
         }
         std::lock_guard<std::mutex> lock(mutex);
-        for (int l = 0; l < nlev; ++l) s_max[l] += lmax[l], s_ctl[l] += lctl[l];
+        for (int l = 0; l < nlev; ++l) s_max[l] += lmax[l], s_ctl[l] += lctl[l], s_inx[l] += linx[l];
     });
     r8_extra_.reserve(extra_.size());
     for (size_t i = 0; i < extra_.size(); ++i) r8_extra_[region_key(extra_[i][0], extra_[i][1], extra_[i][2])] = r8_extra[i];
     for (auto& c : cands)
         if (c.C <= 8 && c.C >= g) {
             const int l = ilog2(c.C / g);
-            c.s_max = s_max[l], c.s_ctl = s_ctl[l];
+            c.s_max = s_max[l], c.s_ctl = s_ctl[l], c.s_inexact = s_inx[l];
         }
     // Stored blocks and supers (estimated: those holding a region) per candidate: the
     // distinct regions' boxes of 16, 32, ... voxels, halving a sorted list each time.
@@ -460,6 +462,7 @@ void TreeSource<BuildT>::analyze_coarse(std::vector<Candidate>& cands) const {
                     const int64_t p[3] = {int64_t(k.x) * C, int64_t(k.y) * C, int64_t(k.z) * C};
                     const double vol = overlap3(p, C, box_lo, box_hi);
                     c.s_max += vol * k.b.dmax, c.s_ctl += vol * (k.b.dmax - k.b.dmin);
+                    if (k.b.dmin < k.b.dmax) c.s_inexact += vol * k.b.dmax;
                 }
     }
 }
@@ -834,7 +837,7 @@ void Majorants::build(const Source& src, int C, const BuildProgress* progress) {
 }
 
 void Majorants::finish_stats() {
-    cells_ = 0;
+    cells_ = exact_cells_ = 0;
     sum_min_ = sum_max_ = 0;
     global_ = DensityBounds{};
     bool have = false;
@@ -847,6 +850,7 @@ void Majorants::finish_stats() {
         const int64_t p[3] = {origin_[0] + x * cell_, origin_[1] + y * cell_, origin_[2] + z * cell_};
         const double v = overlap3(p, side * cell_, data_lo_, data_hi_);
         cells_ += size_t(n), sum_min_ += v * b.dmin, sum_max_ += v * b.dmax;
+        if (b.dmin == b.dmax) exact_cells_ += size_t(n);
     };
     for (int sx = 0; sx < nsupers_[0]; ++sx)
         for (int sy = 0; sy < nsupers_[1]; ++sy)
@@ -920,12 +924,18 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
         double v0 = 1;  // the data box's volume
         for (int a = 0; a < 3; ++a) v0 *= double(src.box_hi[a] - src.box_lo[a]);
         for (auto& k : cands) evaluate(k, q, v0);
-        // Each size alone, or stepped with a finer one for thinning: then tentative collisions
-        // come at the coarser rate (each reads the finer codes, priced as a step) and lookups
-        // at the finer one's. With a control, free paths (decomposition) take the finer
-        // control's collisions without lookups, but shadow rays (residual ratio tracking: the
-        // control in closed form per walked cell) only thin by the finer maximum above the
-        // coarser control: lookups are priced as the mean of the two.
+        // Each size alone, or stepped with a finer one for thinning. Free paths (half the
+        // walks) then draw tentative collisions at the coarser rate, each reading the finer
+        // codes (priced as a step), and look up at the finer one's; with a control
+        // (decomposition) they take the finer control's collisions without lookups. Shadow
+        // rays do not thin (tracking.h): ratio tracking reads at the walked rate; residual
+        // ratio tracking (the control in closed form per walked cell) reads the finer codes
+        // at the walked rate and the grid only where the finer cell is not of one value (the
+        // coarse residual's sum times the share of the finer majorant in cells that are not
+        // exact). The walked cells are those chosen without thinning, which only adds the
+        // finer bounds where they pay: shadow rays then meet the cells they would meet anyway
+        // (coarser cells would change their variance, which the model does not count: a
+        // control's closed form would weaken, ratio tracking's majorant loosen).
         struct Choice {
             double cost = 0;
             const Candidate *cell = nullptr, *fine = nullptr;
@@ -939,13 +949,19 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
             if (k.bytes > budget) continue;
             offer(best_max, k.cost_max, &k, nullptr);
             offer(best_ctl, k.cost_ctl, &k, nullptr);
-            if (!p.fine) continue;
-            for (const auto& f : cands) {
-                if (f.C >= k.C || f.bytes > kFineBytes || k.bytes + f.bytes > budget) continue;
-                const double steps = double(q.visit_cost) * k.steps;
-                offer(best_max, steps + per_query * k.s_max + per_lookup * f.s_max, &k, &f);
-                const double shadow = std::max(f.s_ctl, f.s_max - (k.s_max - k.s_ctl));
-                offer(best_ctl, steps * kControlVisit + per_query * k.s_ctl + per_lookup * 0.5 * (f.s_ctl + shadow), &k, &f);
+        }
+        const Candidate *walked_max = best_max.cell, *walked_ctl = best_ctl.cell;
+        for (const auto& f : cands) {
+            if (!p.fine) break;
+            if (f.bytes > kFineBytes) continue;
+            if (walked_max && f.C < walked_max->C && walked_max->bytes + f.bytes <= budget) {
+                const Candidate& k = *walked_max;
+                offer(best_max, double(q.visit_cost) * k.steps + 0.5 * (per_query * k.s_max + per_lookup * (f.s_max + k.s_max)), &k, &f);
+            }
+            if (walked_ctl && f.C < walked_ctl->C && walked_ctl->bytes + f.bytes <= budget) {
+                const Candidate& k = *walked_ctl;
+                const double shadow = f.s_max > 0 ? k.s_ctl * std::min(1.0, f.s_inexact / f.s_max) : 0.0;
+                offer(best_ctl, double(q.visit_cost) * kControlVisit * k.steps + per_query * k.s_ctl + per_lookup * 0.5 * (f.s_ctl + shadow), &k, &f);
             }
         }
         control_ = p.choose ? best_ctl.cell && best_max.cell && best_ctl.cost < best_max.cost : p.control;
@@ -998,7 +1014,7 @@ Majorants::Majorants(const IndexBox& box, float value, const MajorantParams& p) 
                 st *= touch(a, 64 * int64_t(c)), sti *= in(a, 64 * int64_t(c)), vsi *= in(a, 64 * int64_t(c)) * 64 * c;
             }
             // Cells inside the box are exact (no lookups); those on its faces are [0, value].
-            k.s_max = value * (v0 - vi), k.s_ctl = value * (v0 - vi);
+            k.s_max = value * (v0 - vi), k.s_ctl = value * (v0 - vi), k.s_inexact = k.s_max;
             k.stored_blocks = bt - bi, k.stored_supers = st - sti, k.supers = st;
             k.v_blocks = v0 - vbi, k.v_supers = v0 - vsi;
             k.volume = st * std::pow(64.0 * c, 3);

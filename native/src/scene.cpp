@@ -97,12 +97,60 @@ void plan_scene(Scene& scene) {
     Plan& plan = scene.plan;
     plan.volume_models.clear();
 
+    // Equiangular points only where a local light reaches a medium that scatters: one point
+    // per segment, for a light picked by its power (so many lights cost no more rays).
+    bool scatters = false;
+    double depth = 0.0;  // the largest optical depth of a scattering volume across its mean chord (below)
+    for (const Volume& v : scene.volumes) {
+        if (v.emits() || v.coeff.sigma_s.is_zero()) continue;
+        scatters = true;
+        depth = std::max(depth, v.depth_across);
+    }
+    plan.equiangular_pick.assign(scene.lights.size(), 0.0f);
+    double total = 0.0;
+    for (size_t i = 0; i < scene.lights.size(); ++i) {
+        const LocalLight& l = scene.lights[i];
+        const double p = l.visible_volume ? double(std::max(l.power.max(), 0.0f)) * std::max(l.volume_factor, 0.0f) : 0.0;
+        plan.equiangular_pick[i] = float(std::isfinite(p) ? p : 0.0);
+        total += plan.equiangular_pick[i];
+    }
+    plan.equiangular = st.equiangular && scatters && total > 0.0 && std::isfinite(total);
+    for (float& p : plan.equiangular_pick) p = plan.equiangular ? float(p / total) : 0.0f;
+
+    // Scatter vertices. The reservoir gives every segment through a medium a vertex (and its
+    // direct light) and collects emission along the whole segment, at the price of walking
+    // the segment to its end: it pays where the free path's vertices are few or noisy, not
+    // in a dense grey medium, where a free path collides early. Measured at equal samples
+    // (efficiency against the free path, 32 spp, 4-12 seeds, 2026-12-22): the emissive fire
+    // 5.0x, the fog cube (homogeneous: the reservoir walks nothing there, one exact piece per
+    // segment) 3.8x, the thin sun-lit fog (optical depth ~1.8 across) 2.8x, the chromatic
+    // cloud 1.5x, a thin fog lit by a point light (~0.6) 1.24x; the dense cloud (~5.8) 0.96x
+    // and its HDRI-lit twin (~9.7) 0.57x. (The procedural noise cloud, ~8.4 by its majorants,
+    // is the exception left: 1.3x, but it stays with the free path.)
+    bool all_homogeneous = scatters;
+    for (const Volume& v : scene.volumes)
+        if (!v.emits() && !v.coeff.sigma_s.is_zero()) all_homogeneous &= v.homogeneous();
+    switch (st.scatter) {
+        case ScatterChoice::FreePath: plan.reservoir = false; break;
+        case ScatterChoice::Reservoir: plan.reservoir = true; break;
+        case ScatterChoice::Auto:
+            plan.reservoir = st.method == Method::Auto && (scene.emissive || scene.chromatic || all_homogeneous ||
+                                                           (scatters && depth < kThinDepth));
+            break;
+    }
+
     // How much of each volume's majorant a per-node control covers: where it is
-    // large, decomposition tracking skips most lookups.
+    // large, decomposition tracking skips most lookups. With a finer structure for
+    // thinning, its bounds are the ones free paths meet (tighter than the walked cells');
+    // under the reservoir free paths give no vertices, and the control serves the shadow
+    // rays, which walk the coarser cells (tracking.h).
+    auto bounds_of = [&](const Volume& v) -> const Majorants& {
+        return v.maj().fine() && !plan.reservoir ? *v.maj().fine() : v.maj();
+    };
     double sum_min = 0, sum_max = 0;
     for (const Volume& v : scene.volumes) {
-        sum_min += v.maj().sum_min_volume() * v.coeff.sigma_t.max() * std::pow(double(v.voxel_length), 3);
-        sum_max += v.maj().sum_max_volume() * v.coeff.sigma_t.max() * std::pow(double(v.voxel_length), 3);
+        sum_min += bounds_of(v).sum_min_volume() * v.coeff.sigma_t.max() * std::pow(double(v.voxel_length), 3);
+        sum_max += bounds_of(v).sum_max_volume() * v.coeff.sigma_t.max() * std::pow(double(v.voxel_length), 3);
     }
     const double control_share = sum_max > 0 ? sum_min / sum_max : 0.0;
     // Auto's structures are tuned for a control only where the cost model found that it pays
@@ -148,47 +196,6 @@ void plan_scene(Scene& scene) {
         case Method::Auto: break;
     }
     plan.spectral = scene.chromatic && (m == Method::Spectral || m == Method::SpectralDecomposition);
-    // Equiangular points only where a local light reaches a medium that scatters: one point
-    // per segment, for a light picked by its power (so many lights cost no more rays).
-    bool scatters = false;
-    double depth = 0.0;  // the largest optical depth of a scattering volume across its mean chord (below)
-    for (const Volume& v : scene.volumes) {
-        if (v.emits() || v.coeff.sigma_s.is_zero()) continue;
-        scatters = true;
-        depth = std::max(depth, v.depth_across);
-    }
-    plan.equiangular_pick.assign(scene.lights.size(), 0.0f);
-    double total = 0.0;
-    for (size_t i = 0; i < scene.lights.size(); ++i) {
-        const LocalLight& l = scene.lights[i];
-        const double p = l.visible_volume ? double(std::max(l.power.max(), 0.0f)) * std::max(l.volume_factor, 0.0f) : 0.0;
-        plan.equiangular_pick[i] = float(std::isfinite(p) ? p : 0.0);
-        total += plan.equiangular_pick[i];
-    }
-    plan.equiangular = st.equiangular && scatters && total > 0.0 && std::isfinite(total);
-    for (float& p : plan.equiangular_pick) p = plan.equiangular ? float(p / total) : 0.0f;
-
-    // Scatter vertices. The reservoir gives every segment through a medium a vertex (and its
-    // direct light) and collects emission along the whole segment, at the price of walking
-    // the segment to its end: it pays where the free path's vertices are few or noisy, not
-    // in a dense grey medium, where a free path collides early. Measured at equal samples
-    // (efficiency against the free path, 32 spp, 4-12 seeds, 2026-12-22): the emissive fire
-    // 5.0x, the fog cube (homogeneous: the reservoir walks nothing there, one exact piece per
-    // segment) 3.8x, the thin sun-lit fog (optical depth ~1.8 across) 2.8x, the chromatic
-    // cloud 1.5x, a thin fog lit by a point light (~0.6) 1.24x; the dense cloud (~5.8) 0.96x
-    // and its HDRI-lit twin (~9.7) 0.57x. (The procedural noise cloud, ~8.4 by its majorants,
-    // is the exception left: 1.3x, but it stays with the free path.)
-    bool all_homogeneous = scatters;
-    for (const Volume& v : scene.volumes)
-        if (!v.emits() && !v.coeff.sigma_s.is_zero()) all_homogeneous &= v.homogeneous();
-    switch (st.scatter) {
-        case ScatterChoice::FreePath: plan.reservoir = false; break;
-        case ScatterChoice::Reservoir: plan.reservoir = true; break;
-        case ScatterChoice::Auto:
-            plan.reservoir = st.method == Method::Auto && (scene.emissive || scene.chromatic || all_homogeneous ||
-                                                           (scatters && depth < kThinDepth));
-            break;
-    }
 
     switch (st.shadow) {
         case ShadowChoice::TrackLength: plan.shadow = ShadowEstimator::TrackLength; break;
@@ -209,7 +216,7 @@ void plan_scene(Scene& scene) {
     }
 
     for (const Volume& v : scene.volumes) {
-        const double vmax = v.maj().sum_max_volume(), vmin = v.maj().sum_min_volume();
+        const double vmax = bounds_of(v).sum_max_volume(), vmin = bounds_of(v).sum_min_volume();
         const bool homogeneous = vmax > 0 && vmin >= 0.99 * vmax;
         std::string model = v.name + ": " + (homogeneous ? "homogeneous" : (v.coeff.grey() ? "grey" : "chromatic")) +
                             " -> " + method_name(m) + " (control " + percent(vmax > 0 ? vmin / vmax : 0) +

@@ -53,7 +53,7 @@ struct Settings {
     int tile_size = 32;
     int octree_depth = 12;  // caps how fine majorant cells get (1 = one cell per volume), at most 16
     float octree_visit_cost = 0.25f;  // majorant cell step cost in lookups, for the choice of cell size
-    bool majorant_thinning = false;    // finer cells for thinning where they pay (MajorantParams::fine)
+    bool majorant_thinning = true;     // finer cells for thinning where they pay (MajorantParams::fine)
     Method method = Method::Auto;
     SpectralScheme scheme = SpectralScheme::History;
     ShadowChoice shadow = ShadowChoice::Auto;

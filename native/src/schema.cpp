@@ -147,9 +147,10 @@ std::vector<KindSpec> make_schema() {
                 "octree depth"),
         num("octree_visit_cost", 0.25, 0.01, 1000, "majorant cell step cost in lookups, for the choice of cell size",
             "octree visit cost"),
-        flag("majorant_thinning", false,
-             "also keep finer majorant cells where the cost model says they pay: tentative collisions drawn with the "
-             "walked cells are thinned by the finer bounds at their points (fewer lookups, the same estimators)"),
+        flag("majorant_thinning", true,
+             "also keep finer majorant cells where the cost model says they pay: free paths' tentative collisions "
+             "drawn with the walked cells are thinned by the finer bounds at their points (fewer lookups, the same "
+             "estimators)"),
         choice("method", "auto", method_choices(), "free-path sampling method", "method"),
         choice("scatter", "auto", {"auto", "free-path", "reservoir"},
                "scatter vertices: where the free path collides, or chosen per segment from its ratio-tracked "

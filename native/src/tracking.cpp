@@ -477,7 +477,7 @@ FreePath sample_free_path(const std::vector<Volume>& vols, const FreePathConfig&
         return out;
     }
     track(vols, ray, tmin, tmax, c, cfg.control, cfg.majorant_scale, rng, stats, collide,
-          [](const RGB&) { return true; }, cell, emitted != nullptr);
+          [](const RGB&) { return true; }, cell, emitted != nullptr, 0.0f, nullptr, /*thin=*/true);
     flush();
     return out;
 }

@@ -328,7 +328,8 @@ inline double expected_length(double rate, double len) { return rate > 0.0 ? -st
 // the residual majorant to at least that many tentative collisions per mean chord of each
 // volume (Volume::mean_chord) where the residual is not zero (a reservoir's candidates: so
 // many per ray through the volume, at any grid resolution). Returns false if a callback
-// stopped it.
+// stopped it. thin: a free path, thinned by the volume's finer structure where it has one
+// (transmittance estimators are not; see below).
 //
 // kChannels (spectral MIS; no control, no chord floor): `chan` keeps every channel's own
 // majorant (the one channel c's is tracked with) and its optical depth since the previous
@@ -337,7 +338,7 @@ inline double expected_length(double rate, double len) { return rate > 0.0 ? -st
 template <bool kChannels = false, class Collide, class OnSegment, class Cell>
 bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c, ControlMode cm,
            float majorant_scale, Rng& rng, Stats& stats, Collide&& collide, OnSegment&& on_segment, Cell&& cell,
-           bool emitters = false, float chord_floor = 0.0f, ChannelDepth* chan = nullptr) {
+           bool emitters = false, float chord_floor = 0.0f, ChannelDepth* chan = nullptr, bool thin = false) {
     SegmentStream stream(vols, ray, tmin, tmax, emitters);
     Segment seg;
     Mix control, residual, fine_ctl;
@@ -469,13 +470,21 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         // the cell's, and one that falls under the finer control is a control collision
         // without a lookup (decomposition). The events are those of tracking with the finer
         // bounds: the same estimator, with the finer structure's lookups.
+        // Only free paths thin (`thin`): their distribution stays the same, with fewer null
+        // collisions. A ratio-tracked transmittance's variance grows as its majorant tightens
+        // (at the exact majorant it is all or nothing): on the benchmark's fog, thinned shadow
+        // rays cost 24 % more variance per sample for 6 % less time. Residual ratio tracking
+        // (ClosedForm) keeps the walked cell's tentative collisions and only reads no grid
+        // where the finer cell holds one value, as its control does in a cell of one value.
         const Majorants* fine = nullptr;
         float fine_base = 0.0f, fine_width = 0.0f;  // the cell's control and residual bound
         bool fine_control = false;                  // collisions under the finer control: no lookup
-        if (!kChannels && n == 1 && !residual.clamp && majorant_scale == 1.0f && chord_floor == 0.0f && mu_r > 0.0f &&
-            !seg.part[0].vol->emits() && !seg.part[0].vol->nearest()) {
+        if (!kChannels && (thin || cm == ControlMode::ClosedForm) && n == 1 && !residual.clamp &&
+            majorant_scale == 1.0f && chord_floor == 0.0f && mu_r > 0.0f && !seg.part[0].vol->emits() &&
+            !seg.part[0].vol->nearest()) {
             const Segment::Part& p = seg.part[0];
             fine = p.vol->maj().fine();
+            if (fine && !thin && !fine->has_exact_cells()) fine = nullptr;  // nothing to skip
             fine_base = use_control && !p.vol->colored() ? p.b.dmin : 0.0f;
             fine_width = p.b.dmax - fine_base;
             fine_control = fine && cm == ControlMode::Tracked && !p.vol->colored();
@@ -588,8 +597,14 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                 const DensityBounds fb = fine->bounds_at(p.ray->at(t));
                 const float hi = std::min(fb.dmax, p.b.dmax) - base;
                 const float lo = fine_control ? std::min(std::max(fb.dmin - base, 0.0f), hi) : 0.0f;
-                const float u = rng.uniform() * width;
-                if (!(u < hi)) {  // above the finer majorant: no event
+                const float u = thin ? rng.uniform() * width : 0.0f;
+                if (!thin) {  // residual ratio tracking: the cell's collision, its value known if exact
+                    if (fb.dmin == fb.dmax && use_control && !p.vol->colored()) residual.e[0].x = fb.dmax - base;
+                    else eval_residual(t);
+                    mix_t = NAN;
+                    if (!to_piece(s)) return false;
+                    if (!collide(t, residual, mu_r)) return false;
+                } else if (!(u < hi)) {  // above the finer majorant: no event
                     ++stats.null_collisions;
                 } else if (u < lo) {  // under the finer control: a control collision
                     fine_ctl.e[0].x = lo;

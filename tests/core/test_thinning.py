@@ -1,8 +1,12 @@
-"""Thinning by finer majorant cells (issue 10: Majorants::fine, `majorant_thinning`): the
-tracker walks the coarser cells and keeps each tentative collision with the finer bounds'
-share at its point, and, with a control, takes the finer control's collisions without a
-lookup. Every free-path sampler and transmittance estimator must stay exact (closed forms
-by quadrature, within 4 standard errors), and the lookups must fall (a count)."""
+"""Thinning by finer majorant cells (issue 10: Majorants::fine, `majorant_thinning`, on by
+default): a free path walks the coarser cells and keeps each tentative collision with the
+finer bounds' share at its point, and, with a control, takes the finer control's collisions
+without a lookup. Transmittance estimators do not thin (a tighter majorant raises a ratio-
+tracked estimate's variance); residual ratio tracking reads no grid where the finer cell
+holds one value. Every free-path sampler and transmittance estimator must stay exact (closed
+forms by quadrature, within 4 standard errors), and the lookups must fall (a count)."""
+import re
+
 import numpy as np
 import pytest
 from scenes import CHROMATIC, GREY, _quadrature_medium, grid_volume, scene, smooth_random
@@ -13,9 +17,11 @@ N = 20000
 
 
 def cloud(material):
-    """A cloud-like grid (large and small values side by side), and a ray through it."""
-    dens = 2.0 * smooth_random((40, 36, 32), seed=7)
-    vol = grid_volume(dens, voxel=0.05, material=material)
+    """A thin cloud-like grid (large and small values side by side) around a box of constant
+    density (exact finer cells), and a ray through both."""
+    dens = np.maximum(smooth_random((40, 36, 32), seed=7) - 0.5, 0)
+    dens[8:30, 8:26, 6:24] = np.maximum(dens[8:30, 8:26, 6:24], 0.6)
+    vol = grid_volume(dens.astype(np.float32), voxel=0.05, material=material)
     return _quadrature_medium("cloud", vol, (-1.2, -0.9, -0.75), (1.0, 0.75, 0.6), 2.8)
 
 
@@ -23,16 +29,20 @@ def volumes(core, med, **settings):
     return core.Session(scene([med.volume], **settings)).plan["volumes"]
 
 
-ON = {"majorant_thinning": True}  # (off by default: see README, "Majorants and controls")
+ON = {"majorant_thinning": True}
 
 
 @pytest.mark.parametrize("method", ["delta", "decomposition", "auto"])
-def test_the_switch_thins_the_cloud_and_is_off_by_default(core, method):
-    med = cloud(GREY)
-    on = volumes(core, med, method=method, **ON)
-    assert all("thinned by" in v for v in on), on
-    for off in (volumes(core, med, method=method, majorant_thinning=False), volumes(core, med, method=method)):
-        assert not any("thinned by" in v for v in off), off
+@pytest.mark.parametrize("material", [GREY, CHROMATIC], ids=["grey", "chromatic"])
+def test_thinning_is_on_by_default_and_keeps_the_walked_cells(core, method, material):
+    med = cloud(material)
+    on, default = volumes(core, med, method=method, **ON), volumes(core, med, method=method)
+    off = volumes(core, med, method=method, majorant_thinning=False)
+    assert all("thinned by" in v for v in on) and default == on, (on, default)
+    assert not any("thinned by" in v for v in off), off
+    # The finer cells are added to the cells chosen without thinning (shadow rays walk those).
+    cells = [re.search(r"\d+ cells of \d+\^3 voxels", v).group(0) for v in on]
+    assert cells == [re.search(r"\d+ cells of \d+\^3 voxels", v).group(0) for v in off], (on, off)
 
 
 @pytest.mark.parametrize("method, extra", METHODS, ids=[m + "".join(f"-{v}" for v in e.values()) for m, e in METHODS])
@@ -52,17 +62,34 @@ def test_free_paths_read_the_grid_less(core, method):
     assert look[True] < 0.9 * look[False], look
 
 
-@pytest.mark.parametrize("estimator", ["ratio", "track-length", "residual-ratio"])
-def test_transmittance_stays_exact_and_reads_the_grid_less(core, estimator):
+def transmittance(core, med, estimator, thin, method="auto"):
+    sc = scene([med.volume], method=method, majorant_thinning=thin)
+    return core.native.estimate(sc, med.origin, med.direction, 0.0, med.length, estimator, -1, N, 9, with_stats=True)
+
+
+@pytest.mark.parametrize("estimator", ["ratio", "track-length"])
+def test_transmittance_does_not_thin(core, estimator):
+    """Ratio tracking and the track-length estimator meet the walked cells' tentative
+    collisions, thinning on or off: the same estimates, sample for sample, and lookups."""
     med = cloud(CHROMATIC)
+    assert all("thinned by" in v for v in volumes(core, med, **ON))
     exact = np.exp(-sigma_t(core, CHROMATIC) * med.tau1(med.length))
     assert np.all((exact > 0.02) & (exact < 0.98)), exact
+    (v_on, st_on), (v_off, st_off) = transmittance(core, med, estimator, True), transmittance(core, med, estimator, False)
+    for ch in range(3):
+        check_mean(v_on[:, ch], exact[ch], f"{estimator}, thinning, ch{ch}")
+    assert np.array_equal(v_on, v_off) and st_on["lookups"] == st_off["lookups"], (st_on["lookups"], st_off["lookups"])
+
+
+@pytest.mark.parametrize("method", ["decomposition", "spectral-decomposition"])
+def test_residual_ratio_tracking_reads_no_grid_in_exact_finer_cells(core, method):
+    med = cloud(CHROMATIC)
+    assert all("thinned by" in v for v in volumes(core, med, method=method, **ON))
+    exact = np.exp(-sigma_t(core, CHROMATIC) * med.tau1(med.length))
     look = {}
     for thin in (True, False):
-        sc = scene([med.volume], majorant_thinning=thin)
-        v, st = core.native.estimate(sc, med.origin, med.direction, 0.0, med.length, estimator, -1, N, 9,
-                                     with_stats=True)
+        v, st = transmittance(core, med, "residual-ratio", thin, method)
         for ch in range(3):
-            check_mean(v[:, ch], exact[ch], f"{estimator}, thinning {thin}, ch{ch}")
+            check_mean(v[:, ch], exact[ch], f"residual ratio, thinning {thin}, ch{ch}")
         look[thin] = st["lookups"]
-    assert look[True] < look[False], look
+    assert look[True] < 0.9 * look[False], look
