@@ -837,7 +837,7 @@ void Majorants::build(const Source& src, int C, const BuildProgress* progress) {
 }
 
 void Majorants::finish_stats() {
-    cells_ = exact_cells_ = 0;
+    cells_ = 0;
     sum_min_ = sum_max_ = 0;
     global_ = DensityBounds{};
     bool have = false;
@@ -850,7 +850,6 @@ void Majorants::finish_stats() {
         const int64_t p[3] = {origin_[0] + x * cell_, origin_[1] + y * cell_, origin_[2] + z * cell_};
         const double v = overlap3(p, side * cell_, data_lo_, data_hi_);
         cells_ += size_t(n), sum_min_ += v * b.dmin, sum_max_ += v * b.dmax;
-        if (b.dmin == b.dmax) exact_cells_ += size_t(n);
     };
     for (int sx = 0; sx < nsupers_[0]; ++sx)
         for (int sy = 0; sy < nsupers_[1]; ++sy)
@@ -928,14 +927,14 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
         // walks) then draw tentative collisions at the coarser rate, each reading the finer
         // codes (priced as a step), and look up at the finer one's; with a control
         // (decomposition) they take the finer control's collisions without lookups. Shadow
-        // rays do not thin (tracking.h): ratio tracking reads at the walked rate; residual
-        // ratio tracking (the control in closed form per walked cell) reads the finer codes
-        // at the walked rate and the grid only where the finer cell is not of one value (the
-        // coarse residual's sum times the share of the finer majorant in cells that are not
-        // exact). The walked cells are those chosen without thinning, which only adds the
-        // finer bounds where they pay: shadow rays then meet the cells they would meet anyway
-        // (coarser cells would change their variance, which the model does not count: a
-        // control's closed form would weaken, ratio tracking's majorant loosen).
+        // rays (tracking.h): ratio tracking does not thin and reads at the walked rate;
+        // residual ratio tracking (the control in closed form per walked cell) reads the finer
+        // codes at the walked rate and thins by the finer maximum above the walked control,
+        // reading no grid where the finer cell is of one value (priced as that maximum times
+        // the share of the finer majorant in cells that are not exact). The walked cells are those chosen without
+        // thinning, which only adds the finer bounds where they pay: coarser walked cells
+        // would change the shadow rays' variance, which the model does not count (a control's
+        // closed form would weaken, ratio tracking's majorant loosen).
         struct Choice {
             double cost = 0;
             const Candidate *cell = nullptr, *fine = nullptr;
@@ -960,11 +959,20 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
             }
             if (walked_ctl && f.C < walked_ctl->C && walked_ctl->bytes + f.bytes <= budget) {
                 const Candidate& k = *walked_ctl;
-                const double shadow = f.s_max > 0 ? k.s_ctl * std::min(1.0, f.s_inexact / f.s_max) : 0.0;
+                const double above = std::max(f.s_ctl, f.s_max - (k.s_max - k.s_ctl));  // fine max over walked min
+                const double shadow = f.s_max > 0 ? above * std::min(1.0, f.s_inexact / f.s_max) : 0.0;
                 offer(best_ctl, double(q.visit_cost) * kControlVisit * k.steps + per_query * k.s_ctl + per_lookup * 0.5 * (f.s_ctl + shadow), &k, &f);
             }
         }
-        control_ = p.choose ? best_ctl.cell && best_max.cell && best_ctl.cost < best_max.cost : p.control;
+        // (choose: a control that covers too little of the majorant is not tracked with (the
+        // plan's rule, kMinControlShare), so the cells are then tuned for sigma max.)
+        auto share = [](const Choice& c) {
+            const Candidate* k = c.fine ? c.fine : c.cell;
+            return k && k->s_max > 0 ? 1.0 - k->s_ctl / k->s_max : 0.0;
+        };
+        control_ = p.choose ? best_ctl.cell && best_max.cell && best_ctl.cost < best_max.cost &&
+                                  share(best_ctl) >= kMinControlShare
+                            : p.control;
         const Choice& best = control_ ? best_ctl : best_max;
         C = best.cell ? best.cell->C : cands.back().C;
         fine_cell = best.fine ? best.fine->C : 0;

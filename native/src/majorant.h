@@ -28,6 +28,10 @@
 
 namespace nimbus {
 
+// The least share of a volume's majorant a control must cover for auto to track with it
+// (decomposition); below it, the control's bookkeeping costs more than it saves.
+constexpr double kMinControlShare = 0.1;
+
 struct DensityBounds {
     float dmin = 0, dmax = 0;
 };
@@ -78,7 +82,6 @@ public:
     int depth() const { return depth_; }  // log2(root extent / cell size) + 1, for reports
     size_t bytes() const;                 // memory of the structure
     size_t cells() const { return cells_; }  // cells with dmax > 0
-    bool has_exact_cells() const { return exact_cells_ > 0; }  // cells of one value > 0
     size_t blocks() const;                   // blocks that store cells
     // Volume-weighted sums over cells (how much of the majorant a control covers).
     double sum_min_volume() const { return sum_min_; }
@@ -162,7 +165,7 @@ private:
     float origin_f_[3] = {0, 0, 0}, inv_cell_ = 1;
     float box_lo_[3] = {0, 0, 0}, box_hi_[3] = {0, 0, 0};
     int64_t data_lo_[3] = {0, 0, 0}, data_hi_[3] = {0, 0, 0};  // the data box, exact (integers)
-    size_t cells_ = 0, exact_cells_ = 0, stored_blocks_ = 0;
+    size_t cells_ = 0, stored_blocks_ = 0;
     DensityBounds global_;
     // Super-blocks, x-major: cells = -1: uniform (every block inside has bound b), else
     // the offset of its 512 blocks in blocks_ (block (x, y, z) of the super at x*64 + y*8 + z).

@@ -143,7 +143,9 @@ void plan_scene(Scene& scene) {
     // large, decomposition tracking skips most lookups. With a finer structure for
     // thinning, its bounds are the ones free paths meet (tighter than the walked cells');
     // under the reservoir free paths give no vertices, and the control serves the shadow
-    // rays, which walk the coarser cells (tracking.h).
+    // rays, which walk the coarser cells: their share then (measured: where the finer
+    // cells' share alone chose decomposition, the fire and the point-lit fog rendered 6-7 %
+    // slower for the same variance).
     auto bounds_of = [&](const Volume& v) -> const Majorants& {
         return v.maj().fine() && !plan.reservoir ? *v.maj().fine() : v.maj();
     };
@@ -157,7 +159,7 @@ void plan_scene(Scene& scene) {
     // (its quiet cells cost more); decomposition then, if the control covers a real share.
     bool tuned = false;
     for (const Volume& v : scene.volumes) tuned |= v.maj().tuned_for_control();
-    const bool control_pays = tuned && control_share >= 0.1;
+    const bool control_pays = tuned && control_share >= kMinControlShare;
 
     Method m = st.method;
     if (m == Method::Auto) {

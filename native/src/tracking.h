@@ -329,7 +329,7 @@ inline double expected_length(double rate, double len) { return rate > 0.0 ? -st
 // volume (Volume::mean_chord) where the residual is not zero (a reservoir's candidates: so
 // many per ray through the volume, at any grid resolution). Returns false if a callback
 // stopped it. thin: a free path, thinned by the volume's finer structure where it has one
-// (transmittance estimators are not; see below).
+// (of the transmittance estimators only residual ratio tracking thins; see below).
 //
 // kChannels (spectral MIS; no control, no chord floor): `chan` keeps every channel's own
 // majorant (the one channel c's is tracked with) and its optical depth since the previous
@@ -470,12 +470,14 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         // the cell's, and one that falls under the finer control is a control collision
         // without a lookup (decomposition). The events are those of tracking with the finer
         // bounds: the same estimator, with the finer structure's lookups.
-        // Only free paths thin (`thin`): their distribution stays the same, with fewer null
-        // collisions. A ratio-tracked transmittance's variance grows as its majorant tightens
-        // (at the exact majorant it is all or nothing): on the benchmark's fog, thinned shadow
-        // rays cost 24 % more variance per sample for 6 % less time. Residual ratio tracking
-        // (ClosedForm) keeps the walked cell's tentative collisions and only reads no grid
-        // where the finer cell holds one value, as its control does in a cell of one value.
+        // Free paths thin (`thin`): their distribution stays the same, with fewer null
+        // collisions. A ratio-tracked estimate's variance grows as its majorant tightens (at
+        // the exact majorant it is all or nothing), by up to a factor exp(residual optical
+        // depth). So plain ratio tracking does not thin (on the benchmark's fog, thinned
+        // shadow rays cost 24 % more variance per sample for 6 % less time), while residual
+        // ratio tracking (ClosedForm), whose control keeps the residual small, does (on the
+        // cloud: 2 % more variance per sample for a third fewer lookups), reading no grid
+        // where the finer cell holds one value.
         const Majorants* fine = nullptr;
         float fine_base = 0.0f, fine_width = 0.0f;  // the cell's control and residual bound
         bool fine_control = false;                  // collisions under the finer control: no lookup
@@ -484,7 +486,6 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
             !seg.part[0].vol->nearest()) {
             const Segment::Part& p = seg.part[0];
             fine = p.vol->maj().fine();
-            if (fine && !thin && !fine->has_exact_cells()) fine = nullptr;  // nothing to skip
             fine_base = use_control && !p.vol->colored() ? p.b.dmin : 0.0f;
             fine_width = p.b.dmax - fine_base;
             fine_control = fine && cm == ControlMode::Tracked && !p.vol->colored();
@@ -597,21 +598,16 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                 const DensityBounds fb = fine->bounds_at(p.ray->at(t));
                 const float hi = std::min(fb.dmax, p.b.dmax) - base;
                 const float lo = fine_control ? std::min(std::max(fb.dmin - base, 0.0f), hi) : 0.0f;
-                const float u = thin ? rng.uniform() * width : 0.0f;
-                if (!thin) {  // residual ratio tracking: the cell's collision, its value known if exact
-                    if (fb.dmin == fb.dmax && use_control && !p.vol->colored()) residual.e[0].x = fb.dmax - base;
-                    else eval_residual(t);
-                    mix_t = NAN;
-                    if (!to_piece(s)) return false;
-                    if (!collide(t, residual, mu_r)) return false;
-                } else if (!(u < hi)) {  // above the finer majorant: no event
+                const float u = rng.uniform() * width;
+                if (!(u < hi)) {  // above the finer majorant: no event
                     ++stats.null_collisions;
                 } else if (u < lo) {  // under the finer control: a control collision
                     fine_ctl.e[0].x = lo;
                     if (!to_piece(s)) return false;
                     if (!collide(t, fine_ctl, mu_r * (lo / width))) return false;
-                } else {  // a tentative collision of the finer residual
-                    eval_residual(t);
+                } else {  // a tentative collision of the finer residual (its value known if exact)
+                    if (use_control && !p.vol->colored() && fb.dmin == fb.dmax) residual.e[0].x = fb.dmax - base;
+                    else eval_residual(t);
                     residual.e[0].x -= lo;
                     mix_t = NAN;  // (residual holds the finer residual, not the cell's)
                     if (!to_piece(s)) return false;
