@@ -931,10 +931,10 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
         // residual ratio tracking (the control in closed form per walked cell) reads the finer
         // codes at the walked rate and thins by the finer maximum above the walked control,
         // reading no grid where the finer cell is of one value (priced as that maximum times
-        // the share of the finer majorant in cells that are not exact). The walked cells are those chosen without
-        // thinning, which only adds the finer bounds where they pay: coarser walked cells
-        // would change the shadow rays' variance, which the model does not count (a control's
-        // closed form would weaken, ratio tracking's majorant loosen).
+        // the share of the finer majorant in cells that are not exact). The walked cells are
+        // those chosen without thinning, which only adds the finer bounds where they pay:
+        // coarser walked cells would change the shadow rays' variance, which the model does
+        // not count (a control's closed form would weaken, ratio tracking's majorant loosen).
         struct Choice {
             double cost = 0;
             const Candidate *cell = nullptr, *fine = nullptr;
@@ -955,13 +955,16 @@ void Majorants::from_tree(const nanovdb::NanoGrid<BuildT>& grid, const MajorantP
             if (f.bytes > kFineBytes) continue;
             if (walked_max && f.C < walked_max->C && walked_max->bytes + f.bytes <= budget) {
                 const Candidate& k = *walked_max;
-                offer(best_max, double(q.visit_cost) * k.steps + 0.5 * (per_query * k.s_max + per_lookup * (f.s_max + k.s_max)), &k, &f);
+                offer(best_max, double(q.visit_cost) * k.steps + 0.5 * (per_query * k.s_max + per_lookup * (f.s_max + k.s_max)),
+                      &k, &f);
             }
             if (walked_ctl && f.C < walked_ctl->C && walked_ctl->bytes + f.bytes <= budget) {
                 const Candidate& k = *walked_ctl;
                 const double above = std::max(f.s_ctl, f.s_max - (k.s_max - k.s_ctl));  // fine max over walked min
                 const double shadow = f.s_max > 0 ? above * std::min(1.0, f.s_inexact / f.s_max) : 0.0;
-                offer(best_ctl, double(q.visit_cost) * kControlVisit * k.steps + per_query * k.s_ctl + per_lookup * 0.5 * (f.s_ctl + shadow), &k, &f);
+                offer(best_ctl,
+                      double(q.visit_cost) * kControlVisit * k.steps + per_query * k.s_ctl + per_lookup * 0.5 * (f.s_ctl + shadow),
+                      &k, &f);
             }
         }
         // (choose: a control that covers too little of the majorant is not tracked with (the

@@ -476,7 +476,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         // depth). So plain ratio tracking does not thin (on the benchmark's fog, thinned
         // shadow rays cost 24 % more variance per sample for 6 % less time), while residual
         // ratio tracking (ClosedForm), whose control keeps the residual small, does (on the
-        // cloud: 2 % more variance per sample for a third fewer lookups), reading no grid
+        // cloud: 3 % more variance per sample for a third fewer lookups), reading no grid
         // where the finer cell holds one value.
         const Majorants* fine = nullptr;
         float fine_base = 0.0f, fine_width = 0.0f;  // the cell's control and residual bound
