@@ -510,22 +510,25 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
         };
 
         // Residual coefficients at t (lookups where a part varies). Inlined: it is the hot loop.
-        auto eval_residual = [&](float t) NIMBUS_INLINE {
+        // `at0`: part 0's bounds at t where tighter ones are known (the finer structure's cell);
+        // the control subtracted stays the walked cell's.
+        auto eval_residual = [&](float t, const DensityBounds* at0 = nullptr) NIMBUS_INLINE {
             for (int i = 0; i < n; ++i) {
                 const Segment::Part& p = seg.part[i];
+                const DensityBounds& b = i == 0 && at0 ? *at0 : p.b;
                 Mix::Entry& re = residual.e[i];
                 const float base = use_control && !p.vol->emits() && !p.vol->colored() ? p.b.dmin : 0.0f;
                 // Without a control every tentative collision reads the grid (delta, ratio
                 // and spectral tracking as defined); skipping the read where a cell's bounds
                 // are equal is what the control does. Domains (boxes) are not grids.
-                if (p.b.dmax > p.b.dmin || p.vol->colored() || (!use_control && !p.vol->nearest())) {
+                if (b.dmax > b.dmin || p.vol->colored() || (!use_control && !p.vol->nearest())) {
                     const Vec3 pa = p.ray->at(t);
                     if (p.vol->emits()) re.em = p.rd->emission(pa);
                     else re.x = residual.read(i, pa, stats) - base;
                     ++stats.lookups;
                 } else {  // constant here: no lookup needed
-                    if (p.vol->emits()) re.em = p.vol->emitter.at(p.b.dmax);
-                    else re.x = p.b.dmax - base;
+                    if (p.vol->emits()) re.em = p.vol->emitter.at(b.dmax);
+                    else re.x = b.dmax - base;
                 }
             }
         };
@@ -606,8 +609,7 @@ bool track(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tm
                     if (!to_piece(s)) return false;
                     if (!collide(t, fine_ctl, mu_r * (lo / width))) return false;
                 } else {  // a tentative collision of the finer residual (its value known if exact)
-                    if (use_control && !p.vol->colored() && fb.dmin == fb.dmax) residual.e[0].x = fb.dmax - base;
-                    else eval_residual(t);
+                    eval_residual(t, &fb);
                     residual.e[0].x -= lo;
                     mix_t = NAN;  // (residual holds the finer residual, not the cell's)
                     if (!to_piece(s)) return false;

@@ -131,10 +131,8 @@ struct SharedStructures {
         std::weak_ptr<const Majorants> structure;
         std::weak_ptr<const Grid> grid;  // (empty for a box)
         bool boxed = false;
-        std::shared_ptr<const Majorants> lock() const {
-            return boxed || !grid.expired() ? structure.lock() : nullptr;
-        }
         bool dead() const { return structure.expired() || (!boxed && grid.expired()); }
+        std::shared_ptr<const Majorants> lock() const { return dead() ? nullptr : structure.lock(); }
     };
     std::mutex mutex;
     std::map<MajorantCache::Key, Entry> alive;
