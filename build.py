@@ -47,7 +47,7 @@ MANIFEST = PACKAGE / "blender_manifest.toml"
 # Repository tools in the package that an installed extension does not ship: they find
 # scenes and tests through the repository and import the package as `nimbus`, while
 # Blender imports an installed extension as `bl_ext.<repository>.nimbus`.
-PACKAGE_DEV_ONLY = ("cli.py", "bench.py", "bench_first.py", "farm")
+PACKAGE_DEV_ONLY = ("cli.py", "bench.py", "bench_first.py", "bench_variance.py", "farm")
 PACKAGE_PLATFORM = "linux-x64"
 
 # Debian packages whose headers OpenVDB's C++ headers include, and Embree (mesh domains).

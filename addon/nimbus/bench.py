@@ -76,10 +76,10 @@ PROFILES = {
 # What `--sections` selects (all by default): the per-scene convergence and equal-time
 # runs, the cloud's throughput and unit costs, the seed's depth table, lookups per
 # collision (cloud, fog_box), the production-size Scale section, the viewport, the farm
-# (two Ray workers against one), the first render a user makes, cancel latency, cancel while loading, consecutive renders
-# and the stress media.
+# (two Ray workers against one), the first render a user makes, cancel latency, cancel while loading, consecutive renders,
+# the stress media, and where the variance of a sample comes from (bench_variance.py).
 SECTIONS = ["scenes", "throughput", "depth", "lookups", "scale", "viewport", "farm", "first", "cancel",
-            "load_cancel", "renders", "stability"]
+            "load_cancel", "renders", "stability", "variance"]
 LOOKUP_SCENES = ["cloud", "fog_box"]  # lookups per collision; decomposition against delta
 SCALE_SPP = 1
 # Acceptance of issue #10 (benchmark figures, not timed tests)
@@ -1333,6 +1333,11 @@ def report(out, results, figs, cmd):
             L.append(f"| {r['medium']} | {r['method']} | {' '.join(f'{v:.4f}' for v in r['mean'])} | "
                      f"{' '.join(f'{v:.4f}' for v in r['exact'])} | {r['max_weight']:.3g} | {r['nonfinite']} | "
                      f"{r['diverged']} |")
+        L.append("")
+    if results.get("variance"):
+        from .bench_variance import variance_report
+        v = results["variance"]
+        L += variance_report(v, f"{results.get('base_cmd', cmd)} --sections variance --scenes {','.join(v['scenes'])}")
     (out / "report.md").write_text("\n".join(L) + "\n")
 
 
@@ -1440,6 +1445,10 @@ def main(argv=None):
     if "stability" in sections:
         log("stability")
         results["stability"] = stability(p["stress_n"])
+    if "variance" in sections:
+        from .bench_variance import SCENES as VARIANCE_SCENES, variance_section
+        results["variance"] = variance_section(b, profile, [s for s in scenes if s in VARIANCE_SCENES] or ["cloud"],
+                                               bounces, log)
     (out / "results.json").write_text(json.dumps(results, indent=1))
     figs = charts(out, results, cmd)
     report(out, results, figs, cmd)

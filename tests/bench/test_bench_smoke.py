@@ -146,3 +146,45 @@ print("RESULT", bench.REFERENCE_SEED, "REFERENCE_SEED" in src)
 """
     out = run_python(["-c", code]).stdout.split("RESULT")[-1].split()
     assert int(out[0]) != 1 and out[1] == "True"
+
+
+def test_per_sample_variance_recovers_a_known_variance():
+    # Renders of spp samples each, of pixels whose one-sample variance is known: the estimate
+    # is within 4 of its own standard errors (chi-square: sqrt(2 / ((renders - 1) pixels))).
+    code = """
+import numpy as np
+from nimbus.bench_variance import per_sample_variance
+rng = np.random.default_rng(3)
+renders, pixels, spp = 6, 20000, 16
+sigma2 = rng.uniform(0.5, 2.0, size=(pixels, 3))  # one sample's variance per pixel and channel
+mean = rng.uniform(0.0, 1.0, size=(pixels, 3))
+imgs = mean + rng.normal(size=(renders, pixels, 3)) * np.sqrt(sigma2 / spp)
+print("RESULT", per_sample_variance(imgs, spp), sigma2.mean(), np.sqrt(2.0 / ((renders - 1) * pixels * 3)))
+"""
+    est, exact, rel_se = map(float, run_python(["-c", code]).stdout.split("RESULT")[-1].split())
+    assert abs(est - exact) <= 4 * rel_se * exact, (est, exact, rel_se)
+
+
+def test_variance_section(tmp_path):
+    """The Variance section (issue 11, item 0) on the quick profile: every row ran for both
+    renderers, and the light split adds up: the sun's image and the world's sum to the whole
+    scene's (light is linear), in either renderer, within 4 standard errors of the means."""
+    out = tmp_path / "bench"
+    run_python(["-m", "nimbus.bench", "--quick", "--scenes", "cloud", "--sections", "variance", "--out", str(out)],
+               timeout=600)
+    report = (out / "report.md").read_text()
+    v = json.loads((out / "results.json").read_text())["variance"]
+    assert "## Where the variance comes from" in report and "--sections variance --scenes cloud" in report
+    rows = {(r["lights"], r["bounces"]): r for r in v["scenes"]["cloud"]}
+    assert set(rows) == {("all", 0), ("all", 1), ("all", 8), ("lamps", 8), ("world", 8)}
+    assert set(rows[("all", 8)]["nimbus"]) == {"auto", "auto, unbiased ray-marching shadows",
+                                               "auto, reservoir scatter vertices"}
+    n = v["spp"] * v["seeds"] * v["pixels"]["cloud"]
+    for who in ("nimbus", "cycles"):
+        part = [rows[k][who]["auto"] if who == "nimbus" else rows[k][who] for k in (("all", 8), ("lamps", 8), ("world", 8))]
+        assert all(p["variance"] > 0 and math.isfinite(p["variance"]) for p in part)
+        se = math.sqrt(sum(p["variance"] for p in part) / n)
+        assert abs(part[0]["mean"] - part[1]["mean"] - part[2]["mean"]) <= 4 * se, (who, part, se)
+        # More bounces bring more light (the means grow with the scattering order).
+        means = [(rows[("all", b)][who]["auto"] if who == "nimbus" else rows[("all", b)][who])["mean"] for b in (0, 1, 8)]
+        assert means[0] < means[1] < means[2], (who, means)
