@@ -24,10 +24,13 @@ def test_mapping_matches_cycles_convention(core):
     np.testing.assert_allclose(img[0, 0, :3], [2 * 3.5, 2 * 1.5, 0.0], rtol=1e-4)
 
 
-def test_constant_map_equals_constant_world(core):
-    # Importance sampling a uniform map must give the constant world's expectation.
+@pytest.mark.parametrize("bounces", [6, 0])
+def test_constant_map_equals_constant_world(core, bounces):
+    # Importance sampling a uniform map must give the constant world's expectation, where
+    # paths go on from their vertices (the phase function's sample is the next ray) and at a
+    # last vertex (0 bounces: single scattering; its phase sample is a shadow ray of its own).
     vol = grid_volume(blob(), voxel=0.08, material={"density": 10.0, "color": (0.9, 0.9, 0.9), "anisotropy": 0.5})
-    base = dict(res=(24, 24), spp=32, max_bounces=6)
+    base = dict(res=(24, 24), spp=32, max_bounces=bounces)
     a, _ = core.render(scene([vol], world=(0.4, 0.5, 0.6), **base))
     sc = scene([vol], **base)
     sc["world"] = {"environment": np.tile(np.array([0.4, 0.5, 0.6], np.float32), (16, 32, 1))}
