@@ -2,7 +2,7 @@
 
     python -m nimbus.cli render [SCENE] [--engine nimbus|cycles] [--spp N | --time-limit SEC]
         [--sample-offset S0] [--adaptive-threshold T] [--adaptive-min-samples N] [--denoise] [--max-bounces N] [--res WxH] [--seed K] [--threads T] [--method NAME]
-        [--spectral-scheme max|average|history|mis] [--shadow auto|track-length|ratio|residual-ratio|unbiased-ray-marching]
+        [--spectral-scheme max|average|history|mis] [--shadow auto|track-length|ratio|residual-ratio|unbiased-ray-marching|telescoping]
         [--sampler random|sobol] [--scatter auto|free-path|reservoir] [--volume-sampling distance|multiple-importance] [--octree-depth N] [--octree-visit-cost C] [--majorant-scale F] [--step VOXELS]
         [--frames A-B | --frames N] [--out FILE.exr] [--multilayer] [--stats FILE.json]
 
@@ -147,7 +147,8 @@ def build_parser():
     p.add_argument("--spectral-scheme", choices=("max", "average", "history", "mis"),
                    help="spectral tracking's probabilities; mis: a hero channel tracked with its own majorant, "
                    "weighted by spectral MIS (default: the scene's, history in new scenes)")
-    p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio", "unbiased-ray-marching"),
+    p.add_argument("--shadow", choices=("auto", "track-length", "ratio", "residual-ratio", "unbiased-ray-marching",
+                                         "telescoping"),
                    help="transmittance estimator of shadow rays (default: the scene's, auto in new scenes)")
     p.add_argument("--scatter", choices=("auto", "free-path", "reservoir"),
                    help="Nimbus' scatter vertices: where the free path collides, or one per segment from its "

@@ -29,6 +29,9 @@ SHADOW_ITEMS = [
     ("residual-ratio", "Residual Ratio Tracking", "Control in closed form, ratio tracking of the residual"),
     ("unbiased-ray-marching", "Unbiased Ray Marching", "Control in closed form, the residual by equidistant "
      "combs of lookups in a power series cut by roulette (no variance where the medium equals its control)"),
+    ("telescoping", "Telescoping Ray Marching", "Control in closed form, the residual ray-marched with about one "
+     "lookup per unit of its majorant's optical depth, and a random debiasing term (Cycles' shadow estimator, "
+     "without its truncation)"),
 ]
 
 

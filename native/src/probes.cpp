@@ -14,8 +14,9 @@ ShadowEstimator parse_estimator(const std::string& name) {
     if (name == "residual-ratio") return ShadowEstimator::ResidualRatio;
     if (name == "ray-marching") return ShadowEstimator::RayMarching;
     if (name == "unbiased-ray-marching") return ShadowEstimator::UnbiasedRayMarching;
+    if (name == "telescoping") return ShadowEstimator::Telescoping;
     throw std::runtime_error("unknown estimator '" + name +
-                             "' (ratio, track-length, residual-ratio, ray-marching, unbiased-ray-marching)");
+                             "' (ratio, track-length, residual-ratio, ray-marching, unbiased-ray-marching, telescoping)");
 }
 
 void estimate_transmittance(const Scene& scene, const Ray& ray, float tmin, float tmax, ShadowEstimator est,

@@ -78,6 +78,7 @@ std::string shadow_name(ShadowEstimator s) {
         case ShadowEstimator::ResidualRatio: return "residual-ratio";
         case ShadowEstimator::RayMarching: return "ray-marching";
         case ShadowEstimator::UnbiasedRayMarching: return "unbiased-ray-marching";
+        case ShadowEstimator::Telescoping: return "telescoping";
     }
     return "?";
 }
@@ -88,8 +89,9 @@ ShadowChoice parse_shadow(const std::string& name) {
     if (name == "ratio") return ShadowChoice::Ratio;
     if (name == "residual-ratio") return ShadowChoice::ResidualRatio;
     if (name == "unbiased-ray-marching") return ShadowChoice::UnbiasedRayMarching;
+    if (name == "telescoping") return ShadowChoice::Telescoping;
     throw std::runtime_error("unknown shadow estimator '" + name +
-                             "' (available: auto, track-length, ratio, residual-ratio, unbiased-ray-marching)");
+                             "' (available: auto, track-length, ratio, residual-ratio, unbiased-ray-marching, telescoping)");
 }
 
 void plan_scene(Scene& scene) {
@@ -204,6 +206,7 @@ void plan_scene(Scene& scene) {
         case ShadowChoice::Ratio: plan.shadow = ShadowEstimator::Ratio; break;
         case ShadowChoice::ResidualRatio: plan.shadow = ShadowEstimator::ResidualRatio; break;
         case ShadowChoice::UnbiasedRayMarching: plan.shadow = ShadowEstimator::UnbiasedRayMarching; break;
+        case ShadowChoice::Telescoping: plan.shadow = ShadowEstimator::Telescoping; break;
         case ShadowChoice::Auto: {
             // A homogeneous medium (a mesh domain, the world volume) is all control: residual
             // ratio tracking passes it in closed form, where ratio tracking's estimate is 0 or

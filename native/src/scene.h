@@ -34,7 +34,7 @@ struct SunLight {
 
 enum class Method { Auto, Delta, Decomposition, Spectral, SpectralDecomposition, WeightedDelta, RayMarching };
 enum class SpectralScheme { Max, Average, History, Mis };
-enum class ShadowChoice { Auto, TrackLength, Ratio, ResidualRatio, UnbiasedRayMarching };
+enum class ShadowChoice { Auto, TrackLength, Ratio, ResidualRatio, UnbiasedRayMarching, Telescoping };
 enum class ScatterChoice { Auto, FreePath, Reservoir };
 
 struct Settings {

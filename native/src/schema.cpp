@@ -168,7 +168,7 @@ std::vector<KindSpec> make_schema() {
                "how spectral tracking picks events from the channels; 'mis': each free path tracks a hero "
                "channel with its own majorant, weighted by the balance heuristic over the channels (spectral MIS)",
                "spectral scheme"),
-        choice("shadow", "auto", {"auto", "track-length", "ratio", "residual-ratio", "unbiased-ray-marching"},
+        choice("shadow", "auto", {"auto", "track-length", "ratio", "residual-ratio", "unbiased-ray-marching", "telescoping"},
                "shadow-ray estimator",
                "shadow estimator"),
         num("majorant_scale", 1, 0.01, 100, "scales every majorant; < 1 is non-bounding on purpose",

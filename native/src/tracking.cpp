@@ -575,6 +575,7 @@ RGB transmittance_all(const std::vector<Volume>& vols, ShadowEstimator est, floa
                       const Ray& ray, float tmin, float tmax, int c, Rng& rng, Stats& stats) {
     if (est == ShadowEstimator::RayMarching) return march_transmittance(vols, step, ray, tmin, tmax, rng, stats);
     if (est == ShadowEstimator::UnbiasedRayMarching) return unbiased_march_transmittance(vols, ray, tmin, tmax, c, rng, stats);
+    if (est == ShadowEstimator::Telescoping) return telescoping_transmittance(vols, ray, tmin, tmax, c, rng, stats);
     Estimate3 T;
     auto no_segment_hook = [](const RGB&) { return true; };
     // Ratio tracking's weight at a tentative collision (also on the residual).

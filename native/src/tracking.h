@@ -695,11 +695,14 @@ SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_sca
 
 // ------------------------------------------------------------------ transmittance
 
-enum class ShadowEstimator { TrackLength, Ratio, ResidualRatio, RayMarching, UnbiasedRayMarching };
+enum class ShadowEstimator { TrackLength, Ratio, ResidualRatio, RayMarching, UnbiasedRayMarching, Telescoping };
 
 // Unbiased ray-marching transmittance (native/src/unbiased_march.cpp).
 RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c,
                                  Rng& rng, Stats& stats);
+// Telescoping ray-marching transmittance (native/src/unbiased_march.cpp).
+RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c,
+                              Rng& rng, Stats& stats);
 
 // Transmittance estimate over [tmin, tmax) per channel (only channel c if c >= 0).
 RGB transmittance(const std::vector<Volume>& vols, ShadowEstimator est, float majorant_scale, float step,

@@ -30,6 +30,76 @@ constexpr double kCombPerDepth = 4.0;  // comb points per unit of residual major
 constexpr int kMaxComb = 4096;
 constexpr int kMaxOrder = 64;
 
+// The extinction along a ray read at points, from every volume that has a grid (homogeneous
+// volumes are all control, known per piece: a read at a point of their box outside their
+// mesh would count them where they are not).
+class PointReads {
+public:
+    PointReads(const std::vector<Volume>& vols, const Ray& ray, Stats& stats) : ray_(ray), stats_(stats) {
+        readers_.reserve(vols.size());
+        for (const Volume& v : vols)
+            if (!v.emits() && !v.homogeneous()) readers_.push_back({&v, VolumeRay(v, ray), VolumeReader(v)});
+    }
+    RGB mu_t_at(double t) {
+        RGB mu(0.0f);
+        for (const PointReader& pr : readers_) {
+            const Vec3 p = pr.ray.at(float(t));
+            if (!pr.vol->maj().in_data(p)) continue;
+            // (A mesh's sampled fields count only inside it; the pieces know no more than that
+            // some volume is there.)
+            if (pr.vol->boundary && !pr.vol->boundary->contains(ray_.o + ray_.d * float(t), stats_.mesh_casts))
+                continue;
+            RGB mt, ms;
+            read_coefficients(*pr.vol, pr.rd, p, mt, ms, stats_);
+            mu += mt;
+        }
+        return clamp_rate(mu);
+    }
+    // The residual's density at the point of residual majorant depth s into `pieces` (their
+    // depth R), relative to the residual majorant: (mu_t - mu_c) / mu_bar_r. `i` and `cum`
+    // carry the piece reached (points are visited in increasing s).
+    RGB residual_at(const SmallVec<Piece, 32>& pieces, double s, int& i, double& cum) {
+        double depth = double(pieces[i].r) * (pieces[i].t1 - pieces[i].t0);
+        while (i + 1 < pieces.size() && s >= cum + depth) {
+            cum += depth;
+            ++i;
+            depth = double(pieces[i].r) * (pieces[i].t1 - pieces[i].t0);
+        }
+        const Piece& pc = pieces[i];
+        const double t = std::min(pc.t0 + (s - cum) / double(pc.r), pc.t1);
+        return (mu_t_at(t) + pc.exact - pc.ctl) * float(1.0 / double(pc.r));
+    }
+
+private:
+    std::vector<PointReader> readers_;
+    const Ray& ray_;
+    Stats& stats_;
+};
+
+// One segment's control and residual: adds its control's extinction times its length to
+// tau_c and, where it has a residual, a piece (its residual majorant r, tracked channel or
+// the largest) with its depth to R.
+void gather(const Segment& seg, int c, SmallVec<Piece, 32>& pieces, RGB& tau_c, double& R) {
+    RGB ctl(0.0f), bound(0.0f), exact(0.0f);
+    for (int i = 0; i < seg.size(); ++i) {
+        const Segment::Part& p = seg.part[i];
+        if (p.vol->emits()) continue;
+        // A colour grid varies the coefficients: no control there (coeff bounds them).
+        const float base = p.vol->colored() ? 0.0f : p.b.dmin;
+        ctl += p.vol->coeff.sigma_t * base;
+        if (p.vol->homogeneous()) exact += p.vol->coeff.sigma_t * base;
+        bound += p.vol->coeff.sigma_t * (p.b.dmax - base);
+    }
+    ctl = clamp_rate(ctl);
+    const double len = double(seg.t1) - double(seg.t0);
+    tau_c += ctl * float(len);
+    const float r = std::min(reduce_max(clamp_rate(bound), c), kMaxRate);
+    if (r > 0.0f && len > 0.0) {
+        pieces.push_back({double(seg.t0), double(seg.t1), ctl, clamp_rate(exact), r});
+        R += double(r) * len;
+    }
+}
+
 }  // namespace
 
 RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c,
@@ -40,26 +110,7 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
     {
         SegmentStream stream(vols, ray, tmin, tmax);
         Segment seg;
-        while (stream.next(seg, stats)) {
-            RGB ctl(0.0f), bound(0.0f), exact(0.0f);
-            for (int i = 0; i < seg.size(); ++i) {
-                const Segment::Part& p = seg.part[i];
-                if (p.vol->emits()) continue;
-                // A colour grid varies the coefficients: no control there (coeff bounds them).
-                const float base = p.vol->colored() ? 0.0f : p.b.dmin;
-                ctl += p.vol->coeff.sigma_t * base;
-                if (p.vol->homogeneous()) exact += p.vol->coeff.sigma_t * base;
-                bound += p.vol->coeff.sigma_t * (p.b.dmax - base);
-            }
-            ctl = clamp_rate(ctl);
-            const double len = double(seg.t1) - double(seg.t0);
-            tau_c += ctl * float(len);
-            const float r = std::min(reduce_max(clamp_rate(bound), c), kMaxRate);
-            if (r > 0.0f && len > 0.0) {
-                pieces.push_back({double(seg.t0), double(seg.t1), ctl, clamp_rate(exact), r});
-                R += double(r) * len;
-            }
-        }
+        while (stream.next(seg, stats)) gather(seg, c, pieces, tau_c, R);
     }
     RGB T0;
     for (int k = 0; k < 3; ++k) T0[k] = std::exp(-tau_c[k]);
@@ -75,27 +126,7 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
         weight = 1.0f / p;
     }
 
-    std::vector<PointReader> readers;
-    readers.reserve(vols.size());
-    for (const Volume& v : vols)
-        // (Homogeneous volumes are all control, known per piece: a read at a point of their box
-        // outside their mesh would count them where they are not.)
-        if (!v.emits() && !v.homogeneous()) readers.push_back({&v, VolumeRay(v, ray), VolumeReader(v)});
-    auto mu_t_at = [&](double t) {
-        RGB mu(0.0f);
-        for (const PointReader& pr : readers) {
-            const Vec3 p = pr.ray.at(float(t));
-            if (!pr.vol->maj().in_data(p)) continue;
-            // (A mesh's sampled fields count only inside it; the pieces know no more than that
-            // some volume is there.)
-            if (pr.vol->boundary && !pr.vol->boundary->contains(ray.o + ray.d * float(t), stats.mesh_casts))
-                continue;
-            RGB mt, ms;
-            read_coefficients(*pr.vol, pr.rd, p, mt, ms, stats);
-            mu += mt;
-        }
-        return clamp_rate(mu);
-    };
+    PointReads reads(vols, ray, stats);
     const int M = int(std::min<double>(kMaxComb, std::max(1.0, std::ceil(R * kCombPerDepth))));
     // One comb estimate of tau_r per channel; `spread` gets the spread of its points' values
     // (a sample estimate of the comb's standard deviation, for the roulette).
@@ -104,17 +135,9 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
         RGB sum(0.0f);
         double s1 = 0.0, s2 = 0.0;
         int i = 0;
-        double cum = 0.0, piece_depth = double(pieces[0].r) * (pieces[0].t1 - pieces[0].t0);
+        double cum = 0.0;
         for (int m = 0; m < M; ++m) {
-            const double s = (double(m) + u) * step;
-            while (i + 1 < pieces.size() && s >= cum + piece_depth) {
-                cum += piece_depth;
-                ++i;
-                piece_depth = double(pieces[i].r) * (pieces[i].t1 - pieces[i].t0);
-            }
-            const Piece& pc = pieces[i];
-            const double t = std::min(pc.t0 + (s - cum) / double(pc.r), pc.t1);
-            const RGB x = (mu_t_at(t) + pc.exact - pc.ctl) * float(1.0 / double(pc.r));
+            const RGB x = reads.residual_at(pieces, (double(m) + u) * step, i, cum);
             sum += x;
             const double v = double(reduce_max(x, c));
             s1 += v, s2 += v * v;
@@ -142,6 +165,98 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
         if (term.is_zero()) break;
     }
     return sum * weight;
+}
+
+// Telescoping ray marching (Misso et al. 2022's debiasing of a biased estimator, as Cycles 5.0's
+// shadow rays use it, here without its truncation and on the residual; docs/methods.md).
+// The ray is cut into chunks of residual majorant depth R >= 1 (or what is left at its end).
+// A chunk's factor is exp(-tau_c) times an estimate of exp(-tau_r): with k = round(R) and a
+// level n drawn with P(n) = (1 - p) p^n, a comb of N k points (N = 2^n, one random offset)
+// gives T_k, the mean over its N interleaved k-point combs of exp(-their tau_r estimates),
+// plus for n >= 1 the difference between exp(-the whole comb's estimate) and the mean of
+// exp(-its even and its odd halves' estimates), over P(n). The differences telescope: the
+// mean is the limit of E[exp(-an N k point comb's estimate)], the exact exp(-tau_r). The
+// halves make each difference second order in the comb's error, so for a medium that is
+// Lipschitz along the ray (trilinear lookups; a mesh's walls add a bounded jump) they fall
+// as 16^-n against P(n)'s 10^-n: finite variance, and N k points cost k (1 - p) / (1 - 2 p)
+// on average (1.125 k).
+namespace {
+constexpr float kLevelP = 0.1f;  // P(n) = (1 - p) p^n
+constexpr int kMaxLevel = 12;    // never reached in practice: P(n = 12) = 1e-12 (its pmf then counts the tail)
+constexpr double kChunkDepth = 1.0;
+}  // namespace
+
+RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c,
+                              Rng& rng, Stats& stats) {
+    PointReads reads(vols, ray, stats);
+    SmallVec<Piece, 32> pieces;
+    SmallVec<RGB, 16> sub;
+    RGB tau_c(0.0f);
+    double R = 0.0;
+    RGB T(1.0f);
+    // The chunk's factor into T; false once T is 0 (or not finite).
+    auto close = [&]() {
+        for (int k = 0; k < 3; ++k) T[k] *= std::exp(-tau_c[k]);
+        if (pieces.size() > 0 && R > 0.0) {
+            if (!std::isfinite(R)) return false;
+            const int k = int(std::min<double>(kMaxComb, std::max(1.0, std::round(R))));
+            int n = 0;
+            while (n < kMaxLevel && (k << (n + 1)) <= (kMaxComb << 8) && rng.uniform() < kLevelP) ++n;
+            const float pmf = n == kMaxLevel ? std::pow(kLevelP, float(n)) : (1.0f - kLevelP) * std::pow(kLevelP, float(n));
+            const int N = 1 << n, M = N * k;
+            const double u = double(rng.uniform()), step = R / double(M);
+            sub.clear();
+            sub.resize(N);
+            RGB all(0.0f), half[2] = {RGB(0.0f), RGB(0.0f)};
+            int i = 0;
+            double cum = 0.0;
+            for (int m = 0; m < M; ++m) {
+                const RGB x = reads.residual_at(pieces, (double(m) + u) * step, i, cum);
+                all += x, half[m & 1] += x, sub[m % N] += x;
+            }
+            auto e = [](const RGB& tau) { return RGB(std::exp(-tau[0]), std::exp(-tau[1]), std::exp(-tau[2])); };
+            RGB Tk(0.0f);
+            for (int j = 0; j < N; ++j) Tk += e(sub[j] * float(double(N) * step));
+            Tk = Tk * (1.0f / float(N));
+            if (N > 1) {
+                const RGB d = e(all * float(step)) - (e(half[0] * float(2.0 * step)) + e(half[1] * float(2.0 * step))) * 0.5f;
+                Tk += d * (1.0f / pmf);
+            }
+            T = T * Tk;
+        }
+        pieces.clear();
+        R = 0.0;
+        tau_c = RGB(0.0f);
+        const float m = reduce_max(RGB(std::abs(T[0]), std::abs(T[1]), std::abs(T[2])), c);
+        return m > 0.0f && std::isfinite(m);
+    };
+    bool pending = false;  // since the last look at the roulette, the estimate has changed
+    SegmentStream stream(vols, ray, tmin, tmax);
+    Segment seg;
+    while (stream.next(seg, stats)) {
+        if (pending) {
+            // Before the ray goes on: roulette once what is known of the estimate (the closed
+            // chunks and the open one's control) is small, as ratio tracking's (none after the
+            // last segment, where it would save nothing).
+            RGB known = T;
+            for (int k = 0; k < 3; ++k) known[k] *= std::exp(-tau_c[k]);
+            const float m = reduce_max(RGB(std::abs(known[0]), std::abs(known[1]), std::abs(known[2])), c);
+            if (m < 0.1f) {
+                if (rng.uniform() < 0.5f) return RGB(0.0f);
+                T = T * 2.0f;
+            }
+            pending = false;
+        }
+        gather(seg, c, pieces, tau_c, R);
+        // A chunk ends at a residual majorant depth of 1 (Cycles' rule: about one read per
+        // unit of it) or when its pieces are many.
+        if (R >= kChunkDepth || pieces.size() >= 512) {
+            if (!close()) return RGB(0.0f);
+        }
+        pending = true;
+    }
+    if (!close()) return RGB(0.0f);
+    return T;
 }
 
 }  // namespace nimbus

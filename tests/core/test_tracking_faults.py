@@ -13,7 +13,7 @@ from scenes import camera_looking_along_y, grid_volume, homogeneous, layers, sce
 
 FREE_PATH = ["delta", "decomposition", "spectral", "spectral-mis", "spectral-decomposition", "weighted-delta",
              "ray-marching"]
-SHADOW = ["track-length", "ratio", "residual-ratio", "ray-marching"]
+SHADOW = ["track-length", "ratio", "residual-ratio", "ray-marching", "unbiased-ray-marching", "telescoping"]
 
 
 def check_mean(values, expected, what, floor=1e-7):

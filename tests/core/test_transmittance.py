@@ -6,7 +6,7 @@ import pytest
 from scenes import CHROMATIC, GREY, _quadrature_medium, grid_volume, homogeneous, layers, ramp, scene, vdb_grid
 
 N = 30000
-ESTIMATORS = ["ratio", "track-length", "residual-ratio", "unbiased-ray-marching"]
+ESTIMATORS = ["ratio", "track-length", "residual-ratio", "unbiased-ray-marching", "telescoping"]
 
 
 def sigma_t(core, material):
@@ -126,6 +126,25 @@ def test_unbiased_ray_marching_variance(core, tmp_path):
         sd = {est: core.native.estimate(scene([med.volume]), med.origin, med.direction, 0.0, med.length, est, 0,
                                         N, 3)[:, 0].std() for est in ("ratio", "unbiased-ray-marching")}
         assert sd["unbiased-ray-marching"] < 0.25 * sd["ratio"], (med.name, sd)
+
+
+def test_telescoping_ray_marching(core, tmp_path):
+    # Exact with no lookups inside a constant medium (all control, as unbiased ray marching);
+    # on varying media less variance than ratio tracking, for a few more lookups (about 1.1
+    # per unit of the residual majorant's optical depth; means: the closed forms above).
+    vol = grid_volume(np.ones((40, 40, 40), np.float32), voxel=0.05, material={"density": 3.0, "color": (1, 1, 1)})
+    v, st = core.native.estimate(scene([vol], method="decomposition"), (-0.6, 0.01, 0.02), (1, 0, 0), 0.3, 1.1,
+                                 "telescoping", 0, 2000, 4, with_stats=True)
+    assert np.all(v[:, 0] == v[0, 0]) and st["lookups"] == 0
+    assert abs(v[0, 0] - np.exp(-3.0 * 0.8)) < 1e-5 * np.exp(-3.0 * 0.8)
+    med = vdb_grid(core, tmp_path, GREY)
+    out = {}
+    for est in ("ratio", "telescoping"):
+        v, st = core.native.estimate(scene([med.volume]), med.origin, med.direction, 0.0, med.length, est, 0, N, 3,
+                                     with_stats=True)
+        out[est] = (v[:, 0].std(), st["lookups"] / N)
+    assert out["telescoping"][0] < 0.7 * out["ratio"][0], out
+    assert out["telescoping"][1] < 2 * out["ratio"][1], out
 
 
 def test_ray_marching_bias_shrinks_with_step(core, tmp_path):
