@@ -113,30 +113,29 @@ def test_residual_ratio_stops_in_a_dense_core(core):
     assert visits["dense"] < 0.5 * visits["thin"], visits
 
 
-def test_unbiased_ray_marching_variance(core, tmp_path):
+@pytest.mark.parametrize("estimator", ["unbiased-ray-marching", "telescoping"])
+def test_ray_marching_estimators_are_exact_in_a_constant_medium(core, estimator):
     # Inside a constant medium every cell is its own control: the estimate is exact, with no
-    # lookups. On varying media its combs make far less variance than ratio tracking (means
-    # are checked against the closed forms above).
+    # lookups.
     vol = grid_volume(np.ones((40, 40, 40), np.float32), voxel=0.05, material={"density": 3.0, "color": (1, 1, 1)})
     v, st = core.native.estimate(scene([vol], method="decomposition"), (-0.6, 0.01, 0.02), (1, 0, 0), 0.3, 1.1,
-                                 "unbiased-ray-marching", 0, 2000, 4, with_stats=True)
+                                 estimator, 0, 2000, 4, with_stats=True)
     assert np.all(v[:, 0] == v[0, 0]) and st["lookups"] == 0
     assert abs(v[0, 0] - np.exp(-3.0 * 0.8)) < 1e-5 * np.exp(-3.0 * 0.8)
+
+
+def test_unbiased_ray_marching_variance(core, tmp_path):
+    # On varying media its combs make far less variance than ratio tracking (means are
+    # checked against the closed forms above).
     for med in (layers(GREY), vdb_grid(core, tmp_path, GREY)):
         sd = {est: core.native.estimate(scene([med.volume]), med.origin, med.direction, 0.0, med.length, est, 0,
                                         N, 3)[:, 0].std() for est in ("ratio", "unbiased-ray-marching")}
         assert sd["unbiased-ray-marching"] < 0.25 * sd["ratio"], (med.name, sd)
 
 
-def test_telescoping_ray_marching(core, tmp_path):
-    # Exact with no lookups inside a constant medium (all control, as unbiased ray marching);
-    # on varying media less variance than ratio tracking, for a few more lookups (about 1.1
-    # per unit of the residual majorant's optical depth; means: the closed forms above).
-    vol = grid_volume(np.ones((40, 40, 40), np.float32), voxel=0.05, material={"density": 3.0, "color": (1, 1, 1)})
-    v, st = core.native.estimate(scene([vol], method="decomposition"), (-0.6, 0.01, 0.02), (1, 0, 0), 0.3, 1.1,
-                                 "telescoping", 0, 2000, 4, with_stats=True)
-    assert np.all(v[:, 0] == v[0, 0]) and st["lookups"] == 0
-    assert abs(v[0, 0] - np.exp(-3.0 * 0.8)) < 1e-5 * np.exp(-3.0 * 0.8)
+def test_telescoping_ray_marching_variance(core, tmp_path):
+    # On a varying medium less variance than ratio tracking, for a few more lookups (about
+    # 1.1 per unit of the residual majorant's optical depth; means: the closed forms above).
     med = vdb_grid(core, tmp_path, GREY)
     out = {}
     for est in ("ratio", "telescoping"):
