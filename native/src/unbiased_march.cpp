@@ -197,7 +197,10 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
     // The chunk's factor into T; false once T is 0 (or not finite).
     auto close = [&]() {
         for (int k = 0; k < 3; ++k) T[k] *= std::exp(-tau_c[k]);
-        if (pieces.size() > 0 && R > 0.0) {
+        // A chunk of residual depth R < 1 (the ray's last) is read with probability R only, its
+        // factor then 1 + (estimate - 1) / R, else 1: about R reads, as ratio tracking's.
+        const double q = std::min(1.0, R);
+        if (pieces.size() > 0 && R > 0.0 && (q >= 1.0 || double(rng.uniform()) < q)) {
             if (!std::isfinite(R)) return false;
             const int k = int(std::min<double>(kMaxComb, std::max(1.0, std::round(R))));
             int n = 0;
@@ -222,6 +225,7 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
                 const RGB d = e(all * float(step)) - (e(half[0] * float(2.0 * step)) + e(half[1] * float(2.0 * step))) * 0.5f;
                 Tk += d * (1.0f / pmf);
             }
+            if (q < 1.0) Tk = (Tk - RGB(1.0f)) * float(1.0 / q) + RGB(1.0f);
             T = T * Tk;
         }
         pieces.clear();
