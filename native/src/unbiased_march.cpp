@@ -182,7 +182,7 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
 // on average (1.125 k).
 namespace {
 constexpr float kLevelP = 0.1f;  // P(n) = (1 - p) p^n
-constexpr int kMaxLevel = 12;    // never reached in practice: P(n = 12) = 1e-12 (its pmf then counts the tail)
+constexpr int kMaxLevel = 12;    // never reached in practice: P(n = 12) = 1e-12 (it takes the tail's probability)
 constexpr double kChunkDepth = 1.0;
 }  // namespace
 
@@ -203,9 +203,12 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
         if (pieces.size() > 0 && R > 0.0 && (q >= 1.0 || double(rng.uniform()) < q)) {
             if (!std::isfinite(R)) return false;
             const int k = int(std::min<double>(kMaxComb, std::max(1.0, std::round(R))));
+            // The last level (its comb at most 2^20 points) takes the tail's probability.
+            int last = kMaxLevel;
+            while (last > 0 && (int64_t(k) << last) > (int64_t(1) << 20)) --last;
             int n = 0;
-            while (n < kMaxLevel && (k << (n + 1)) <= (kMaxComb << 8) && rng.uniform() < kLevelP) ++n;
-            const float pmf = n == kMaxLevel ? std::pow(kLevelP, float(n)) : (1.0f - kLevelP) * std::pow(kLevelP, float(n));
+            while (n < last && rng.uniform() < kLevelP) ++n;
+            const float pmf = n == last ? std::pow(kLevelP, float(n)) : (1.0f - kLevelP) * std::pow(kLevelP, float(n));
             const int N = 1 << n, M = N * k;
             const double u = double(rng.uniform()), step = R / double(M);
             sub.clear();
