@@ -2,10 +2,10 @@
 than Cycles' and where they are not. Per scene, the variance of one sample of each renderer
 (the pixels' variance over independently seeded renders, times their samples) is measured
 with the scene's lights split (only the sun and the lamps, only the world) and its
-scattering cut at orders 1, 2 and the scene's own; and Nimbus' auto with the estimator
-switches that change it most (unbiased ray-marching shadows, reservoir scatter vertices),
-each with its time per sample. No reference image is needed: the variance is the renders'
-own spread about their mean."""
+scattering cut at 0 and 1 bounces and at the scene's own; and Nimbus' auto with the
+estimator switches that change it most (ray-marched shadows, unbiased or telescoping, and
+reservoir scatter vertices), each with its time per sample. No reference image is needed:
+the variance is the renders' own spread about their mean."""
 import tempfile
 from pathlib import Path
 
@@ -16,6 +16,7 @@ PROFILES = {"full": {"spp": 32, "seeds": 8}, "quick": {"spp": 4, "seeds": 3}}
 # The scenes whose samples were noisier than Cycles' in the full run of 2026-12-24.
 SCENES = ["cloud", "cloud_hdri", "noise_cloud"]
 VARIANTS = [("auto, unbiased ray-marching shadows", {"shadow": "unbiased-ray-marching"}),
+            ("auto, telescoping shadows", {"shadow": "telescoping"}),
             ("auto, reservoir scatter vertices", {"scatter": "reservoir"})]
 
 

@@ -178,7 +178,7 @@ def test_variance_section(tmp_path):
     rows = {(r["lights"], r["bounces"]): r for r in v["scenes"]["cloud"]}
     assert set(rows) == {("all", 0), ("all", 1), ("all", 8), ("lamps", 8), ("world", 8)}
     assert set(rows[("all", 8)]["nimbus"]) == {"auto", "auto, unbiased ray-marching shadows",
-                                               "auto, reservoir scatter vertices"}
+                                               "auto, telescoping shadows", "auto, reservoir scatter vertices"}
     n = v["spp"] * v["seeds"] * v["pixels"]["cloud"]
     for who in ("nimbus", "cycles"):
         part = [rows[k][who]["auto"] if who == "nimbus" else rows[k][who] for k in (("all", 8), ("lamps", 8), ("world", 8))]
