@@ -238,29 +238,59 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
         return m > 0.0f && std::isfinite(m);
     };
     bool pending = false;  // since the last look at the roulette, the estimate has changed
+    // Before the ray goes on: roulette once what is known of the estimate (the closed chunks
+    // and the open one's control) is small, as ratio tracking's (none after the last segment,
+    // where it would save nothing). false: the ray ends.
+    auto go_on = [&]() {
+        if (!pending) return true;
+        pending = false;
+        RGB known = T;
+        for (int k = 0; k < 3; ++k) known[k] *= std::exp(-tau_c[k]);
+        const float m = reduce_max(RGB(std::abs(known[0]), std::abs(known[1]), std::abs(known[2])), c);
+        if (m >= 0.1f) return true;
+        if (rng.uniform() < 0.5f) return false;
+        T = T * 2.0f;
+        return true;
+    };
+    // A chunk ends at a residual majorant depth of 1 (Cycles' rule: about one read per unit
+    // of it) or when its pieces are many. false: the estimate is 0, the ray ends.
+    auto gathered = [&]() {
+        pending = true;
+        return !(R >= kChunkDepth || pieces.size() >= 512) || close();
+    };
     SegmentStream stream(vols, ray, tmin, tmax);
     Segment seg;
-    while (stream.next(seg, stats)) {
-        if (pending) {
-            // Before the ray goes on: roulette once what is known of the estimate (the closed
-            // chunks and the open one's control) is small, as ratio tracking's (none after the
-            // last segment, where it would save nothing).
-            RGB known = T;
-            for (int k = 0; k < 3; ++k) known[k] *= std::exp(-tau_c[k]);
-            const float m = reduce_max(RGB(std::abs(known[0]), std::abs(known[1]), std::abs(known[2])), c);
-            if (m < 0.1f) {
-                if (rng.uniform() < 0.5f) return RGB(0.0f);
-                T = T * 2.0f;
+    if (stream.single()) {
+        // One volume: its cells straight from the walker, in the tracker's inlined loop (a
+        // segment each through the stream cost most of this estimator's time).
+        const Volume& v = stream.single_volume();
+        const RGB sig = v.coeff.sigma_t;
+        const bool colored = v.colored(), homogeneous = v.homogeneous();
+        bool ended = false;
+        auto quiet = [&](float a, float e, DensityBounds b) {
+            if (!(e > a) || !(b.dmax > 0.0f)) return true;
+            if (!go_on()) return !(ended = true);
+            const float base = colored ? 0.0f : b.dmin;
+            const RGB ctl = clamp_rate(sig * base);
+            const double len = double(e) - double(a);
+            tau_c += ctl * float(len);
+            const float r = std::min(reduce_max(clamp_rate(sig * (b.dmax - base)), c), kMaxRate);
+            if (r > 0.0f) {
+                pieces.push_back({double(a), double(e), ctl, homogeneous ? ctl : RGB(0.0f), r});
+                R += double(r) * len;
             }
-            pending = false;
+            if (!gathered()) return !(ended = true);
+            return true;
+        };
+        while (!ended && stream.next_unquiet(seg, stats, quiet)) {
         }
-        gather(seg, c, pieces, tau_c, R);
-        // A chunk ends at a residual majorant depth of 1 (Cycles' rule: about one read per
-        // unit of it) or when its pieces are many.
-        if (R >= kChunkDepth || pieces.size() >= 512) {
-            if (!close()) return RGB(0.0f);
+        if (ended) return RGB(0.0f);
+    } else {
+        while (stream.next(seg, stats)) {
+            if (!go_on()) return RGB(0.0f);
+            gather(seg, c, pieces, tau_c, R);
+            if (!gathered()) return RGB(0.0f);
         }
-        pending = true;
     }
     if (!close()) return RGB(0.0f);
     return T;
