@@ -76,29 +76,40 @@ private:
     Stats& stats_;
 };
 
-// One segment's control and residual: adds its control's extinction times its length to
-// tau_c and, where it has a residual, a piece (its residual majorant r, tracked channel or
-// the largest) with its depth to R.
-void gather(const Segment& seg, int c, SmallVec<Piece, 32>& pieces, RGB& tau_c, double& R) {
-    RGB ctl(0.0f), bound(0.0f), exact(0.0f);
-    for (int i = 0; i < seg.size(); ++i) {
-        const Segment::Part& p = seg.part[i];
-        if (p.vol->emits()) continue;
+// A stretch's control and residual extinction, gathered from the volumes' bounds there.
+struct Rates {
+    RGB ctl{0.0f}, exact{0.0f}, bound{0.0f};  // control, its part from homogeneous volumes, residual majorant
+    void add(const Volume& v, DensityBounds b) {
         // A colour grid varies the coefficients: no control there (coeff bounds them).
-        const float base = p.vol->colored() ? 0.0f : p.b.dmin;
-        ctl += p.vol->coeff.sigma_t * base;
-        if (p.vol->homogeneous()) exact += p.vol->coeff.sigma_t * base;
-        bound += p.vol->coeff.sigma_t * (p.b.dmax - base);
+        const float base = v.colored() ? 0.0f : b.dmin;
+        ctl += v.coeff.sigma_t * base;
+        if (v.homogeneous()) exact += v.coeff.sigma_t * base;
+        bound += v.coeff.sigma_t * (b.dmax - base);
     }
-    ctl = clamp_rate(ctl);
-    const double len = double(seg.t1) - double(seg.t0);
-    tau_c += ctl * float(len);
-    const float r = std::min(reduce_max(clamp_rate(bound), c), kMaxRate);
-    if (r > 0.0f && len > 0.0) {
-        pieces.push_back({double(seg.t0), double(seg.t1), ctl, clamp_rate(exact), r});
-        R += double(r) * len;
+    // Adds the stretch [t0, t1) to tau_c and, where it has a residual, a piece (its residual
+    // majorant r, tracked channel or the largest) with its depth to R.
+    void into(double t0, double t1, int c, SmallVec<Piece, 32>& pieces, RGB& tau_c, double& R) const {
+        const RGB cr = clamp_rate(ctl);
+        const double len = t1 - t0;
+        tau_c += cr * float(len);
+        const float r = std::min(reduce_max(clamp_rate(bound), c), kMaxRate);
+        if (r > 0.0f && len > 0.0) {
+            pieces.push_back({t0, t1, cr, clamp_rate(exact), r});
+            R += double(r) * len;
+        }
     }
+};
+
+// One segment's control and residual (Rates::into), its emitters left out.
+void gather(const Segment& seg, int c, SmallVec<Piece, 32>& pieces, RGB& tau_c, double& R) {
+    Rates rates;
+    for (int i = 0; i < seg.size(); ++i)
+        if (!seg.part[i].vol->emits()) rates.add(*seg.part[i].vol, seg.part[i].b);
+    rates.into(double(seg.t0), double(seg.t1), c, pieces, tau_c, R);
 }
+
+// The largest |channel| of T (channel c only if c >= 0): what roulette judges.
+float magnitude(const RGB& T, int c) { return reduce_max(RGB(std::abs(T[0]), std::abs(T[1]), std::abs(T[2])), c); }
 
 }  // namespace
 
@@ -161,7 +172,7 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
         const RGB Y = X0 - comb(spread);
         term = term * Y * (1.0f / (float(k) * q));
         sum += term;
-        prev = reduce_max(RGB(std::abs(Y[0]), std::abs(Y[1]), std::abs(Y[2])), c);
+        prev = magnitude(Y, c);
         if (term.is_zero()) break;
     }
     return sum * weight;
@@ -234,7 +245,7 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
         pieces.clear();
         R = 0.0;
         tau_c = RGB(0.0f);
-        const float m = reduce_max(RGB(std::abs(T[0]), std::abs(T[1]), std::abs(T[2])), c);
+        const float m = magnitude(T, c);
         return m > 0.0f && std::isfinite(m);
     };
     bool pending = false;  // since the last look at the roulette, the estimate has changed
@@ -246,7 +257,7 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
         pending = false;
         RGB known = T;
         for (int k = 0; k < 3; ++k) known[k] *= std::exp(-tau_c[k]);
-        const float m = reduce_max(RGB(std::abs(known[0]), std::abs(known[1]), std::abs(known[2])), c);
+        const float m = magnitude(known, c);
         if (m >= 0.1f) return true;
         if (rng.uniform() < 0.5f) return false;
         T = T * 2.0f;
@@ -264,21 +275,13 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
         // One volume: its cells straight from the walker, in the tracker's inlined loop (a
         // segment each through the stream cost most of this estimator's time).
         const Volume& v = stream.single_volume();
-        const RGB sig = v.coeff.sigma_t;
-        const bool colored = v.colored(), homogeneous = v.homogeneous();
         bool ended = false;
         auto quiet = [&](float a, float e, DensityBounds b) {
             if (!(e > a) || !(b.dmax > 0.0f)) return true;
             if (!go_on()) return !(ended = true);
-            const float base = colored ? 0.0f : b.dmin;
-            const RGB ctl = clamp_rate(sig * base);
-            const double len = double(e) - double(a);
-            tau_c += ctl * float(len);
-            const float r = std::min(reduce_max(clamp_rate(sig * (b.dmax - base)), c), kMaxRate);
-            if (r > 0.0f) {
-                pieces.push_back({double(a), double(e), ctl, homogeneous ? ctl : RGB(0.0f), r});
-                R += double(r) * len;
-            }
+            Rates rates;
+            rates.add(v, b);
+            rates.into(double(a), double(e), c, pieces, tau_c, R);
             if (!gathered()) return !(ended = true);
             return true;
         };
