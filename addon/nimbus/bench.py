@@ -145,10 +145,13 @@ class Bench:
         s.render.resolution_percentage = 100
         return s
 
-    def export(self, scene):
+    def export(self, scene, edit=None):
+        """The scene's description; `edit` (optional) changes the opened scene first."""
         import bpy
         from nimbus.export import export_scene
-        self.open(scene)
+        s = self.open(scene)
+        if edit:
+            edit(s)
         desc, _ = export_scene(bpy.context.evaluated_depsgraph_get(), {})
         return desc
 
@@ -169,11 +172,17 @@ class Bench:
         st["render_seconds"] = sess.seconds
         return sess.image(), st, sess.plan, wall, sess.samples
 
-    def cycles(self, scene, spp=None, time_limit=None, guiding=False, adaptive=False, seed=0):
+    def cycles(self, scene, spp=None, time_limit=None, guiding=False, adaptive=False, seed=0, max_bounces=None,
+               edit=None):
+        """Cycles' render (fair settings) and its wall time; `max_bounces` replaces the scene's
+        bounces, and `edit` (optional) changes the opened scene first."""
         import bpy
         from nimbus.cli import configure_cycles
         s = self.open(scene)
-        configure_cycles(s, spp or 1, time_limit, bounces(scene), self.threads, seed)
+        if edit:
+            edit(s)
+        configure_cycles(s, spp or 1, time_limit, bounces(scene) if max_bounces is None else max_bounces, self.threads,
+                         seed)
         if guiding:  # OpenPGL path guiding, volumes included (CPU)
             s.cycles.use_guiding = True
             s.cycles.use_volume_guiding = True

@@ -6,9 +6,6 @@ scattering cut at 0 and 1 bounces and at the scene's own; and Nimbus' auto with 
 estimator switches that change it most (ray-marched shadows, unbiased or telescoping, and
 reservoir scatter vertices), each with its time per sample. No reference image is needed:
 the variance is the renders' own spread about their mean."""
-import tempfile
-from pathlib import Path
-
 import numpy as np
 
 # spp per render and renders (seeds) per row; the pixels' variance over the seeds is taken.
@@ -42,32 +39,9 @@ def _lights(s, keep):
     return bool(lamps) and bg is not None and bg.inputs["Strength"].default_value > 0.0
 
 
-def _cycles(b, scene, lights, spp, bounces, seed):
-    import bpy
-    import OpenEXR
-    from nimbus.cli import configure_cycles
-    s = b.open(scene)
-    _lights(s, lights)
-    configure_cycles(s, spp, None, bounces, b.threads, seed)
-    if b.threads:
-        s.render.threads_mode, s.render.threads = "FIXED", b.threads
-    im = s.render.image_settings
-    im.file_format, im.color_depth = "OPEN_EXR", "32"
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "c.exr"
-        s.render.filepath, s.render.use_file_extension = str(out), False
-        bpy.ops.render.render(write_still=True)
-        with OpenEXR.File(str(out)) as f:
-            return np.array(f.parts[0].channels["RGBA"].pixels, np.float64)[..., :3].reshape(-1, 3)
-
-
-def _nimbus_desc(b, scene, lights):
-    import bpy
-    from nimbus.export import export_scene
-    s = b.open(scene)
-    split = _lights(s, lights)
-    desc, _ = export_scene(bpy.context.evaluated_depsgraph_get(), {})
-    return desc, split
+def _pixels(img):
+    """A render as pixels x 3 (RGB)."""
+    return np.asarray(img, np.float64)[..., :3].reshape(-1, 3)
 
 
 def variance_section(b, profile, scenes, scene_bounces, log):
@@ -76,13 +50,16 @@ def variance_section(b, profile, scenes, scene_bounces, log):
     out = {"spp": spp, "seeds": seeds, "scenes": {}, "pixels": {}}
     for scene in scenes:
         nb = scene_bounces(scene)
-        _, split = _nimbus_desc(b, scene, "all")
-        # (lights, bounces): the whole scene at orders 1, 2 and its own; split by light at its own.
-        rows = [("all", 0), ("all", 1), ("all", nb)] + ([("lamps", nb), ("world", nb)] if split else [])
+        split = []
+        descs = {"all": b.export(scene, lambda s: split.append(_lights(s, "all")))}
+        # (lights, bounces): the whole scene at 0, 1 and its own bounces; split by light at its own.
+        rows = [("all", 0), ("all", 1), ("all", nb)] + ([("lamps", nb), ("world", nb)] if split[0] else [])
         res = []
         for lights, bounces in rows:
             log(f"variance: {scene}, lights {lights}, {bounces} bounces")
-            desc, _ = _nimbus_desc(b, scene, lights)
+            if lights not in descs:
+                descs[lights] = b.export(scene, lambda s: _lights(s, lights))
+            desc = descs[lights]
             variants = [("auto", {})] + (VARIANTS if (lights, bounces) == ("all", nb) else [])
             row = {"lights": lights, "bounces": bounces, "nimbus": {}}
             for name, extra in variants:
@@ -91,12 +68,13 @@ def variance_section(b, profile, scenes, scene_bounces, log):
                     s = {"method": "auto", "spp": spp, "seed": 100 + k, "max_bounces": bounces}
                     s.update(extra)
                     img, st, _, _, _ = b.nimbus(desc, s)
-                    imgs.append(np.asarray(img)[..., :3].astype(np.float64).reshape(-1, 3))
+                    imgs.append(_pixels(img))
                     secs.append(st["render_seconds"])
                 row["nimbus"][name] = {"variance": per_sample_variance(imgs, spp),
                                        "seconds_per_sample": float(np.median(secs)) / spp,
                                        "mean": float(np.mean(imgs))}
-            cyc = [_cycles(b, scene, lights, spp, bounces, 100 + k) for k in range(seeds)]
+            cyc = [_pixels(b.cycles(scene, spp=spp, seed=100 + k, max_bounces=bounces,
+                                    edit=lambda s: _lights(s, lights))[0]) for k in range(seeds)]
             out["pixels"][scene] = int(cyc[0].shape[0])
             row["cycles"] = {"variance": per_sample_variance(cyc, spp), "mean": float(np.mean(cyc))}
             res.append(row)
