@@ -9,14 +9,15 @@
 namespace nimbus {
 
 ShadowEstimator parse_estimator(const std::string& name) {
-    if (name == "ratio") return ShadowEstimator::Ratio;
-    if (name == "track-length") return ShadowEstimator::TrackLength;
-    if (name == "residual-ratio") return ShadowEstimator::ResidualRatio;
-    if (name == "ray-marching") return ShadowEstimator::RayMarching;
-    if (name == "unbiased-ray-marching") return ShadowEstimator::UnbiasedRayMarching;
-    if (name == "telescoping") return ShadowEstimator::Telescoping;
-    throw std::runtime_error("unknown estimator '" + name +
-                             "' (ratio, track-length, residual-ratio, ray-marching, unbiased-ray-marching, telescoping)");
+    // Every estimator by the name the plan reports it under (shadow_name).
+    std::string names;
+    for (ShadowEstimator e : {ShadowEstimator::Ratio, ShadowEstimator::TrackLength, ShadowEstimator::ResidualRatio,
+                              ShadowEstimator::RayMarching, ShadowEstimator::UnbiasedRayMarching,
+                              ShadowEstimator::Telescoping}) {
+        if (name == shadow_name(e)) return e;
+        names += (names.empty() ? "" : ", ") + shadow_name(e);
+    }
+    throw std::runtime_error("unknown estimator '" + name + "' (" + names + ")");
 }
 
 void estimate_transmittance(const Scene& scene, const Ray& ray, float tmin, float tmax, ShadowEstimator est,
