@@ -54,6 +54,9 @@ METHODS = [
     ("auto-free-path", {"method": "auto", "scatter": "free-path"}),  # and forced off
     ("auto-distance", {"method": "auto", "volume_sampling": "distance"}),  # equiangular MIS off
     ("auto-adjoint", {"method": "auto", "adjoint_splitting": True}),  # adjoint-driven roulette and splitting on
+    # Shadow rays by the two ray-marching estimators (auto picks ratio or residual ratio tracking).
+    ("auto-urm", {"method": "auto", "shadow": "unbiased-ray-marching"}),
+    ("auto-telescoping", {"method": "auto", "shadow": "telescoping"}),
     ("auto-adaptive", {"method": "auto", "adaptive_threshold": ADAPTIVE_THRESHOLD}),  # issue 14: noise threshold
 ]
 # Cycles at the fair settings of docs/cycles.md, and the same with its path guiding on (users
@@ -62,7 +65,8 @@ CYCLES_ROWS = ["cycles", "cycles-guided", "cycles-adaptive"]
 # The rows of the headline targets: at the equal-time budget these also run with seeds 2, 3, ...
 # (the profile's "seeds"), and the targets take the median over the seeds of each seed's ratio.
 SEEDED_ROWS = ["auto", "cycles", "cycles-guided"]
-ABLATION = ["auto", "auto-random", "auto-reservoir", "auto-free-path", "auto-distance", "auto-adjoint"]
+ABLATION = ["auto", "auto-random", "auto-reservoir", "auto-free-path", "auto-distance", "auto-adjoint", "auto-urm",
+            "auto-telescoping"]
 PROFILES = {
     "quick": {"res": (96, 54), "budgets": [0.3, 0.6], "seeds": 2, "ref_spp": 256, "cycles_ref_spp": 128,
               "depth_spp": 2, "throughput_spp": 4, "stress_n": 4000,
@@ -276,7 +280,7 @@ def convergence(b, scene, desc, ref, noise=0.0):
                                                            max_bounces=bounces(scene)))
             rows.append({"method": name, "budget": budget, "seconds": wall, "spp": spp,
                          "rel_mse": rel_mse(img, ref) - noise, "lookups": st["lookups"], "chosen": plan["method"],
-                         "scatter": plan["scatter"]})
+                         "scatter": plan["scatter"], "shadow": plan["shadow"]})
         log(f"{scene}: {name} done")
     for name in CYCLES_ROWS:
         for budget in b.p["budgets"]:
@@ -1226,7 +1230,9 @@ def report(out, results, figs, cmd):
               "sampling that auto picks per scene (here: " +
               ", ".join(f"{s} {_auto_scatter(r)}" for s, r in results["scenes"].items()) +
               "); `auto-distance` turns equiangular sampling of local lights off; `auto-adjoint` turns "
-              "adjoint-driven Russian roulette and splitting on.", "",
+              "adjoint-driven Russian roulette and splitting on; `auto-urm` and `auto-telescoping` estimate "
+              "shadow rays by unbiased ray marching and by telescoping (auto: ratio or residual ratio "
+              "tracking).", "",
               "| row | " + " | ".join(f"{s}: vs Cycles / guided" for s in results["scenes"]) + " |",
               "|---|" + "---|" * len(results["scenes"])]
         for name in ABLATION:

@@ -45,10 +45,12 @@ def test_quick_benchmark(tmp_path):
     assert not bad, bad[:10]
     for scene in results["scenes"].values():
         assert {"cycles", "cycles-guided", "auto", "delta", "spectral-decomposition", "auto-random", "auto-reservoir",
-                "auto-free-path", "auto-distance", "auto-adjoint", "auto-adaptive",
+                "auto-free-path", "auto-distance", "auto-adjoint", "auto-adaptive", "auto-urm", "auto-telescoping",
                 "cycles-adaptive"} <= set(scene["equal_time"])
         scatter = {r["method"]: r["scatter"] for r in scene["convergence"] if "scatter" in r}
         assert scatter["auto-reservoir"] == "reservoir" and scatter["auto-free-path"] == "free-path"
+        shadow = {r["method"]: r["shadow"] for r in scene["convergence"] if "shadow" in r}
+        assert shadow["auto-urm"] == "unbiased-ray-marching" and shadow["auto-telescoping"] == "telescoping"
     assert "### Ablation: efficiency against Cycles" in report
     assert "### Adaptive sampling against fixed sampling" in report
     assert "auto's efficiency at least 4x Cycles' on every benchmark scene (median of 2 seeded runs" in report
