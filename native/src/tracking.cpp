@@ -564,7 +564,7 @@ RGB march_transmittance(const std::vector<Volume>& vols, float step, const Ray& 
             }
         }
     }
-    return RGB(std::exp(-tau[0]), std::exp(-tau[1]), std::exp(-tau[2]));
+    return exp_neg(tau);
 }
 
 }  // namespace

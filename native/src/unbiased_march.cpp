@@ -123,8 +123,7 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
         Segment seg;
         while (stream.next(seg, stats)) gather(seg, c, pieces, tau_c, R);
     }
-    RGB T0;
-    for (int k = 0; k < 3; ++k) T0[k] = std::exp(-tau_c[k]);
+    const RGB T0 = exp_neg(tau_c);
     if (!(R > 0.0) || pieces.size() == 0) return T0;  // all control: exact, no lookups
     if (!std::isfinite(R) || T0.max_abs() == 0.0f) return T0 * 0.0f;  // opaque along the control alone
     // T <= T0 (the residual only attenuates): where the control alone makes it small, roulette
@@ -159,8 +158,7 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
     };
     float spread0;
     const RGB X0 = comb(spread0);
-    RGB T;
-    for (int k = 0; k < 3; ++k) T[k] = T0[k] * std::exp(-X0[k]);
+    const RGB T = T0 * exp_neg(X0);
     RGB term = T, sum = T;
     float prev = spread0;  // the size of the last factor (|X0 - X_k|), or the comb's spread at first
     for (int k = 1; k <= kMaxOrder; ++k) {
@@ -207,7 +205,7 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
     RGB T(1.0f);
     // The chunk's factor into T; false once T is 0 (or not finite).
     auto close = [&]() {
-        for (int k = 0; k < 3; ++k) T[k] *= std::exp(-tau_c[k]);
+        T *= exp_neg(tau_c);
         // A chunk of residual depth R < 1 (the ray's last) is read with probability R only, its
         // factor then 1 + (estimate - 1) / R, else 1: about R reads, as ratio tracking's.
         const double q = std::min(1.0, R);
@@ -231,12 +229,12 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
                 const RGB x = reads.residual_at(pieces, (double(m) + u) * step, i, cum);
                 all += x, half[m & 1] += x, sub[m % N] += x;
             }
-            auto e = [](const RGB& tau) { return RGB(std::exp(-tau[0]), std::exp(-tau[1]), std::exp(-tau[2])); };
             RGB Tk(0.0f);
-            for (int j = 0; j < N; ++j) Tk += e(sub[j] * float(double(N) * step));
+            for (int j = 0; j < N; ++j) Tk += exp_neg(sub[j] * float(double(N) * step));
             Tk = Tk * (1.0f / float(N));
             if (N > 1) {
-                const RGB d = e(all * float(step)) - (e(half[0] * float(2.0 * step)) + e(half[1] * float(2.0 * step))) * 0.5f;
+                const RGB d = exp_neg(all * float(step)) -
+                              (exp_neg(half[0] * float(2.0 * step)) + exp_neg(half[1] * float(2.0 * step))) * 0.5f;
                 Tk += d * (1.0f / pmf);
             }
             if (q < 1.0) Tk = (Tk - RGB(1.0f)) * float(1.0 / q) + RGB(1.0f);
@@ -255,9 +253,7 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
     auto go_on = [&]() {
         if (!pending) return true;
         pending = false;
-        RGB known = T;
-        for (int k = 0; k < 3; ++k) known[k] *= std::exp(-tau_c[k]);
-        const float m = magnitude(known, c);
+        const float m = magnitude(T * exp_neg(tau_c), c);
         if (m >= 0.1f) return true;
         if (rng.uniform() < 0.5f) return false;
         T = T * 2.0f;

@@ -50,6 +50,8 @@ inline RGB operator*(float s, RGB a) { return a * s; }
 inline RGB& operator+=(RGB& a, RGB b) { a = a + b; return a; }
 inline RGB& operator*=(RGB& a, RGB b) { a = a * b; return a; }
 inline RGB& operator*=(RGB& a, float s) { a = a * s; return a; }
+// exp(-tau) per channel: the transmittance of an optical depth.
+inline RGB exp_neg(RGB tau) { return {std::exp(-tau[0]), std::exp(-tau[1]), std::exp(-tau[2])}; }
 
 // Affine map, column-vector convention: p' = M p + t (stored as 3 rows of 4).
 struct Affine {
