@@ -520,7 +520,7 @@ inline bool roulette(Estimate3& T, int c, Rng& rng, Stats& stats) {
         for (int k = 0; k < 3; ++k)
             if (c < 0 || k == c) d = std::max(d, std::abs(double(T.v[k]) * T.pend[k]));
         m = float(d);
-        if (m >= 0.1f && m <= kDivergedWeight) return true;
+        if (m >= kShadowRouletteBelow && m <= kDivergedWeight) return true;
         T.merge();
     }
     m = c >= 0 ? std::abs(T.v[c]) : T.max_abs();
@@ -530,7 +530,7 @@ inline bool roulette(Estimate3& T, int c, Rng& rng, Stats& stats) {
         return false;
     }
     if (m <= 0.0f) return false;
-    if (m < 0.1f) {
+    if (m < kShadowRouletteBelow) {
         if (rng.uniform() < 0.5f) {
             T.zero();
             return false;

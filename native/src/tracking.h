@@ -697,6 +697,11 @@ SegmentSample sample_segment(const std::vector<Volume>& vols, float majorant_sca
 
 enum class ShadowEstimator { TrackLength, Ratio, ResidualRatio, RayMarching, UnbiasedRayMarching, Telescoping };
 
+// Shadow rays' Russian roulette: below this estimate (its largest tracked channel) a ray goes
+// on with probability 1/2 (ratio and residual ratio tracking, telescoping; unbiased ray
+// marching below it on its control alone, with a probability of its own).
+constexpr float kShadowRouletteBelow = 0.1f;
+
 // Unbiased ray-marching transmittance (native/src/unbiased_march.cpp).
 RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray, float tmin, float tmax, int c,
                                  Rng& rng, Stats& stats);

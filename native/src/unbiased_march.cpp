@@ -130,7 +130,7 @@ RGB unbiased_march_transmittance(const std::vector<Volume>& vols, const Ray& ray
     // first, so that dense rays are not marched for a negligible weight.
     float weight = 1.0f;
     const float t0max = reduce_max(T0, c);
-    if (t0max < 0.1f) {
+    if (t0max < kShadowRouletteBelow) {
         const float p = std::max(10.0f * t0max, 1e-3f);
         if (!(rng.uniform() < p)) return T0 * 0.0f;
         weight = 1.0f / p;
@@ -254,7 +254,7 @@ RGB telescoping_transmittance(const std::vector<Volume>& vols, const Ray& ray, f
         if (!pending) return true;
         pending = false;
         const float m = magnitude(T * exp_neg(tau_c), c);
-        if (m >= 0.1f) return true;
+        if (m >= kShadowRouletteBelow) return true;
         if (rng.uniform() < 0.5f) return false;
         T = T * 2.0f;
         return true;
